@@ -1,0 +1,28 @@
+# Quick start:  `make demo` runs the live pipeline on simulated hardware; `make test` runs the tests.
+# Both create the virtual environment .venv and install cofuse into it first.
+
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/cofuse up --scenario paper-2d --formations 2 --duration 30 --rerun-save out/demo.rrd
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/cofuse bench engine
+
+clean:
+	rm -rf $(VENV) out

@@ -1,0 +1,1 @@
+"""cofuse's services and tools, one package each, all reached through the `cofuse` command."""

@@ -1,0 +1,60 @@
+"""The `cofuse` command: one subcommand per service or tool, each imported only when it runs.
+
+Every subcommand lives in a module that provides
+
+    add_arguments(parser: argparse.ArgumentParser) -> None
+    run(args: argparse.Namespace) -> int
+
+`run` turns the parsed arguments into the module's typed configuration and calls its `main`.
+Importing lazily keeps `cofuse --help` and light tools fast (Rerun and Zenoh take a while to load).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line summary shown by `cofuse --help`)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "montecarlo": ("cofuse.services.montecarlo.cli", "Monte Carlo study of the cooperative EKF against the PCRB (paper Table 1)"),
+    "bench": ("cofuse.services.bench.cli", "benchmarks (`cofuse bench engine`): filterpy vs batched EKF engine"),
+}
+
+EXIT_USAGE = 2
+
+
+def _usage() -> str:
+    width = max(len(name) for name in COMMANDS)
+    lines = [
+        "usage: cofuse <command> [options]",
+        "",
+        "Cooperative indoor localization with rigid formations of mobile nodes.",
+        "Run `cofuse <command> --help` for the options of one command.",
+        "",
+        "commands:",
+    ]
+    lines += [f"  {name:<{width}}  {summary}" for name, (_, summary) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if argv else EXIT_USAGE
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"cofuse: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return EXIT_USAGE
+    module_name, summary = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"cofuse {name}", description=module.__doc__ or summary,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    module.add_arguments(parser)
+    args = parser.parse_args(rest)
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
