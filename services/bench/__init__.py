@@ -1,0 +1,1 @@
+"""`cofuse bench`: performance benchmarks (not tests) of the estimation core."""

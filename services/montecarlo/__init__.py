@@ -1,0 +1,1 @@
+"""`cofuse montecarlo`: the Monte Carlo study of the cooperative EKF against the posterior CRB."""
