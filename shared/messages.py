@@ -1,0 +1,321 @@
+"""Every message cofuse puts on the Zenoh network, as msgspec Structs.
+
+Wire format (documented for other languages in docs/wire.md): one msgpack **map** per sample, keyed
+by the field names below. Every message carries
+
+- `schema` — the version of that message's layout (an int, bumped on an incompatible change);
+- `t_ns` — integer nanoseconds since the Unix epoch (when the thing measured happened, not when the
+  sample was sent).
+
+Units are metres, radians and dBm. Decoding is lenient to unknown fields (a newer publisher may add
+fields; older subscribers ignore them) but strict about values: `__post_init__` (which msgspec also
+runs on decode) rejects NaN/inf and columns of different lengths, so a malformed sample fails in
+`decode` with `MessageError` and never reaches a filter.
+
+Use `encode(msg) -> bytes` and `decode(MessageType, payload) -> MessageType`; both reuse one
+encoder and one decoder per type.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from typing import Literal, TypeVar
+
+import msgspec
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected type (malformed msgpack, a wrong
+    type, a missing field, a NaN, inconsistent columns). Subclasses ValueError so that msgspec
+    reports it as a ValidationError while decoding."""
+
+
+def _finite(name: str, values: Iterable[float]) -> None:
+    for i, v in enumerate(values):
+        if not math.isfinite(v):
+            raise MessageError(f"`{name}[{i}]` is {v}, not a finite number")
+
+
+def _finite_scalar(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise MessageError(f"`{name}` is {value}, not a finite number")
+
+
+def _same_length(**columns: list) -> None:
+    lengths = {name: len(col) for name, col in columns.items()}
+    if len(set(lengths.values())) > 1:
+        listed = ", ".join(f"{name}={n}" for name, n in lengths.items())
+        raise MessageError(f"columns differ in length: {listed}")
+
+
+def _dimension(name: str, values: list[float]) -> None:
+    if len(values) not in (2, 3):
+        raise MessageError(f"`{name}` has {len(values)} coordinates; expected 2 or 3")
+
+
+def _positions(name: str, rows: list[list[float]], dim: int) -> None:
+    for i, row in enumerate(rows):
+        if len(row) != dim:
+            raise MessageError(f"`{name}[{i}]` has {len(row)} coordinates; expected {dim}")
+        _finite(f"{name}[{i}]", row)
+
+
+def _non_negative(name: str, value: int) -> None:
+    if value < 0:
+        raise MessageError(f"`{name}` is {value}; expected >= 0")
+
+
+class _Message(msgspec.Struct, kw_only=True):
+    """Fields every message shares. `schema` defaults to the class's current version."""
+
+    t_ns: int
+
+    def __post_init__(self) -> None:
+        _non_negative("t_ns", self.t_ns)
+
+
+class RssBatch(_Message, kw_only=True):
+    """One beacon of one mobile node, as heard by the reference nodes (and by its buddy MNs).
+
+    Published by `cofuse ingest` on `cofuse/{site}/rss/{formation}/{gateway}` once per MT
+    AF_INCOMING_MSG with ClusterId 0xFC01 (SPEC §3), i.e. once per beacon per MN. `t_ns` is when
+    the gateway received the frame. Readings are columns: `rn[k]` heard the beacon at
+    `rss_dbm[k]`; `peer[k]` (another MN of the same formation) heard it at `peer_rss_dbm[k]`.
+    Readings outside the physical range (>= 0 or < -120 dBm) never appear.
+    """
+
+    schema: int = 1
+    gateway: str
+    formation: str
+    node: str
+    beacon_seq: int
+    rn: list[str]
+    rss_dbm: list[float]
+    peer: list[str] = []
+    peer_rss_dbm: list[float] = []
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _non_negative("beacon_seq", self.beacon_seq)
+        _same_length(rn=self.rn, rss_dbm=self.rss_dbm)
+        _same_length(peer=self.peer, peer_rss_dbm=self.peer_rss_dbm)
+        _finite("rss_dbm", self.rss_dbm)
+        _finite("peer_rss_dbm", self.peer_rss_dbm)
+
+
+class AttitudeSample(_Message, kw_only=True):
+    """Attitude of one mobile node from its IMU: roll φ, pitch θ, yaw ψ in radians, with
+    R = Rz(ψ)·Ry(θ)·Rx(φ) turning the body frame (x forward, y left, z up) into the site frame.
+
+    Published by `cofuse attitude` on `cofuse/{site}/attitude/{formation}/{node}` at the IMU's
+    output rate; `t_ns` is when the sample was read from the serial line.
+    """
+
+    schema: int = 1
+    formation: str
+    node: str
+    roll: float
+    pitch: float
+    yaw: float
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _finite("roll, pitch, yaw", (self.roll, self.pitch, self.yaw))
+
+
+class CalibrationSamples(_Message, kw_only=True):
+    """RSS readings of links whose distance is known: reference node to reference node (from
+    ClusterId 0xFC02, distance from the surveyed RN positions).
+
+    Published by `cofuse ingest` on `cofuse/{site}/calibration/samples/{gateway}` once per 0xFC02
+    frame. Columns: node `tx[k]` transmitted, node `rx[k]` received at `rss_dbm[k]`, the two
+    being `distance_m[k]` apart.
+    """
+
+    schema: int = 1
+    gateway: str
+    beacon_seq: int
+    tx: list[str]
+    rx: list[str]
+    distance_m: list[float]
+    rss_dbm: list[float]
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _non_negative("beacon_seq", self.beacon_seq)
+        _same_length(tx=self.tx, rx=self.rx, distance_m=self.distance_m, rss_dbm=self.rss_dbm)
+        _finite("distance_m", self.distance_m)
+        _finite("rss_dbm", self.rss_dbm)
+        for i, d in enumerate(self.distance_m):
+            if d <= 0:
+                raise MessageError(f"`distance_m[{i}]` is {d}; a distance must be > 0")
+
+
+class PathLossModelMsg(_Message, kw_only=True):
+    """The current path-loss model (SPEC §1): `RSS_ij = A + rx_offsets[j] + tx_offsets[i]
+    − 10·n·log10(d / d0) + e`, e ~ N(0, sigma²), for kind "log"; for kind "ieee" the two-slope
+    IEEE 802.15.4 model with transmit power `pt_dbm` (A and n are then unused and reported as the
+    model's 1 m value and 2).
+
+    Published by `cofuse calibrate` on `cofuse/{site}/calibration/model` after each (re)fit and
+    answered to late joiners from its cache. `t_ns` is the publication time; `fitted_at_ns` when
+    the fit was computed; `n_samples` readings were used with residual standard deviation
+    `residual_sigma` dB. Offsets are keyed by node name (RNs receive, MNs transmit), in dB.
+    """
+
+    schema: int = 1
+    kind: Literal["log", "ieee"]
+    A: float
+    n: float
+    sigma: float
+    d0: float = 1.0
+    pt_dbm: float = -0.1
+    max_range: float | None = None
+    rx_offsets: dict[str, float] = {}
+    tx_offsets: dict[str, float] = {}
+    n_samples: int
+    residual_sigma: float
+    fitted_at_ns: int
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _finite("A, n, sigma, d0, pt_dbm, residual_sigma",
+                (self.A, self.n, self.sigma, self.d0, self.pt_dbm, self.residual_sigma))
+        if self.sigma <= 0 or self.d0 <= 0:
+            raise MessageError(f"`sigma` ({self.sigma}) and `d0` ({self.d0}) must be > 0")
+        if self.max_range is not None:
+            _finite_scalar("max_range", self.max_range)
+        _finite("rx_offsets", self.rx_offsets.values())
+        _finite("tx_offsets", self.tx_offsets.values())
+        _non_negative("n_samples", self.n_samples)
+        _non_negative("fitted_at_ns", self.fitted_at_ns)
+
+
+class Estimate(_Message, kw_only=True):
+    """The fused state of one formation after one EKF update.
+
+    Published by `cofuse fuse` on `cofuse/{site}/estimate/{formation}` once per beacon it fused.
+    `t_ns` is the time of the RSS batch the update used. `position`/`velocity` are the host
+    node's (D = 2 or 3 entries); `covariance` is the full S×S state covariance (S =
+    `covariance_dim` = 2·D, state order [position, velocity]) row-major; `node[k]` sits at
+    `node_position[k]`. `readings_used`/`readings_rejected` count the RSS readings of this update
+    (rejected = dropped by the robust update's gate). `attitude_age_ns` is how old the attitude
+    used was at `t_ns` (-1 when none was available); `attitude_stale` is true when it exceeded the
+    fuser's maximum age and the last good attitude (or none) was used instead.
+    """
+
+    schema: int = 1
+    formation: str
+    position: list[float]
+    velocity: list[float]
+    covariance: list[float]
+    covariance_dim: int
+    node: list[str]
+    node_position: list[list[float]]
+    readings_used: int
+    readings_rejected: int
+    attitude_age_ns: int = -1
+    attitude_stale: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _dimension("position", self.position)
+        dim = len(self.position)
+        if len(self.velocity) != dim:
+            raise MessageError(f"`velocity` has {len(self.velocity)} entries; expected {dim}")
+        if self.covariance_dim != 2 * dim:
+            raise MessageError(f"`covariance_dim` is {self.covariance_dim}; expected {2 * dim}")
+        if len(self.covariance) != self.covariance_dim ** 2:
+            raise MessageError(f"`covariance` has {len(self.covariance)} entries; expected "
+                               f"{self.covariance_dim ** 2}")
+        _finite("position", self.position)
+        _finite("velocity", self.velocity)
+        _finite("covariance", self.covariance)
+        _same_length(node=self.node, node_position=self.node_position)
+        _positions("node_position", self.node_position, dim)
+        _non_negative("readings_used", self.readings_used)
+        _non_negative("readings_rejected", self.readings_rejected)
+
+
+class GroundTruth(_Message, kw_only=True):
+    """Where a simulated formation really is.
+
+    Published by `cofuse sim-coordinator` on `cofuse/{site}/truth/{formation}` once per beacon
+    period, with `t_ns` the simulated time of the beacon (the same clock as the RSS batches it
+    produces). `position`/`velocity` are the host node's; `node[k]` is at `node_position[k]`;
+    roll/pitch/yaw in radians as in AttitudeSample.
+    """
+
+    schema: int = 1
+    formation: str
+    position: list[float]
+    velocity: list[float]
+    node: list[str]
+    node_position: list[list[float]]
+    roll: float
+    pitch: float
+    yaw: float
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _dimension("position", self.position)
+        dim = len(self.position)
+        if len(self.velocity) != dim:
+            raise MessageError(f"`velocity` has {len(self.velocity)} entries; expected {dim}")
+        _finite("position", self.position)
+        _finite("velocity", self.velocity)
+        _same_length(node=self.node, node_position=self.node_position)
+        _positions("node_position", self.node_position, dim)
+        _finite("roll, pitch, yaw", (self.roll, self.pitch, self.yaw))
+
+
+class Health(_Message, kw_only=True):
+    """Counters of one running service (frames read, messages published, inputs dropped by
+    reason...), cumulative since it started.
+
+    Published by every service on `cofuse/{site}/health/{service}/{instance}` every few seconds
+    and once more when it stops. `started_ns` is when the process started.
+    """
+
+    schema: int = 1
+    service: str
+    instance: str
+    started_ns: int
+    counters: dict[str, int] = {}
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name, value in self.counters.items():
+            _non_negative(f"counters[{name!r}]", value)
+
+
+MESSAGE_TYPES: tuple[type[_Message], ...] = (
+    RssBatch, AttitudeSample, CalibrationSamples, PathLossModelMsg, Estimate, GroundTruth, Health,
+)
+
+M = TypeVar("M", bound=_Message)
+
+_ENCODER = msgspec.msgpack.Encoder()
+_DECODERS: Mapping[type, msgspec.msgpack.Decoder] = {
+    t: msgspec.msgpack.Decoder(t) for t in MESSAGE_TYPES
+}
+
+
+def encode(message: _Message) -> bytes:
+    """The msgpack map of `message`."""
+    return _ENCODER.encode(message)
+
+
+def decode(message_type: type[M], payload: bytes | bytearray | memoryview | object) -> M:
+    """Decode `payload` (bytes, or anything with `to_bytes()` such as a zenoh.ZBytes) as one
+    `message_type`; any malformed payload raises MessageError naming what is wrong."""
+    decoder = _DECODERS.get(message_type)
+    if decoder is None:
+        raise TypeError(f"{message_type!r} is not a cofuse message type")
+    to_bytes = getattr(payload, "to_bytes", None)
+    data = to_bytes() if callable(to_bytes) else payload
+    try:
+        return decoder.decode(data)
+    except (msgspec.DecodeError, MessageError) as exc:
+        raise MessageError(f"malformed {message_type.__name__}: {exc}") from exc

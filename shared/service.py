@@ -1,0 +1,291 @@
+"""What every cofuse service process shares: Zenoh options and session, liveliness, health
+counters, and a clean shutdown.
+
+Every service is started as `cofuse <service> [--connect EP]... [--listen EP]... [--mode M]
+[--config ZENOH.json5]` and, for the site-aware ones, `--site-config FILE`. The service loop
+pattern (zenoh-python style) is:
+
+    def main(config: MyConfig) -> int:
+        counters = Counters()
+        with ServiceRuntime(config.zenoh, site, "myservice", instance, counters) as runtime:
+            inbox = queue.Queue(maxsize=1000)
+            runtime.session.declare_subscriber(key, lambda sample: offer(inbox, sample, counters))
+            while not runtime.stopping:
+                try:
+                    sample = inbox.get(timeout=0.1)   # the work happens here, not in the callback
+                except queue.Empty:
+                    pass
+                else:
+                    ...
+                runtime.tick()                        # publishes Health when it is due
+        return 0
+
+`ServiceRuntime` turns SIGTERM/SIGINT into `stopping`, waits for the router without dying if the
+service starts first, declares the liveliness token `cofuse/{site}/alive/{service}/{instance}`,
+publishes `Health` every `health_period` seconds and once more on the way out, and closes the
+session so the process exits promptly (a process with an open session and a callback
+subscriber never exits).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+from collections.abc import Iterable
+from types import FrameType
+from typing import Literal
+
+import msgspec
+import zenoh
+
+from cofuse.shared import keys
+from cofuse.shared.messages import Health, encode
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+# One attempt to reach the router; failed attempts are repeated until the service is stopped, so
+# a service started before the router waits instead of dying, yet still reacts to SIGTERM.
+CONNECT_ATTEMPT_MS = 500
+# Reconnect quickly after a router restart (NOTES: data flows again after about 0.3 s instead of
+# about 4 s with Zenoh's default backoff).
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
+DEFAULT_HEALTH_PERIOD = 2.0
+
+Mode = Literal["client", "peer", "router"]
+
+
+class ZenohSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """How a service joins the Zenoh network. Empty `connect`/`listen` mean the defaults: a client
+    connects to DEFAULT_ROUTER, a router listens on it. `config_file` is a Zenoh json5 config
+    used as the base; explicit options override it."""
+
+    mode: Mode | None = None
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+
+    def to_config(self) -> zenoh.Config:
+        if self.config_file is not None:
+            config = zenoh.Config.from_file(self.config_file)
+            mode = self.mode
+        else:
+            config = zenoh.Config()
+            config.insert_json5("scouting/multicast/enabled", "false")
+            mode = self.mode or "client"
+        if mode is not None:
+            config.insert_json5("mode", json.dumps(mode))
+        connect, listen = list(self.connect), list(self.listen)
+        if self.config_file is None:
+            if not connect and mode == "client":
+                connect = [DEFAULT_ROUTER]
+            if not listen and mode == "router":
+                listen = [DEFAULT_ROUTER]
+        if connect:
+            config.insert_json5("connect/endpoints", json.dumps(connect))
+        if listen:
+            config.insert_json5("listen/endpoints", json.dumps(listen))
+        config.insert_json5("connect/timeout_ms", str(CONNECT_ATTEMPT_MS))
+        config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+        return config
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--connect`, `--listen`, `--mode`, `--config`: how this process joins the Zenoh network."""
+    group = parser.add_argument_group("Zenoh network")
+    group.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
+                       help=f"Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
+                            f"a client with none connects to {DEFAULT_ROUTER})")
+    group.add_argument("--listen", metavar="ENDPOINT", action="append", default=[],
+                       help="Zenoh endpoint to listen on (repeatable; a router with none listens "
+                            f"on {DEFAULT_ROUTER})")
+    group.add_argument("--mode", choices=["client", "peer", "router"], default=None,
+                       help="Zenoh session mode (default: client, or the mode of --config)")
+    group.add_argument("--config", metavar="FILE", default=None,
+                       help="Zenoh json5 configuration file used as the base (TLS, access "
+                            "control, ...); the options above override it")
+
+
+def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
+    return ZenohSettings(mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen),
+                         config_file=args.config)
+
+
+def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
+    return zenoh_settings(args).to_config()
+
+
+def add_service_arguments(parser: argparse.ArgumentParser, *, site_config: bool = True) -> None:
+    """The options every service has: Zenoh, `--site-config`, `--health-period`, `--log-level`."""
+    if site_config:
+        parser.add_argument("--site-config", metavar="FILE", default="configs/site.toml",
+                            help="site file (TOML) with the nodes, formations and gateways "
+                                 "(default: %(default)s)")
+    parser.add_argument("--health-period", metavar="SECONDS", type=float,
+                        default=DEFAULT_HEALTH_PERIOD,
+                        help="how often to publish this service's Health counters "
+                             "(default: %(default)s)")
+    parser.add_argument("--log-level", default="info",
+                        choices=["debug", "info", "warning", "error"],
+                        help="logging threshold on stderr (default: %(default)s)")
+    add_zenoh_arguments(parser)
+
+
+def setup_logging(level: str) -> None:
+    logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    zenoh.init_log_from_env_or("error")
+
+
+class Shutdown:
+    """SIGTERM and SIGINT (Ctrl-C) set `event` instead of raising, so the main loop finishes its
+    step, closes its session and returns 0. Install from the main thread."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(signum, self._handle)
+
+    def _handle(self, signum: int, _frame: FrameType | None) -> None:
+        log.info("received %s, stopping", signal.Signals(signum).name)
+        self.event.set()
+
+    @property
+    def requested(self) -> bool:
+        return self.event.is_set()
+
+
+class Counters:
+    """Named cumulative counters for Health. `drop(reason, detail)` counts a discarded input and
+    logs only the first of each reason, so a flood of bad frames cannot flood the log."""
+
+    def __init__(self, names: Iterable[str] = ()) -> None:
+        self._values: dict[str, int] = dict.fromkeys(names, 0)
+        self._logged: set[str] = set()
+        self._lock = threading.Lock()
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._values[name] = self._values.get(name, 0) + n
+
+    def set(self, name: str, value: int) -> None:
+        with self._lock:
+            self._values[name] = value
+
+    def drop(self, reason: str, detail: str = "", n: int = 1) -> None:
+        self.add(reason, n)
+        with self._lock:
+            first = reason not in self._logged
+            self._logged.add(reason)
+        if first:
+            log.warning("dropped (%s)%s; further drops of this kind are only counted",
+                        reason, f": {detail}" if detail else "")
+
+    def __getitem__(self, name: str) -> int:
+        with self._lock:
+            return self._values.get(name, 0)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._values)
+
+
+def now_ns() -> int:
+    return time.time_ns()
+
+
+def open_session(settings: ZenohSettings, stop: threading.Event) -> zenoh.Session | None:
+    """A session, retrying until the router answers; None if `stop` is set first."""
+    config = settings.to_config()
+    waiting_logged = False
+    while not stop.is_set():
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError as exc:
+            if not waiting_logged:
+                log.warning("no Zenoh router answers yet (%s); retrying until it does", exc)
+                waiting_logged = True
+            stop.wait(0.1)
+    return None
+
+
+class ServiceRuntime:
+    """The Zenoh session, liveliness token, Health publication and shutdown of one service.
+
+    Use as a context manager; `session` is None only if the service was stopped before the
+    router answered, in which case `stopping` is already true.
+    """
+
+    def __init__(self, settings: ZenohSettings, site: str, service: str, instance: str,
+                 counters: Counters, *, health_period: float = DEFAULT_HEALTH_PERIOD,
+                 shutdown: Shutdown | None = None) -> None:
+        self.site = keys.check_chunk(site, "site")
+        self.service = keys.check_chunk(service, "service")
+        self.instance = keys.check_chunk(instance, "instance")
+        self.counters = counters
+        self.health_period = health_period
+        self.shutdown = shutdown or Shutdown()
+        self.session: zenoh.Session | None = None
+        self._settings = settings
+        self._token: zenoh.LivelinessToken | None = None
+        self._health_publisher: zenoh.Publisher | None = None
+        self._started_ns = now_ns()
+        self._next_health = 0.0
+
+    def __enter__(self) -> ServiceRuntime:
+        self.session = open_session(self._settings, self.shutdown.event)
+        if self.session is None:
+            return self
+        self._token = self.session.liveliness().declare_token(
+            keys.alive(self.site, self.service, self.instance))
+        self._health_publisher = self.session.declare_publisher(
+            keys.health(self.site, self.service, self.instance))
+        log.info("%s/%s joined the Zenoh network", self.service, self.instance)
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        if self.session is None:
+            return
+        try:
+            self.publish_health()
+            if self._token is not None:
+                self._token.undeclare()
+        finally:
+            self.session.close()
+            self.session = None
+
+    @property
+    def stopping(self) -> bool:
+        return self.shutdown.requested or self.session is None
+
+    def wait(self, seconds: float) -> bool:
+        """Sleep up to `seconds`, waking at once on shutdown; True if stopping."""
+        return self.shutdown.event.wait(seconds)
+
+    def tick(self) -> None:
+        """Publish Health if it is due; call from the main loop."""
+        now = time.monotonic()
+        if now >= self._next_health:
+            self._next_health = now + self.health_period
+            self.publish_health()
+
+    def publish_health(self) -> None:
+        if self._health_publisher is None:
+            return
+        message = Health(t_ns=now_ns(), service=self.service, instance=self.instance,
+                         started_ns=self._started_ns, counters=self.counters.snapshot())
+        self._health_publisher.put(encode(message))
+
+
+def offer(inbox: queue.Queue, item: object, counters: Counters,
+          reason: str = "inbox_full") -> None:
+    """Hand `item` from a Zenoh callback to the main loop without blocking; a full inbox drops the
+    sample (counted) instead of stalling Zenoh's callback thread."""
+    try:
+        inbox.put_nowait(item)
+    except queue.Full:
+        counters.drop(reason, "the service is not keeping up with its input")
