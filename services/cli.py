@@ -19,6 +19,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "montecarlo": ("cofuse.services.montecarlo.cli", "Monte Carlo study of the cooperative EKF against the PCRB (paper Table 1)"),
     "bench": ("cofuse.services.bench.cli", "benchmarks (`cofuse bench engine`): filterpy vs batched EKF engine"),
+    "import": ("cofuse.services.importers.cli", "convert a public RSS data set (kolakowski, yu) into cofuse recordings"),
 }
 
 EXIT_USAGE = 2

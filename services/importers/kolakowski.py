@@ -1,0 +1,151 @@
+"""Importer for the Kolakowski (2021) BLE data set: six anchors in a flat, a tag on a robot with
+LiDAR-SLAM ground truth.
+
+M. Kolakowski, "Automated Calibration of RSS Fingerprinting Based Systems Using a Mobile Robot
+and Machine Learning", Sensors 21, 6270 (2021), doi:10.3390/s21186270; data set
+doi:10.5281/zenodo.5457591, CC BY 4.0.
+
+Input (the data set's own layout, see its README):
+  anchors.csv                    id,x,y,z
+  calibration/calibration_df.csv ,ts,x,heading,y,rssi_1..rssi_6   (4104 fingerprints)
+  tests/test_robot_df.csv        ,ts,x,heading,y,rssi_1..rssi_6   (the 352 s robot run)
+
+Output: OUT/calibration and OUT/robot, two recordings of one site with anchors `anchor1`..`anchor6`
+(the data set's renumbered ids) and one formation `robot` carrying one tag `tag`.
+
+Geometry: the anchors are 1.85-2.62 m high and the tag rides 1.3 m high on the robot's mast, so
+the default site is 2D with heights: the filter estimates the horizontal position and uses the
+slant range sqrt(horizontal² + Δh²) in the path-loss model. The height is known, so estimating
+it (`--geometry 3d`) only adds a weakly observable state (all anchors are at similar heights); ignoring
+it (a plain 2D site) biases every short link. docs/real-data.md compares the three.
+
+The RSSI cells are already averaged over the anchors' two antenna modules; an empty cell is a
+missing packet and gives no row. `ts` is printed in floating-point notation; it is parsed as a
+decimal so that the nanoseconds written are the ones printed. The robot's heading is LiDAR
+ground truth, not an IMU reading, so it is not written as attitude (a one-node formation does
+not need one).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from decimal import Decimal, InvalidOperation
+from pathlib import Path
+from typing import Literal
+
+from cofuse.shared.recording import (
+    Formation,
+    MobileNode,
+    RecordingError,
+    RecordingWriter,
+    ReferenceNode,
+    Site,
+)
+
+TAG_HEIGHT_M = 1.3
+Geometry = Literal["2d-heights", "3d", "2d-flat"]
+GEOMETRIES: tuple[Geometry, ...] = ("2d-heights", "3d", "2d-flat")
+SOURCE = ("M. Kolakowski, BLE RSS dataset for fingerprinting radio map calibration, "
+          "doi:10.5281/zenodo.5457591; paper: Sensors 21, 6270 (2021), doi:10.3390/s21186270. "
+          "Converted by `cofuse import kolakowski`.")
+LICENCE = "CC BY 4.0 (https://creativecommons.org/licenses/by/4.0/)"
+FORMATION = "robot"
+TAG = "tag"
+
+PARTS = {"calibration": Path("calibration/calibration_df.csv"),
+         "robot": Path("tests/test_robot_df.csv")}
+
+
+@dataclass(frozen=True)
+class ImportSummary:
+    recording: Path
+    epochs: int
+    readings: int
+    missing: int
+
+
+def _rows(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    try:
+        with path.open(encoding="utf-8", newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader)
+            return header, [(reader.line_num, row) for row in reader if row]
+    except OSError as exc:
+        raise RecordingError(path, f"cannot read: {exc.strerror or exc}") from exc
+    except StopIteration:
+        raise RecordingError(path, "empty file", line=1) from None
+
+
+def _column(path: Path, header: list[str], name: str) -> int:
+    try:
+        return header.index(name)
+    except ValueError:
+        raise RecordingError(path, f"missing column `{name}` (header: {','.join(header)})",
+                             line=1) from None
+
+
+def _decimal(path: Path, line: int, column: int, text: str) -> Decimal:
+    try:
+        value = Decimal(text)
+    except InvalidOperation:
+        raise RecordingError(path, f"{text!r} is not a number", line=line,
+                             column=column + 1) from None
+    if not value.is_finite():
+        raise RecordingError(path, f"{text!r} is not a finite number", line=line,
+                             column=column + 1)
+    return value
+
+
+def build_site(dataset: Path, geometry: Geometry) -> Site:
+    """The site of both recordings: 2D with the nodes' heights (slant ranges), 3D (the tag's
+    height is then a state), or 2D ignoring heights."""
+    path = dataset / "anchors.csv"
+    header, rows = _rows(path)
+    cols = [_column(path, header, c) for c in ("id", "x", "y", "z")]
+    anchors = []
+    for line, row in rows:
+        ident = row[cols[0]].strip()
+        x, y, z = (float(_decimal(path, line, c, row[c])) for c in cols[1:])
+        if geometry == "3d":
+            anchors.append(ReferenceNode(name=f"anchor{ident}", position=[x, y, z]))
+        elif geometry == "2d-heights":
+            anchors.append(ReferenceNode(name=f"anchor{ident}", position=[x, y], height=z))
+        else:
+            anchors.append(ReferenceNode(name=f"anchor{ident}", position=[x, y]))
+    tag = MobileNode(name=TAG, height=TAG_HEIGHT_M if geometry == "2d-heights" else None)
+    dim = 3 if geometry == "3d" else 2
+    return Site(site="kolakowski-flat", dim=dim, reference_nodes=anchors,
+                mobile_nodes=[tag], formations=[Formation(name=FORMATION, nodes=[TAG],
+                                                          body_offsets=[[0.0] * dim])],
+                source=SOURCE, licence=LICENCE)
+
+
+def _convert(source: Path, out: Path, site: Site) -> ImportSummary:
+    header, rows = _rows(source)
+    ts, x, y = (_column(source, header, c) for c in ("ts", "x", "y"))
+    anchors = [rn.name for rn in site.reference_nodes]
+    rssi = [_column(source, header, f"rssi_{name.removeprefix('anchor')}") for name in anchors]
+    readings = missing = 0
+    with RecordingWriter(out, site) as rec:
+        for line, row in rows:
+            t_ns = int(_decimal(source, line, ts, row[ts]))
+            for anchor, c in zip(anchors, rssi):
+                text = row[c].strip()
+                if not text:
+                    missing += 1
+                    continue
+                rec.write_rss(t_ns, anchor, TAG, float(_decimal(source, line, c, text)))
+                readings += 1
+            position = [float(_decimal(source, line, c, row[c])) for c in (x, y)]
+            if site.dim == 3:
+                position.append(TAG_HEIGHT_M)
+            rec.write_truth(t_ns, FORMATION, position)
+    return ImportSummary(out, len(rows), readings, missing)
+
+
+def import_kolakowski(dataset: Path, out: Path, geometry: Geometry = "2d-heights"
+                      ) -> list[ImportSummary]:
+    """Write OUT/calibration and OUT/robot from the data set folder `dataset`."""
+    site = build_site(dataset, geometry)
+    return [_convert(dataset / relative, out / name, site) for name, relative in PARTS.items()]

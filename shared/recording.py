@@ -1,0 +1,1001 @@
+"""The cofuse recording: an open folder format for RSS runs, written by hand, by an importer or by
+a recorder, and read strictly.
+
+A recording is a folder (docs/recording-format.md is the specification users write against):
+
+    site.toml            the site: reference nodes with positions, mobile nodes, formations
+    rss.csv              t_ns,receiver,transmitter,rss_dbm[,beacon_seq]
+    attitude.csv         optional: t_ns,node,roll,pitch,yaw
+    truth.csv            optional: t_ns,target,x,y[,z]    (target = a formation or a mobile node)
+    model.json           optional: the path-loss model (the wire PathLossModelMsg as JSON)
+    model-updates.jsonl  optional: models that took effect during the run, one JSON object a line
+
+Loading is strict because a tracker fed a silently misread file gives confident wrong answers:
+every problem raises RecordingError naming the file, the line and the column (CSV) or the key
+(TOML/JSON). The writer prints floats with `repr`, which round-trips float64 exactly, so a run
+recorded live and tracked offline sees bit-identical inputs.
+"""
+
+from __future__ import annotations
+
+import csv
+import heapq
+import io
+import json
+import math
+import re
+import tomllib
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+from cofuse.shared.messages import PathLossModelMsg, RssBatch
+
+FORMAT_VERSION = 1
+SITE_FILE = "site.toml"
+RSS_FILE = "rss.csv"
+ATTITUDE_FILE = "attitude.csv"
+TRUTH_FILE = "truth.csv"
+MODEL_FILE = "model.json"
+MODEL_UPDATES_FILE = "model-updates.jsonl"
+
+# SPEC §3: an RSS of 0 dBm or above, or below -120 dBm, is not a reading.
+RSS_MIN_DBM = -120.0
+RSS_MAX_DBM = 0.0
+
+# Names appear in CSV cells, key expressions and shells: the same rule as the live site file.
+Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", max_length=64)]
+Address = Annotated[int, msgspec.Meta(ge=0x0001, le=0xFFF7)]
+
+
+class RecordingError(Exception):
+    """A recording that cannot be used. `file`, `line` (1-based) and `column` (1-based, CSV) say
+    where; `str()` is `FILE:LINE:COLUMN: message` (the compiler convention editors jump to)."""
+
+    def __init__(self, file: Path | str, message: str, *, line: int | None = None,
+                 column: int | None = None) -> None:
+        self.file = Path(file)
+        self.line = line
+        self.column = column
+        self.message = message
+        where = str(self.file)
+        if line is not None:
+            where += f":{line}"
+            if column is not None:
+                where += f":{column}"
+        super().__init__(f"{where}: {message}")
+
+
+# --------------------------------------------------------------------------------------------
+# site.toml
+
+
+class _Strict(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    pass
+
+
+class Units(_Strict):
+    """Units of the tables. Only SI-style units cofuse uses on the wire are accepted, except that
+    hand-written attitude may be in degrees."""
+
+    length: Literal["m"] = "m"
+    angle: Literal["rad", "deg"] = "rad"
+    rss: Literal["dBm"] = "dBm"
+    time: Literal["ns"] = "ns"
+
+
+class ReferenceNode(_Strict):
+    """An anchor at a surveyed position (metres, site frame). In a 2D site, `height` (metres) is
+    its height above the floor: when every node has one, distances are slant ranges."""
+
+    name: Name
+    position: list[float]
+    height: float | None = None
+    address: Address | None = None
+
+
+class MobileNode(_Strict):
+    """A node on a carrier. `height` as for reference nodes (2D sites only): a tag at a fixed
+    height, such as a robot's mast or a lanyard."""
+
+    name: Name
+    height: float | None = None
+    address: Address | None = None
+
+
+class Formation(_Strict):
+    """Mobile nodes rigidly mounted on one carrier; `nodes[0]` is the host, `body_offsets[i]` the
+    offset of node i from the host in the body frame (x forward, y left, z up)."""
+
+    name: Name
+    nodes: Annotated[list[Name], msgspec.Meta(min_length=1)]
+    body_offsets: list[list[float]]
+
+
+class Site(_Strict, dict=True):
+    """The site of a recording. The same layout as the live site file (shared/config.py), except
+    that radio addresses are optional, 2D sites may give heights, and the file states its units
+    and where the data came from."""
+
+    site: Name
+    dim: Literal[2, 3]
+    reference_nodes: Annotated[list[ReferenceNode], msgspec.Meta(min_length=1)]
+    mobile_nodes: Annotated[list[MobileNode], msgspec.Meta(min_length=1)]
+    formations: Annotated[list[Formation], msgspec.Meta(min_length=1)]
+    format_version: int = FORMAT_VERSION
+    units: Units = Units()
+    source: str | None = None
+    licence: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.format_version != FORMAT_VERSION:
+            raise ValueError(f"`$.format_version` is {self.format_version}; this cofuse reads "
+                             f"version {FORMAT_VERSION}")
+        names: dict[str, str] = {}
+        for table, entries in (("reference_nodes", self.reference_nodes),
+                               ("mobile_nodes", self.mobile_nodes)):
+            for i, entry in enumerate(entries):
+                where = f"$.{table}[{i}].name"
+                if entry.name in names:
+                    raise ValueError(f"`{where}` {entry.name!r} is already used by "
+                                     f"`{names[entry.name]}`")
+                names[entry.name] = where
+        for i, rn in enumerate(self.reference_nodes):
+            _check_point(f"$.reference_nodes[{i}].position", rn.position, self.dim)
+        heights = [("reference_nodes", i, rn.height) for i, rn in enumerate(self.reference_nodes)]
+        heights += [("mobile_nodes", i, mn.height) for i, mn in enumerate(self.mobile_nodes)]
+        given = [h is not None for _, _, h in heights]
+        if any(given):
+            if self.dim == 3:
+                table, i, _ = heights[given.index(True)]
+                raise ValueError(f"`$.{table}[{i}].height` is only for 2D sites; in a 3D site "
+                                 "the height is the position's z")
+            if not all(given):
+                table, i, _ = heights[given.index(False)]
+                raise ValueError(f"`$.{table}[{i}].height` is missing: give a height to every "
+                                 "node of a 2D site or to none")
+            for table, i, h in heights:
+                if not math.isfinite(h):
+                    raise ValueError(f"`$.{table}[{i}].height` is {h}, not a finite number")
+        mobile = {mn.name for mn in self.mobile_nodes}
+        member_of: dict[str, str] = {}
+        formation_names: set[str] = set()
+        for i, formation in enumerate(self.formations):
+            where = f"$.formations[{i}]"
+            if formation.name in formation_names:
+                raise ValueError(f"`{where}.name` {formation.name!r} is used twice")
+            formation_names.add(formation.name)
+            for k, node in enumerate(formation.nodes):
+                if node not in mobile:
+                    raise ValueError(f"`{where}.nodes[{k}]` names {node!r}, which is not one of "
+                                     "`mobile_nodes`")
+                if node in member_of:
+                    raise ValueError(f"`{where}.nodes[{k}]`: {node!r} is already in formation "
+                                     f"{member_of[node]!r}")
+                member_of[node] = formation.name
+            if len(formation.body_offsets) != len(formation.nodes):
+                raise ValueError(f"`{where}.body_offsets` has {len(formation.body_offsets)} "
+                                 f"offsets for {len(formation.nodes)} nodes")
+            for k, offset in enumerate(formation.body_offsets):
+                _check_point(f"{where}.body_offsets[{k}]", offset, self.dim)
+            if any(c != 0.0 for c in formation.body_offsets[0]):
+                raise ValueError(f"`{where}.body_offsets[0]` is the host's offset from itself "
+                                 "and must be all zeros")
+        for name in formation_names & set(names):
+            raise ValueError(f"formation name {name!r} is also a node name; truth.csv could not "
+                             "tell them apart")
+        for i, mn in enumerate(self.mobile_nodes):
+            if mn.name not in member_of:
+                raise ValueError(f"`$.mobile_nodes[{i}]` ({mn.name!r}) belongs to no formation")
+
+    # Lookups, built once.
+
+    @cached_property
+    def rn_names(self) -> tuple[str, ...]:
+        return tuple(rn.name for rn in self.reference_nodes)
+
+    @cached_property
+    def mn_names(self) -> tuple[str, ...]:
+        return tuple(mn.name for mn in self.mobile_nodes)
+
+    @cached_property
+    def node_names(self) -> tuple[str, ...]:
+        """Every node: RNs first, then MNs; the index space of RssTable.receiver/transmitter."""
+        return self.rn_names + self.mn_names
+
+    @cached_property
+    def node_index(self) -> dict[str, int]:
+        return {name: i for i, name in enumerate(self.node_names)}
+
+    @cached_property
+    def rn_positions(self) -> np.ndarray:
+        """(N, dim) surveyed positions."""
+        return np.array([rn.position for rn in self.reference_nodes], dtype=float)
+
+    @property
+    def has_heights(self) -> bool:
+        """True for a 2D site whose nodes have heights (distances are then slant ranges)."""
+        return self.reference_nodes[0].height is not None
+
+    @cached_property
+    def rn_heights(self) -> np.ndarray | None:
+        if not self.has_heights:
+            return None
+        return np.array([rn.height for rn in self.reference_nodes], dtype=float)
+
+    @cached_property
+    def mn_heights(self) -> dict[str, float] | None:
+        if not self.has_heights:
+            return None
+        return {mn.name: float(mn.height) for mn in self.mobile_nodes}
+
+    @cached_property
+    def formation_by_name(self) -> dict[str, Formation]:
+        return {f.name: f for f in self.formations}
+
+    @cached_property
+    def formation_of_node(self) -> dict[str, Formation]:
+        return {node: f for f in self.formations for node in f.nodes}
+
+    def body_offsets(self, formation: str) -> np.ndarray:
+        """(M, dim) body-frame offsets of a formation's nodes, host first."""
+        return np.array(self.formation_by_name[formation].body_offsets, dtype=float)
+
+    def node_heights(self, formation: str) -> np.ndarray | None:
+        """(M,) heights of a formation's nodes (2D sites with heights), else None."""
+        heights = self.mn_heights
+        if heights is None:
+            return None
+        return np.array([heights[n] for n in self.formation_by_name[formation].nodes])
+
+    def link_distance(self, rn: int, mn_position: np.ndarray, mn_name: str) -> np.ndarray:
+        """Distance from RN index `rn` to an MN at `mn_position` (..., dim): Euclidean, with the
+        height difference added in quadrature in a 2D site with heights."""
+        delta = np.asarray(mn_position, dtype=float) - self.rn_positions[rn]
+        squared = np.sum(delta ** 2, axis=-1)
+        if self.has_heights:
+            squared = squared + (self.mn_heights[mn_name] - self.rn_heights[rn]) ** 2
+        return np.sqrt(squared)
+
+
+def _check_point(where: str, point: list[float], dim: int) -> None:
+    if len(point) != dim:
+        raise ValueError(f"`{where}` has {len(point)} coordinates but `dim` is {dim}")
+    for c, value in enumerate(point):
+        if not math.isfinite(value):
+            raise ValueError(f"`{where}[{c}]` is {value}, not a finite number")
+
+
+def parse_site(text: str, file: Path | str = SITE_FILE) -> Site:
+    """A site from TOML text; RecordingError names the file and the key (or the TOML line)."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        # tomllib's message ends "(at line L, column C)".
+        match = re.search(r"\(at line (\d+), column (\d+)\)", str(exc))
+        line, column = (int(match[1]), int(match[2])) if match else (None, None)
+        raise RecordingError(file, f"not valid TOML: {exc}", line=line, column=column) from exc
+    try:
+        site = msgspec.convert(raw, Site)
+    except msgspec.ValidationError as exc:
+        raise RecordingError(file, str(exc), line=_key_line(text, str(exc))) from exc
+    return site
+
+
+def _key_line(text: str, message: str) -> int | None:
+    """The line of the TOML table entry a msgspec error path such as `$.reference_nodes[2]...`
+    points into: the (k+1)-th `[[reference_nodes]]` header. None when the path has no array."""
+    match = re.search(r"\$\.([A-Za-z_]+)\[(\d+)\]", message)
+    if not match:
+        return None
+    table, index = match[1], int(match[2])
+    seen = -1
+    for number, line in enumerate(text.splitlines(), start=1):
+        if line.strip() == f"[[{table}]]":
+            seen += 1
+            if seen == index:
+                return number
+    return None
+
+
+def format_site(site: Site) -> str:
+    """site.toml text for `site`, floats in repr form (exact). Comments are not kept."""
+    out = io.StringIO()
+    out.write(f"format_version = {site.format_version}\n")
+    out.write(f"site = {_toml_str(site.site)}\n")
+    out.write(f"dim = {site.dim}\n")
+    if site.source is not None:
+        out.write(f"source = {_toml_str(site.source)}\n")
+    if site.licence is not None:
+        out.write(f"licence = {_toml_str(site.licence)}\n")
+    units = site.units
+    out.write(f"units = {{ length = \"{units.length}\", angle = \"{units.angle}\", "
+              f"rss = \"{units.rss}\", time = \"{units.time}\" }}\n")
+    for rn in site.reference_nodes:
+        out.write(f"\n[[reference_nodes]]\nname = {_toml_str(rn.name)}\n")
+        out.write(f"position = {_toml_floats(rn.position)}\n")
+        if rn.height is not None:
+            out.write(f"height = {float(rn.height)!r}\n")
+        if rn.address is not None:
+            out.write(f"address = 0x{rn.address:04X}\n")
+    for mn in site.mobile_nodes:
+        out.write(f"\n[[mobile_nodes]]\nname = {_toml_str(mn.name)}\n")
+        if mn.height is not None:
+            out.write(f"height = {float(mn.height)!r}\n")
+        if mn.address is not None:
+            out.write(f"address = 0x{mn.address:04X}\n")
+    for formation in site.formations:
+        out.write(f"\n[[formations]]\nname = {_toml_str(formation.name)}\n")
+        out.write(f"nodes = [{', '.join(_toml_str(n) for n in formation.nodes)}]\n")
+        offsets = ", ".join(_toml_floats(o) for o in formation.body_offsets)
+        out.write(f"body_offsets = [{offsets}]\n")
+    return out.getvalue()
+
+
+def _toml_str(value: str) -> str:
+    return json.dumps(value, ensure_ascii=False)  # a JSON string is a valid TOML basic string
+
+
+def _toml_floats(values: Iterable[float]) -> str:
+    return "[" + ", ".join(repr(float(v)) for v in values) + "]"
+
+
+# --------------------------------------------------------------------------------------------
+# model.json
+
+
+class LinkModel(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """Log-distance model of the links between mobile nodes of different formations (their
+    radios and antennas differ from the anchors', so the anchor model does not apply)."""
+
+    A: float
+    n: float
+    sigma: float
+    d0: float = 1.0
+    n_samples: int = 0
+    residual_sigma: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("A", "n", "sigma", "d0", "residual_sigma"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"`{name}` is {getattr(self, name)}, not a finite number")
+        if self.sigma <= 0 or self.d0 <= 0:
+            raise ValueError(f"`sigma` ({self.sigma}) and `d0` ({self.d0}) must be > 0")
+
+
+class ModelFile(PathLossModelMsg, kw_only=True):
+    """model.json: the wire PathLossModelMsg (the form `cofuse calibrate` publishes) as a JSON
+    object, plus an optional `mn_link` model for links between formations. A decoder of
+    PathLossModelMsg reads this file too (unknown keys are ignored on the wire)."""
+
+    mn_link: LinkModel | None = None
+
+
+_MODEL_DECODER = msgspec.json.Decoder(ModelFile)
+_JSON_ENCODER = msgspec.json.Encoder()
+
+
+def parse_model(data: bytes | str, file: Path | str = MODEL_FILE, line: int | None = None
+                ) -> ModelFile:
+    """A model from JSON; RecordingError names the file (and line for JSON Lines) and the key."""
+    try:
+        return _MODEL_DECODER.decode(data)
+    except (msgspec.DecodeError, ValueError) as exc:
+        raise RecordingError(file, f"not a valid path-loss model: {exc}", line=line) from exc
+
+
+def format_model(model: PathLossModelMsg) -> str:
+    """One-line JSON of a model; msgspec prints floats in their shortest exact form."""
+    return _JSON_ENCODER.encode(model).decode()
+
+
+def model_file_from_message(msg: PathLossModelMsg, mn_link: LinkModel | None = None) -> ModelFile:
+    fields = {f: getattr(msg, f) for f in msg.__struct_fields__}
+    return ModelFile(**fields, mn_link=mn_link)
+
+
+def load_model(path: str | Path) -> ModelFile:
+    """A model file written by `cofuse calibrate-offline` or by hand (JSON)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise RecordingError(path, f"cannot read: {exc.strerror or exc}") from exc
+    return parse_model(data, path)
+
+
+# --------------------------------------------------------------------------------------------
+# CSV tables
+
+
+@dataclass(frozen=True)
+class RssTable:
+    """rss.csv as columns, in file (= time) order. `receiver`/`transmitter` index
+    `Site.node_names` (RNs first, then MNs); `beacon_seq` is None when the file has no such
+    column. `line` is each row's line number in the file, for messages about a row."""
+
+    t_ns: np.ndarray
+    receiver: np.ndarray
+    transmitter: np.ndarray
+    rss_dbm: np.ndarray
+    beacon_seq: np.ndarray | None
+    line: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass(frozen=True)
+class Track:
+    """Samples of one quantity of one target over time: `t_ns` (T,), `values` (T, C)."""
+
+    t_ns: np.ndarray
+    values: np.ndarray
+
+    def at(self, t_ns: np.ndarray, max_gap_ns: int) -> np.ndarray:
+        """Values linearly interpolated at times `t_ns` (Q,) -> (Q, C); NaN where `t_ns` is
+        outside the samples or between two samples more than `max_gap_ns` apart (the target
+        may have gone anywhere in between)."""
+        t_ns = np.asarray(t_ns, dtype=np.int64)
+        out = np.full((len(t_ns), self.values.shape[1]), np.nan)
+        after = np.searchsorted(self.t_ns, t_ns, side="left")
+        exact = (after < len(self.t_ns)) & (self.t_ns[np.minimum(after, len(self.t_ns) - 1)]
+                                            == t_ns)
+        out[exact] = self.values[after[exact]]
+        inside = ~exact & (after > 0) & (after < len(self.t_ns))
+        i1 = after[inside]
+        i0 = i1 - 1
+        gap = self.t_ns[i1] - self.t_ns[i0]
+        w = (t_ns[inside] - self.t_ns[i0]) / gap
+        values = self.values[i0] + w[:, None] * (self.values[i1] - self.values[i0])
+        values[gap > max_gap_ns] = np.nan
+        out[inside] = values
+        return out
+
+
+@dataclass(frozen=True)
+class Recording:
+    path: Path
+    site: Site
+    rss: RssTable
+    attitude: dict[str, Track]
+    """node -> roll, pitch, yaw (radians, whatever the file's units)."""
+    truth: dict[str, Track]
+    """formation or node -> positions (T, dim)."""
+    model: ModelFile | None
+    model_updates: tuple[ModelFile, ...]
+    """Models that took effect during the run, each at its `t_ns`, in time order."""
+
+
+_FLOAT = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
+_INT = re.compile(r"^\d+$")
+
+
+class _Table:
+    """Reads one CSV file strictly: exact header, one value per column, typed cells, times in
+    order. Every error names file, line and column."""
+
+    def __init__(self, path: Path, required: Sequence[str], optional: Sequence[str] = ()) -> None:
+        self.path = path
+        try:
+            self._text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise RecordingError(path, f"cannot read: {exc.strerror or exc}") from exc
+        except UnicodeDecodeError as exc:
+            raise RecordingError(path, f"not UTF-8 text: {exc}") from exc
+        self._reader = csv.reader(io.StringIO(self._text, newline=""), strict=True)
+        header = self._next()
+        if header is None:
+            raise RecordingError(path, f"empty file; expected the header "
+                                 f"`{','.join(required)}`", line=1)
+        self.header = [h.strip() for h in header]
+        if self.header and self.header[0].startswith("\ufeff"):
+            self.header[0] = self.header[0][1:]
+        self.columns: dict[str, int] = {}
+        allowed = set(required) | set(optional)
+        for c, name in enumerate(self.header):
+            if name not in allowed:
+                raise RecordingError(path, f"unknown column `{name}`; the columns are "
+                                     f"{', '.join(required)} and optionally "
+                                     f"{', '.join(optional) or 'none'}", line=1, column=c + 1)
+            if name in self.columns:
+                raise RecordingError(path, f"column `{name}` appears twice", line=1,
+                                     column=c + 1)
+            self.columns[name] = c
+        for name in required:
+            if name not in self.columns:
+                raise RecordingError(path, f"missing column `{name}` (the header is "
+                                     f"`{','.join(self.header)}`)", line=1,
+                                     column=len(self.header) + 1)
+        self._last_t = -1
+        self.line = 1
+
+    def _next(self) -> list[str] | None:
+        try:
+            while True:
+                row = next(self._reader)
+                if row and any(cell.strip() for cell in row):
+                    return row
+        except StopIteration:
+            return None
+        except csv.Error as exc:
+            raise RecordingError(self.path, f"malformed CSV: {exc}",
+                                 line=self._reader.line_num) from exc
+
+    def rows(self) -> Iterator[list[str]]:
+        width = len(self.header)
+        while (row := self._next()) is not None:
+            self.line = self._reader.line_num
+            if len(row) != width:
+                column = min(len(row), width) + 1
+                raise RecordingError(self.path, f"{len(row)} values for {width} columns",
+                                     line=self.line, column=column)
+            yield row
+
+    def error(self, name: str, message: str) -> RecordingError:
+        return RecordingError(self.path, f"`{name}`: {message}", line=self.line,
+                              column=self.columns[name] + 1)
+
+    def time(self, row: list[str]) -> int:
+        """`t_ns` of a row: a non-negative integer, not before the previous row's."""
+        text = row[self.columns["t_ns"]].strip()
+        if not _INT.match(text):
+            raise self.error("t_ns", f"{text!r} is not a whole number of nanoseconds")
+        t = int(text)
+        if t < self._last_t:
+            raise self.error("t_ns", f"{t} is before the previous row's {self._last_t}: "
+                             "timestamps must not go backwards (sort the file by t_ns)")
+        self._last_t = t
+        return t
+
+    def number(self, row: list[str], name: str, empty_ok: bool = False) -> float:
+        text = row[self.columns[name]].strip()
+        if not text and empty_ok:
+            return math.nan
+        if not _FLOAT.match(text):
+            if text.lower().lstrip("+-") in ("nan", "inf", "infinity"):
+                raise self.error(name, f"{text!r} is not a finite number (leave a missing "
+                                 "reading out instead of writing NaN)")
+            raise self.error(name, f"{text!r} is not a number")
+        value = float(text)
+        if not math.isfinite(value):
+            raise self.error(name, f"{text!r} overflows a float64")
+        return value
+
+    def integer(self, row: list[str], name: str) -> int:
+        text = row[self.columns[name]].strip()
+        if not _INT.match(text):
+            raise self.error(name, f"{text!r} is not a non-negative whole number")
+        return int(text)
+
+    def name(self, row: list[str], name: str, known: dict[str, int], what: str) -> int:
+        text = row[self.columns[name]].strip()
+        if text not in known:
+            raise self.error(name, f"{text!r} is not {what} of site.toml")
+        return known[text]
+
+
+def _read_rss(path: Path, site: Site) -> RssTable:
+    table = _Table(path, ("t_ns", "receiver", "transmitter", "rss_dbm"), ("beacon_seq",))
+    has_seq = "beacon_seq" in table.columns
+    t_ns, receiver, transmitter, rss, seq, lines = [], [], [], [], [], []
+    for row in table.rows():
+        t_ns.append(table.time(row))
+        rx = table.name(row, "receiver", site.node_index, "a reference or mobile node")
+        tx = table.name(row, "transmitter", site.node_index, "a reference or mobile node")
+        if rx == tx:
+            raise table.error("transmitter", "a node cannot hear itself")
+        value = table.number(row, "rss_dbm")
+        if not RSS_MIN_DBM <= value < RSS_MAX_DBM:
+            raise table.error("rss_dbm", f"{value} dBm is not a reading (SPEC §3: readings are "
+                              f"in [{RSS_MIN_DBM:g}, {RSS_MAX_DBM:g}) dBm)")
+        receiver.append(rx)
+        transmitter.append(tx)
+        rss.append(value)
+        lines.append(table.line)
+        if has_seq:
+            seq.append(table.integer(row, "beacon_seq"))
+    return RssTable(np.array(t_ns, dtype=np.int64), np.array(receiver, dtype=np.int64),
+                    np.array(transmitter, dtype=np.int64), np.array(rss, dtype=float),
+                    np.array(seq, dtype=np.int64) if has_seq else None,
+                    np.array(lines, dtype=np.int64))
+
+
+def _tracks(samples: dict[str, tuple[list[int], list[list[float]]]], width: int
+            ) -> dict[str, Track]:
+    return {name: Track(np.array(t, dtype=np.int64), np.array(v, dtype=float).reshape(-1, width))
+            for name, (t, v) in samples.items()}
+
+
+def _read_attitude(path: Path, site: Site) -> dict[str, Track]:
+    table = _Table(path, ("t_ns", "node", "roll", "pitch", "yaw"))
+    mobile = {name: i for i, name in enumerate(site.mn_names)}
+    scale = math.pi / 180.0 if site.units.angle == "deg" else 1.0
+    samples: dict[str, tuple[list[int], list[list[float]]]] = {}
+    for row in table.rows():
+        t = table.time(row)
+        node = site.mn_names[table.name(row, "node", mobile, "a mobile node")]
+        angles = [table.number(row, c) * scale for c in ("roll", "pitch", "yaw")]
+        times, values = samples.setdefault(node, ([], []))
+        times.append(t)
+        values.append(angles)
+    return _tracks(samples, 3)
+
+
+def _read_truth(path: Path, site: Site) -> dict[str, Track]:
+    axes = ("x", "y", "z")[:site.dim]
+    optional = ("z",) if site.dim == 2 else ()
+    table = _Table(path, ("t_ns", "target") + axes, optional)
+    targets = {f.name: 0 for f in site.formations} | {n: 0 for n in site.mn_names}
+    samples: dict[str, tuple[list[int], list[list[float]]]] = {}
+    for row in table.rows():
+        t = table.time(row)
+        text = row[table.columns["target"]].strip()
+        if text not in targets:
+            raise table.error("target", f"{text!r} is not a formation or mobile node of "
+                              "site.toml")
+        position = [table.number(row, axis) for axis in axes]
+        if "z" in table.columns and site.dim == 2:
+            table.number(row, "z", empty_ok=True)  # a 2D site ignores z, but it must be sane
+        times, values = samples.setdefault(text, ([], []))
+        times.append(t)
+        values.append(position)
+    return _tracks(samples, site.dim)
+
+
+def _read_model_updates(path: Path, site: Site) -> tuple[ModelFile, ...]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise RecordingError(path, f"cannot read: {exc.strerror or exc}") from exc
+    models: list[ModelFile] = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        model = parse_model(line, path, line=number)
+        _check_model_names(model, site, path, line=number)
+        if models and model.t_ns < models[-1].t_ns:
+            raise RecordingError(path, f"`t_ns` {model.t_ns} is before the previous model's "
+                                 f"{models[-1].t_ns}: updates must be in time order",
+                                 line=number)
+        models.append(model)
+    return tuple(models)
+
+
+def _check_model_names(model: ModelFile, site: Site, file: Path, line: int | None = None) -> None:
+    for key, known in (("rx_offsets", set(site.rn_names)), ("tx_offsets", set(site.mn_names))):
+        for name in getattr(model, key):
+            if name not in known:
+                raise RecordingError(file, f"`{key}` names {name!r}, which is not a "
+                                     f"{'reference' if key == 'rx_offsets' else 'mobile'} node "
+                                     "of site.toml", line=line)
+
+
+def load_recording(path: str | Path) -> Recording:
+    """Read and check the recording folder `path`; RecordingError says what and where."""
+    root = Path(path)
+    if not root.is_dir():
+        raise RecordingError(root, "not a recording folder (no such directory)")
+    site_path = root / SITE_FILE
+    try:
+        site_text = site_path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise RecordingError(site_path, f"cannot read: {exc.strerror or exc}") from exc
+    site = parse_site(site_text, site_path)
+    rss_path = root / RSS_FILE
+    if not rss_path.exists():
+        raise RecordingError(rss_path, "missing: a recording needs its RSS readings")
+    rss = _read_rss(rss_path, site)
+    attitude = _read_attitude(root / ATTITUDE_FILE, site) \
+        if (root / ATTITUDE_FILE).exists() else {}
+    truth = _read_truth(root / TRUTH_FILE, site) if (root / TRUTH_FILE).exists() else {}
+    model = None
+    if (root / MODEL_FILE).exists():
+        model = load_model(root / MODEL_FILE)
+        _check_model_names(model, site, root / MODEL_FILE)
+    updates: tuple[ModelFile, ...] = ()
+    if (root / MODEL_UPDATES_FILE).exists():
+        updates = _read_model_updates(root / MODEL_UPDATES_FILE, site)
+    return Recording(root, site, rss, attitude, truth, model, updates)
+
+
+# --------------------------------------------------------------------------------------------
+# Reading a recording as the messages a live pipeline carries
+
+
+def rss_batches(recording: Recording, gateway: str = "recording") -> Iterator[RssBatch]:
+    """The anchor readings of rss.csv as the RssBatch messages `cofuse ingest` would publish:
+    one batch per mobile node per instant (same t_ns, same beacon_seq), in time order.
+
+    A reading between a mobile node and a reference node is a reading of that link whichever
+    way the radio measured it (a phone hearing an access point, or an anchor hearing a tag): the
+    path-loss model of a link does not depend on its direction. Readings between two mobile
+    nodes of the same formation become the batch's `peer` columns. Without a beacon_seq column,
+    a formation's beacon round is counted as the live coordinator does: a new round starts when
+    a node reports a second time (see `synthesised_rounds`)."""
+    site = recording.site
+    table = recording.rss
+    n_rn = len(site.reference_nodes)
+    names = site.node_names
+    formation_of = site.formation_of_node
+    rounds: dict[str, _RoundCounter] = {}
+    current: dict[tuple[int, str, int | None], _PendingBatch] = {}
+    order: list[tuple[int, str, int | None]] = []
+    last_t = None
+
+    def flush() -> Iterator[RssBatch]:
+        for key in order:
+            pending = current[key]
+            formation = formation_of[pending.node].name
+            if table.beacon_seq is None:
+                seq = rounds.setdefault(formation, _RoundCounter()).next(pending.node)
+            else:
+                seq = key[2]
+            yield RssBatch(t_ns=key[0], gateway=gateway, formation=formation,
+                           node=pending.node, beacon_seq=seq, rn=pending.rn,
+                           rss_dbm=pending.rss, peer=pending.peer,
+                           peer_rss_dbm=pending.peer_rss)
+        current.clear()
+        order.clear()
+
+    for k in range(len(table)):
+        t = int(table.t_ns[k])
+        if last_t is not None and t != last_t:
+            yield from flush()
+        last_t = t
+        rx, tx = int(table.receiver[k]), int(table.transmitter[k])
+        seq = None if table.beacon_seq is None else int(table.beacon_seq[k])
+        if rx < n_rn and tx < n_rn:
+            continue  # RN-RN: calibration data only
+        if rx >= n_rn and tx >= n_rn:
+            if formation_of[names[rx]].name != formation_of[names[tx]].name:
+                continue  # between formations: see inter_formation_links()
+            node, peer = names[tx], names[rx]
+        else:
+            node, peer = (names[tx], None) if tx >= n_rn else (names[rx], None)
+        key = (t, node, seq)
+        if key not in current:
+            current[key] = _PendingBatch(node)
+            order.append(key)
+        pending = current[key]
+        if peer is None:
+            pending.rn.append(names[rx] if rx < n_rn else names[tx])
+            pending.rss.append(float(table.rss_dbm[k]))
+        else:
+            pending.peer.append(peer)
+            pending.peer_rss.append(float(table.rss_dbm[k]))
+    yield from flush()
+
+
+class _PendingBatch:
+    def __init__(self, node: str) -> None:
+        self.node = node
+        self.rn: list[str] = []
+        self.rss: list[float] = []
+        self.peer: list[str] = []
+        self.peer_rss: list[float] = []
+
+
+class _RoundCounter:
+    """Beacon rounds of a formation when the recording has no beacon_seq: a round ends when one
+    of its nodes reports again. Counts modulo 2**16 like the coordinator's u16 sequence."""
+
+    def __init__(self) -> None:
+        self.seq = 0
+        self.seen: set[str] = set()
+
+    def next(self, node: str) -> int:
+        if node in self.seen:
+            self.seq = (self.seq + 1) % 65536
+            self.seen.clear()
+        self.seen.add(node)
+        return self.seq
+
+
+@dataclass(frozen=True)
+class LinkReading:
+    """One RSS reading between mobile nodes of two different formations."""
+
+    t_ns: int
+    node_a: str
+    node_b: str
+    rss_dbm: float
+
+
+def inter_formation_links(recording: Recording) -> list[LinkReading]:
+    """Readings between mobile nodes of different formations, in time order (node_a = the
+    receiver)."""
+    site = recording.site
+    table = recording.rss
+    n_rn = len(site.reference_nodes)
+    names = site.node_names
+    formation_of = site.formation_of_node
+    links = []
+    for k in np.nonzero((table.receiver >= n_rn) & (table.transmitter >= n_rn))[0]:
+        a, b = names[table.receiver[k]], names[table.transmitter[k]]
+        if formation_of[a].name != formation_of[b].name:
+            links.append(LinkReading(int(table.t_ns[k]), a, b, float(table.rss_dbm[k])))
+    return links
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+
+
+class _CsvSink:
+    """One CSV table being written. Rows may arrive up to `reorder_window_ns` out of time order
+    (messages from several gateways interleave); they are held in a heap and written in time
+    order. A row later than that is dropped and counted in `late_rows` (with a zero window the
+    caller promised order, so it raises instead)."""
+
+    def __init__(self, path: Path, header: Sequence[str], reorder_window_ns: int) -> None:
+        self.path = path
+        self._file = path.open("w", encoding="utf-8", newline="")
+        self._file.write(",".join(header) + "\n")
+        self._window = reorder_window_ns
+        self._heap: list[tuple[int, int, str]] = []
+        self._counter = 0
+        self._newest = -1
+        self._written = -1
+        self.late_rows = 0
+        self.rows = 0
+
+    def add(self, t_ns: int, cells: Sequence[str]) -> None:
+        t_ns = int(t_ns)
+        if t_ns < 0:
+            raise ValueError(f"{self.path.name}: t_ns {t_ns} is negative")
+        if t_ns < self._written:
+            if self._window == 0:
+                raise ValueError(f"{self.path.name}: t_ns {t_ns} is before the previous row's "
+                                 f"{self._written}")
+            self.late_rows += 1
+            return
+        line = ",".join((str(t_ns), *cells)) + "\n"
+        heapq.heappush(self._heap, (t_ns, self._counter, line))
+        self._counter += 1
+        self._newest = max(self._newest, t_ns)
+        self._drain(self._newest - self._window)
+
+    def _drain(self, up_to: int) -> None:
+        while self._heap and self._heap[0][0] <= up_to:
+            t_ns, _, line = heapq.heappop(self._heap)
+            self._file.write(line)
+            self._written = t_ns
+            self.rows += 1
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._drain(math.inf)
+            self._file.close()
+
+
+def _cell_float(value: float) -> str:
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{value} is not a finite number")
+    return repr(value)
+
+
+def _cell_name(value: str, known: Iterable[str], what: str) -> str:
+    if value not in known:
+        raise ValueError(f"{value!r} is not {what} of the site")
+    return value
+
+
+class RecordingWriter:
+    """Writes a recording folder row by row, as a recorder receives messages, or in one go from
+    an importer. Use as a context manager; files are created on first use (a run without
+    attitude has no attitude.csv). Floats are written with repr, so reading gives back the same
+    float64 bits.
+
+        with RecordingWriter(folder, site, beacon_seq=True) as rec:
+            rec.write_rss_batch(batch)            # an RssBatch as published by `cofuse ingest`
+            rec.write_attitude(t_ns, "mn1", roll, pitch, yaw)
+            rec.write_truth(t_ns, "cart", [x, y])
+            rec.write_model_update(model_msg)     # a PathLossModelMsg as it was published
+    """
+
+    def __init__(self, path: str | Path, site: Site, *, beacon_seq: bool = False,
+                 model: PathLossModelMsg | None = None, reorder_window_ns: int = 0) -> None:
+        self.path = Path(path)
+        self.site = site
+        self.beacon_seq = beacon_seq
+        self._window = int(reorder_window_ns)
+        self.path.mkdir(parents=True, exist_ok=True)
+        for stale in (RSS_FILE, ATTITUDE_FILE, TRUTH_FILE, MODEL_FILE, MODEL_UPDATES_FILE):
+            (self.path / stale).unlink(missing_ok=True)
+        (self.path / SITE_FILE).write_text(format_site(site), encoding="utf-8")
+        self._nodes = set(site.node_names)
+        self._mobile = set(site.mn_names)
+        self._targets = self._mobile | set(site.formation_by_name)
+        rss_header = ["t_ns", "receiver", "transmitter", "rss_dbm"]
+        if beacon_seq:
+            rss_header.append("beacon_seq")
+        self._rss = _CsvSink(self.path / RSS_FILE, rss_header, self._window)
+        self._attitude: _CsvSink | None = None
+        self._truth: _CsvSink | None = None
+        self._updates = None
+        self._last_update_t = -1
+        if model is not None:
+            self.write_model(model)
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    @property
+    def late_rows(self) -> int:
+        """Rows dropped because they arrived later than the reorder window allows."""
+        sinks = (self._rss, self._attitude, self._truth)
+        return sum(s.late_rows for s in sinks if s is not None)
+
+    def write_rss(self, t_ns: int, receiver: str, transmitter: str, rss_dbm: float,
+                  beacon_seq: int | None = None) -> None:
+        rss_dbm = float(rss_dbm)
+        if not RSS_MIN_DBM <= rss_dbm < RSS_MAX_DBM:
+            raise ValueError(f"{rss_dbm} dBm is not a reading")
+        if receiver == transmitter:
+            raise ValueError(f"{receiver!r} cannot hear itself")
+        cells = [_cell_name(receiver, self._nodes, "a node"),
+                 _cell_name(transmitter, self._nodes, "a node"), _cell_float(rss_dbm)]
+        if self.beacon_seq:
+            if beacon_seq is None or beacon_seq < 0:
+                raise ValueError("this recording has a beacon_seq column: give beacon_seq >= 0")
+            cells.append(str(int(beacon_seq)))
+        self._rss.add(t_ns, cells)
+
+    def write_rss_batch(self, batch: RssBatch) -> None:
+        """One beacon of `batch.node` as heard by RNs (receiver = RN) and by its peers."""
+        seq = batch.beacon_seq if self.beacon_seq else None
+        for rn, rss in zip(batch.rn, batch.rss_dbm, strict=True):
+            self.write_rss(batch.t_ns, rn, batch.node, rss, seq)
+        for peer, rss in zip(batch.peer, batch.peer_rss_dbm, strict=True):
+            self.write_rss(batch.t_ns, peer, batch.node, rss, seq)
+
+    def write_attitude(self, t_ns: int, node: str, roll: float, pitch: float, yaw: float
+                       ) -> None:
+        """Attitude in the site's angle unit (radians unless site.toml says degrees)."""
+        if self._attitude is None:
+            self._attitude = _CsvSink(self.path / ATTITUDE_FILE,
+                                      ["t_ns", "node", "roll", "pitch", "yaw"], self._window)
+        self._attitude.add(t_ns, [_cell_name(node, self._mobile, "a mobile node"),
+                                  _cell_float(roll), _cell_float(pitch), _cell_float(yaw)])
+
+    def write_truth(self, t_ns: int, target: str, position: Sequence[float]) -> None:
+        """Where a formation's host (or one mobile node) really was; `position` has dim values."""
+        if len(position) != self.site.dim:
+            raise ValueError(f"truth position has {len(position)} values; the site is "
+                             f"{self.site.dim}D")
+        if self._truth is None:
+            header = ["t_ns", "target", "x", "y", "z"][:2 + self.site.dim]
+            self._truth = _CsvSink(self.path / TRUTH_FILE, header, self._window)
+        self._truth.add(t_ns, [_cell_name(target, self._targets, "a formation or mobile node"),
+                               *(_cell_float(v) for v in position)])
+
+    def write_model(self, model: PathLossModelMsg) -> None:
+        """model.json: the model that applies to the whole recording."""
+        (self.path / MODEL_FILE).write_text(format_model(model) + "\n", encoding="utf-8")
+
+    def write_model_update(self, model: PathLossModelMsg) -> None:
+        """A model that took effect at `model.t_ns` (a refit published during the run)."""
+        if model.t_ns < self._last_update_t:
+            raise ValueError(f"model update at {model.t_ns} is before the previous one at "
+                             f"{self._last_update_t}")
+        if self._updates is None:
+            self._updates = (self.path / MODEL_UPDATES_FILE).open("w", encoding="utf-8")
+        self._updates.write(format_model(model) + "\n")
+        self._last_update_t = model.t_ns
+
+    def close(self) -> None:
+        for sink in (self._rss, self._attitude, self._truth):
+            if sink is not None:
+                sink.close()
+        if self._updates is not None:
+            self._updates.close()
