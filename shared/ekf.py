@@ -16,7 +16,9 @@ Two engines implement `EkfEngine`:
   exactly the removal. The gain is computed through the push-through identity
   `K = P Hᵀ S⁻¹ = (I + P Hᵀ R⁻¹ H)⁻¹ P Hᵀ R⁻¹`: H has non-zero columns only for the host position,
   so every matrix to invert is D × D instead of L × L. The covariance update is the same Joseph
-  form `P = (I − K H) P (I − K H)ᵀ + K R Kᵀ`, with `K R Kᵀ = C (Hᵀ R⁻¹ H) Cᵀ`, C = K H's factor.
+  form `P = (I − K H) P (I − K H)ᵀ + K R Kᵀ`; with `C = (I + P Hᵀ R⁻¹ H)⁻¹ P[:, :D]` (S × D),
+  `K = C H_posᵀ R⁻¹`, `K H = [C Y, 0]` and `K R Kᵀ = C Y Cᵀ` where `Y = Hᵀ R⁻¹ H` (D × D), so no
+  L-sized matrix is ever formed.
   The tests hold the two engines to 1e-9 of each other.
 """
 
@@ -438,7 +440,8 @@ def _huber_weights(nu: Array, S_diagonal: Array, k: float) -> Array:
 class BatchedEngine:
     """All K formations in vectorised numpy; see the module docstring for the algebra.
 
-    `x` (K, S) and `P` (K, S, S) are plain arrays: a caller may reset one formation in place.
+    `x` (K, S) and `P` (K, S, S) are plain arrays updated in place: a caller may read them without
+    copying each step, and may reset one formation by assigning to its row.
     """
 
     def __init__(self, settings: FilterSettings, measurement: RssMeasurementModel,
@@ -495,7 +498,7 @@ class BatchedEngine:
                 weight *= w
 
         Y, b, e = self._information(G, nu, weight, offsets_world.shape[1])
-        # Gain factor C = (I + P Hᵀ R⁻¹ H)⁻¹ P[:, :, :D]; K = C Hpᵀ R⁻¹, K H = [C Y, 0], K ν = C b.
+        # C = (I + P Hᵀ R⁻¹ H)⁻¹ P[:, :, :D]; K = C H_posᵀ R⁻¹, K H = [C Y, 0], K ν = C b.
         P_pp, P_vp = P[:, :D, :D], P[:, D:, :D]
         B = P_pp @ Y
         B[:, range(D), range(D)] += 1.0
@@ -505,8 +508,8 @@ class BatchedEngine:
         K_nu = np.einsum("ksd,kd->ks", C, b)
         I_KH = np.broadcast_to(self._eye_S, P.shape).copy()
         I_KH[:, :, :D] -= CY
-        self.P = I_KH @ P @ np.swapaxes(I_KH, 1, 2) + CY @ np.swapaxes(C, 1, 2)
-        self.x = x + K_nu
+        P[...] = I_KH @ P @ np.swapaxes(I_KH, 1, 2) + CY @ np.swapaxes(C, 1, 2)
+        x += K_nu
         used = np.count_nonzero(weight, axis=1)
         nis = e - np.sum(b * K_nu[:, :D], axis=1)
         return UpdateReport(used=used, rejected=rejected, nis=np.where(used > 0, nis, np.nan))
