@@ -20,6 +20,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "montecarlo": ("cofuse.services.montecarlo.cli", "Monte Carlo study of the cooperative EKF against the PCRB (paper Table 1)"),
     "bench": ("cofuse.services.bench.cli", "benchmarks (`cofuse bench engine`): filterpy vs batched EKF engine"),
     "import": ("cofuse.services.importers.cli", "convert a public RSS data set (kolakowski, yu) into cofuse recordings"),
+    "track": ("cofuse.services.track.cli", "track a recording offline and report its accuracy against ground truth and baselines"),
+    "calibrate-offline": ("cofuse.services.calibrate_offline.cli", "fit the path-loss model from a recording with ground truth"),
+    "router": ("cofuse.services.router.cli", "Zenoh router for the services (tcp/127.0.0.1:7447 by default)"),
+    "ingest": ("cofuse.services.ingest.cli", "read a Z-Stack coordinator's serial line, publish RSS batches and calibration samples"),
+    "attitude": ("cofuse.services.attitude.cli", "read one mobile node's IMU (WT901 or raw lines), publish its attitude"),
+    "sim-coordinator": ("cofuse.services.sim_coordinator.cli", "simulated coordinator: real MT frames from a scenario into a pty or socket, plus ground truth"),
+    "sim-imu": ("cofuse.services.sim_imu.cli", "simulated IMU: WT901 packets or raw IMU lines from a scenario into a pty or socket"),
 }
 
 EXIT_USAGE = 2

@@ -233,10 +233,10 @@ def parse_raw_imu_line(line: str) -> RawImuSample | None:
 
 def format_raw_imu_line(sample: RawImuSample) -> str:
     """The line for `sample` (the simulator writes these)."""
-    values = [sample.t_ms, *sample.accelerometer, *sample.gyroscope]
+    values = [*sample.accelerometer, *sample.gyroscope]
     if sample.magnetometer is not None:
         values += sample.magnetometer
-    return ",".join(f"{v:.6g}" for v in values) + "\n"
+    return ",".join([f"{sample.t_ms:.3f}", *(f"{v:.6g}" for v in values)]) + "\n"
 
 
 class RawImuFusion:

@@ -81,8 +81,8 @@ class RssBatch(_Message, kw_only=True):
     Published by `cofuse ingest` on `cofuse/{site}/rss/{formation}/{gateway}` once per MT
     AF_INCOMING_MSG with ClusterId 0xFC01 (SPEC §3), i.e. once per beacon per MN. `t_ns` is when
     the gateway received the frame. Readings are columns: `rn[k]` heard the beacon at
-    `rss_dbm[k]`; `peer[k]` (another MN of the same formation) heard it at `peer_rss_dbm[k]`.
-    Readings outside the physical range (>= 0 or < -120 dBm) never appear.
+    `rss_dbm[k]`; this MN heard the beacon of `peer[k]` (another MN of the same formation) at
+    `peer_rss_dbm[k]`. Readings outside the physical range (>= 0 or < -120 dBm) never appear.
     """
 
     schema: int = 1

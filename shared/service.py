@@ -30,6 +30,7 @@ subscriber never exits).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import queue
@@ -166,6 +167,7 @@ class Counters:
     def __init__(self, names: Iterable[str] = ()) -> None:
         self._values: dict[str, int] = dict.fromkeys(names, 0)
         self._logged: set[str] = set()
+        self._merged: dict[int, dict[str, int]] = {}
         self._lock = threading.Lock()
 
     def add(self, name: str, n: int = 1) -> None:
@@ -185,6 +187,20 @@ class Counters:
             log.warning("dropped (%s)%s; further drops of this kind are only counted",
                         reason, f": {detail}" if detail else "")
 
+    def merge(self, stats: object, *, counts: Iterable[str] = ()) -> None:
+        """Bring the fields of a framer's counter dataclass (e.g. MtFramer.counters) into these
+        counters: fields named in `counts` are plain counts, every other field counts discarded
+        input and goes through `drop` (so its first occurrence is logged)."""
+        previous = self._merged.setdefault(id(stats), {})
+        for name, value in dataclasses.asdict(stats).items():
+            delta = value - previous.get(name, 0)
+            if delta:
+                previous[name] = value
+                if name in counts:
+                    self.add(name, delta)
+                else:
+                    self.drop(name, n=delta)
+
     def __getitem__(self, name: str) -> int:
         with self._lock:
             return self._values.get(name, 0)
@@ -199,13 +215,17 @@ def now_ns() -> int:
 
 
 def open_session(settings: ZenohSettings, stop: threading.Event) -> zenoh.Session | None:
-    """A session, retrying until the router answers; None if `stop` is set first."""
+    """A session, retrying until the router answers; None if `stop` is set first. A router
+    does not wait for anybody, so its failure (e.g. the listen port is taken) is raised."""
     config = settings.to_config()
+    is_router = json.loads(config.get_json("mode")) == "router"
     waiting_logged = False
     while not stop.is_set():
         try:
             return zenoh.open(config)
         except zenoh.ZError as exc:
+            if is_router:
+                raise
             if not waiting_logged:
                 log.warning("no Zenoh router answers yet (%s); retrying until it does", exc)
                 waiting_logged = True

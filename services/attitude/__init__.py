@@ -1,0 +1,1 @@
+"""cofuse attitude service."""

@@ -1,0 +1,1 @@
+"""cofuse router service."""

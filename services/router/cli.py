@@ -1,0 +1,84 @@
+"""Embedded Zenoh router: the meeting point of every cofuse service, in a Python process.
+
+Listens on tcp/127.0.0.1:7447 unless --listen says otherwise, with multicast scouting off (so
+it never announces itself beyond the endpoints given). For a deployment, the official
+`eclipse/zenoh` router image does the same job; this one needs nothing beyond the Python
+package. It declares its liveliness token cofuse/{site}/alive/router/{instance} and publishes
+Health (open transports, i.e. connected sessions) for the site of --site-config.
+
+example:
+  cofuse router --listen tcp/127.0.0.1:7447 --site-config configs/site.toml
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+import msgspec
+import zenoh
+
+from cofuse.shared.config import ConfigError, load_site_config, report_config_error
+from cofuse.shared.service import (
+    Counters,
+    ServiceRuntime,
+    ZenohSettings,
+    add_service_arguments,
+    setup_logging,
+    zenoh_settings,
+)
+
+log = logging.getLogger("cofuse.router")
+
+SERVICE = "router"
+
+
+class RouterConfig(msgspec.Struct, frozen=True):
+    zenoh: ZenohSettings
+    site: str
+    instance: str = "main"
+    health_period: float = 2.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--instance", default="main",
+                        help="name of this router in its liveliness token (default: %(default)s)")
+    add_service_arguments(parser)
+    parser.set_defaults(mode="router")
+
+
+def build_config(args: argparse.Namespace) -> RouterConfig:
+    site = load_site_config(args.site_config)
+    settings = zenoh_settings(args)
+    if settings.mode != "router":
+        raise ConfigError(f"--mode {settings.mode}: `cofuse router` only runs in router mode")
+    return RouterConfig(zenoh=settings, site=site.site, instance=args.instance,
+                        health_period=args.health_period)
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.log_level)
+    try:
+        config = build_config(args)
+    except ConfigError as error:
+        return report_config_error(f"cofuse {SERVICE}", error)
+    return main(config)
+
+
+def main(config: RouterConfig) -> int:
+    counters = Counters()
+    try:
+        runtime = ServiceRuntime(config.zenoh, config.site, SERVICE, config.instance, counters,
+                                 health_period=config.health_period)
+        with runtime:
+            if runtime.session is None:
+                return 0
+            log.info("routing on %s", config.zenoh.to_config().get_json("listen/endpoints"))
+            while not runtime.wait(0.2):
+                counters.set("transports_open", len(runtime.session.info.transports()))
+                runtime.tick()
+    except zenoh.ZError as error:
+        log.error("cannot start the router: %s", error)
+        return 1
+    return 0
+

@@ -1,0 +1,1 @@
+"""cofuse sim_coordinator service."""
