@@ -159,6 +159,11 @@ class PtyPort:
         self.description = f"pty {self.tty_name} behind {self.link}"
         self._pending = bytearray()
 
+    @property
+    def pending(self) -> int:
+        """Bytes accepted by `write` that the tty has not taken yet (`write(b"")` retries)."""
+        return len(self._pending)
+
     def write(self, data: bytes) -> bool:
         if len(self._pending) + len(data) > PENDING_LIMIT:
             self._flush()

@@ -124,8 +124,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="site-frame yaw at which the sensor reads 0, added to every yaw "
                              "(default: %(default)s)")
     parser.add_argument("--raw-rate", type=float, default=50.0, metavar="HZ",
-                        help="nominal sample rate of raw-imu lines, used until their own "
-                             "timestamps give the period (default: %(default)s)")
+                        help="the raw IMU's output rate: it sets the length of the AHRS "
+                             "start-up (3 s worth of samples) and the period used until the "
+                             "lines' own timestamps give it (default: %(default)s)")
     add_service_arguments(parser)
 
 

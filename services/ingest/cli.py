@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 
 import msgspec
 
@@ -45,6 +46,9 @@ log = logging.getLogger("cofuse.ingest")
 
 SERVICE = "ingest"
 DEFAULT_BAUDRATE = 115200
+# A coordinator sends a frame's bytes back to back; a frame still incomplete after the line has
+# been quiet this long was cut short (the stack reset, the cable was pulled).
+FRAME_TIMEOUT = 0.25
 
 
 class IngestConfig(msgspec.Struct, frozen=True):
@@ -110,12 +114,17 @@ def main(config: IngestConfig) -> int:
         port = ReconnectingSerial(config.port, baudrate=config.baudrate, counters=counters,
                                   stop=runtime.shutdown.event)
         try:
+            last_data = time.monotonic()
             while not runtime.stopping:
                 data = port.read()
                 t_ns = now_ns()
-                # An empty read means the line was idle for the read timeout: a frame still
-                # incomplete by then was cut short.
-                frames = framer.feed(data) if data else framer.flush() if framer.pending else []
+                if data:
+                    last_data = time.monotonic()
+                    frames = framer.feed(data)
+                elif framer.pending and time.monotonic() - last_data > FRAME_TIMEOUT:
+                    frames = framer.flush()  # the line went quiet in the middle of a frame
+                else:
+                    frames = []
                 for frame in frames:
                     message = translator.translate(frame, t_ns)
                     if message is None:

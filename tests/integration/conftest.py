@@ -1,0 +1,226 @@
+"""Fixtures for integration tests: a real Zenoh router on 127.0.0.1, cofuse services as real OS
+processes, real pseudo-terminals behind stable symlinks, and subscribers that wait with deadlines.
+
+- `free_port()` — a TCP port on 127.0.0.1 nobody listens on right now.
+- `router` — `cofuse router` on a free port (function scope); `router.endpoint` is what
+  services take as `--connect`; it is killed by PID afterwards.
+- `launch(*args)` — start `cofuse <args>` as a process (stdout/stderr captured to files); returns
+  a `Service` with `.stop()` (SIGTERM, then the exit code and seconds it took), `.wait()` and
+  `.output()`. Every process still running at the end of the test is killed by its PID.
+- `make_pty(link)` — a raw-mode pty with `link` symlinked to its tty, as udev's by-id names are;
+  `.write(data)`, `.close()`; closed at the end of the test.
+- `session` — a Zenoh client session on the router, for the test to subscribe and query with.
+- `Collector(session, key, MessageType)` — decodes every sample on `key` into a list;
+  `.wait_for(predicate, timeout)` polls until some sample satisfies it.
+- `wait_alive(session, key, timeout)` — polls the liveliness tokens until `key` is declared.
+- `wait_health(session, site, service, instance, predicate, timeout)` — the first Health whose
+  counters satisfy `predicate`.
+- `accepts(port)`, `poll(predicate, timeout)`, `client_config(endpoint)` — small helpers.
+- `site_file` — the path of the demo site file (configs/site.toml).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from cofuse.shared import keys
+from cofuse.shared.messages import Health, MessageError, decode
+from cofuse.shared.serial_io import PtyPort
+
+REPO = Path(__file__).resolve().parents[2]
+COFUSE = [sys.executable, "-m", "cofuse.services.cli"]
+SITE_FILE = REPO / "configs" / "site.toml"
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def poll(predicate: Callable[[], object], timeout: float, interval: float = 0.02):
+    """The first truthy value of `predicate()` within `timeout` seconds, else None."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(interval)
+
+
+class Service:
+    """One `cofuse` process started by a test."""
+
+    def __init__(self, args: list[str], workdir: Path, name: str) -> None:
+        self.args = args
+        self.stdout_path = workdir / f"{name}.stdout"
+        self.stderr_path = workdir / f"{name}.stderr"
+        with open(self.stdout_path, "wb") as out, open(self.stderr_path, "wb") as err:
+            self.process = subprocess.Popen(COFUSE + args, stdout=out, stderr=err, cwd=REPO)
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def wait(self, timeout: float) -> int | None:
+        """The exit code, or None if still running after `timeout` seconds."""
+        try:
+            return self.process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def stop(self, timeout: float = 5.0) -> tuple[int | None, float]:
+        """SIGTERM; (exit code or None, seconds until it exited)."""
+        started = time.monotonic()
+        self.process.send_signal(signal.SIGTERM)
+        code = self.wait(timeout)
+        return code, time.monotonic() - started
+
+    def kill(self) -> None:
+        if self.process.poll() is None:
+            os.kill(self.process.pid, signal.SIGKILL)
+            self.process.wait(5)
+
+    def output(self) -> str:
+        return self.stdout_path.read_text(errors="replace") + self.stderr_path.read_text(
+            errors="replace")
+
+
+@pytest.fixture
+def launch(tmp_path):
+    started: list[Service] = []
+
+    def start(*args: str) -> Service:
+        service = Service([str(a) for a in args], tmp_path, f"{len(started)}-{args[0]}")
+        started.append(service)
+        return service
+
+    yield start
+    for service in started:
+        service.kill()
+
+
+class Router:
+    def __init__(self, service: Service, port: int) -> None:
+        self.service = service
+        self.port = port
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+
+
+def accepts(port: int) -> bool:
+    """Whether something listens on 127.0.0.1:`port`."""
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+@pytest.fixture
+def router(launch) -> Router:
+    port = free_port()
+    service = launch("router", "--listen", f"tcp/127.0.0.1:{port}", "--site-config", SITE_FILE,
+                     "--health-period", "0.5")
+    if not poll(lambda: accepts(port) or service.process.poll() is not None, 20) \
+            or service.process.poll() is not None:
+        pytest.fail(f"router did not start:\n{service.output()}")
+    return Router(service, port)
+
+
+def client_config(endpoint: str) -> zenoh.Config:
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+@pytest.fixture
+def session(router):
+    with zenoh.open(client_config(router.endpoint)) as zenoh_session:
+        yield zenoh_session
+
+
+@pytest.fixture
+def make_pty():
+    opened: list[PtyPort] = []
+
+    def create(link: Path) -> PtyPort:
+        pty = PtyPort(link)
+        opened.append(pty)
+        return pty
+
+    yield create
+    for pty in opened:
+        pty.close()
+
+
+class Collector:
+    """Every sample on `key`, decoded as `message_type` (undecodable ones go to `.malformed`)."""
+
+    def __init__(self, session: zenoh.Session, key: str, message_type: type) -> None:
+        self.messages: list = []
+        self.keys: list[str] = []
+        self.malformed = 0
+        self._type = message_type
+        self._lock = threading.Lock()
+        self._subscriber = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            message = decode(self._type, sample.payload)
+        except MessageError:
+            with self._lock:
+                self.malformed += 1
+            return
+        with self._lock:
+            self.messages.append(message)
+            self.keys.append(str(sample.key_expr))
+
+    def snapshot(self) -> list:
+        with self._lock:
+            return list(self.messages)
+
+    def wait_for(self, predicate: Callable[[list], object], timeout: float):
+        """The first truthy `predicate(messages so far)` within `timeout`, else None."""
+        return poll(lambda: predicate(self.snapshot()), timeout)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+def wait_alive(session: zenoh.Session, key: str, timeout: float = 15.0) -> bool:
+    def declared() -> bool:
+        return any(reply.ok is not None for reply in session.liveliness().get(key, timeout=1.0))
+    return bool(poll(declared, timeout, interval=0.05))
+
+
+def wait_health(session: zenoh.Session, site: str, service: str, instance: str,
+                predicate: Callable[[dict[str, int]], bool], timeout: float = 10.0) -> Health | None:
+    """The first Health of that service whose counters satisfy `predicate`, else None."""
+    collector = Collector(session, keys.health(site, service, instance), Health)
+    try:
+        found = collector.wait_for(
+            lambda messages: next((m for m in messages if predicate(m.counters)), None), timeout)
+    finally:
+        collector.close()
+    return found
+
+
+@pytest.fixture
+def site_file() -> Path:
+    return SITE_FILE
