@@ -37,14 +37,15 @@ import queue
 import signal
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from types import FrameType
-from typing import Literal
+from typing import Literal, TypeVar
 
 import msgspec
 import zenoh
 
 from cofuse.shared import keys
+from cofuse.shared.config import ConfigError, report_config_error
 from cofuse.shared.messages import Health, encode
 
 log = logging.getLogger(__name__)
@@ -59,6 +60,7 @@ CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_f
 DEFAULT_HEALTH_PERIOD = 2.0
 
 Mode = Literal["client", "peer", "router"]
+T = TypeVar("T")
 
 
 class ZenohSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -135,6 +137,18 @@ def add_service_arguments(parser: argparse.ArgumentParser, *, site_config: bool 
                         choices=["debug", "info", "warning", "error"],
                         help="logging threshold on stderr (default: %(default)s)")
     add_zenoh_arguments(parser)
+
+
+def run_service(args: argparse.Namespace, service: str, build: Callable[[argparse.Namespace], T],
+                main: Callable[[T], int]) -> int:
+    """The `run(args)` of a service: set up logging, build its typed configuration (a bad one
+    exits with EXIT_CONFIG and a message naming the file and key), then `main(config)`."""
+    setup_logging(args.log_level)
+    try:
+        config = build(args)
+    except ConfigError as error:
+        return report_config_error(f"cofuse {service}", error)
+    return main(config)
 
 
 def setup_logging(level: str) -> None:

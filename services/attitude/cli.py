@@ -19,14 +19,13 @@ example:
 from __future__ import annotations
 
 import argparse
-import logging
 import math
 from typing import Literal
 
 import msgspec
 
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, report_config_error
+from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
 from cofuse.shared.imu_formats import (
     WT901_ANGLE,
     Attitude,
@@ -45,11 +44,10 @@ from cofuse.shared.service import (
     ZenohSettings,
     add_service_arguments,
     now_ns,
-    setup_logging,
+    run_service,
     zenoh_settings,
 )
 
-log = logging.getLogger("cofuse.attitude")
 
 SERVICE = "attitude"
 ImuFormat = Literal["wt901", "raw-imu"]
@@ -145,12 +143,7 @@ def build_config(args: argparse.Namespace) -> AttitudeConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args.log_level)
-    try:
-        config = build_config(args)
-    except ConfigError as error:
-        return report_config_error(f"cofuse {SERVICE}", error)
-    return main(config)
+    return run_service(args, SERVICE, build_config, main)
 
 
 def _wrap(angle: float) -> float:

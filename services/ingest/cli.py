@@ -21,14 +21,13 @@ example:
 from __future__ import annotations
 
 import argparse
-import logging
 import time
 
 import msgspec
 
 from cofuse.services.ingest.translate import FrameTranslator
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, report_config_error
+from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
 from cofuse.shared.messages import RssBatch, encode
 from cofuse.shared.mt import MtFramer
 from cofuse.shared.serial_io import ReconnectingSerial
@@ -38,11 +37,10 @@ from cofuse.shared.service import (
     ZenohSettings,
     add_service_arguments,
     now_ns,
-    setup_logging,
+    run_service,
     zenoh_settings,
 )
 
-log = logging.getLogger("cofuse.ingest")
 
 SERVICE = "ingest"
 DEFAULT_BAUDRATE = 115200
@@ -88,12 +86,7 @@ def build_config(args: argparse.Namespace) -> IngestConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args.log_level)
-    try:
-        config = build_config(args)
-    except ConfigError as error:
-        return report_config_error(f"cofuse {SERVICE}", error)
-    return main(config)
+    return run_service(args, SERVICE, build_config, main)
 
 
 def main(config: IngestConfig) -> int:

@@ -18,13 +18,13 @@ import logging
 import msgspec
 import zenoh
 
-from cofuse.shared.config import ConfigError, load_site_config, report_config_error
+from cofuse.shared.config import ConfigError, load_site_config
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
     ZenohSettings,
     add_service_arguments,
-    setup_logging,
+    run_service,
     zenoh_settings,
 )
 
@@ -57,12 +57,7 @@ def build_config(args: argparse.Namespace) -> RouterConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args.log_level)
-    try:
-        config = build_config(args)
-    except ConfigError as error:
-        return report_config_error(f"cofuse {SERVICE}", error)
-    return main(config)
+    return run_service(args, SERVICE, build_config, main)
 
 
 def main(config: RouterConfig) -> int:

@@ -31,7 +31,7 @@ import msgspec
 import numpy as np
 
 from cofuse.shared import keys, mt
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, report_config_error
+from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
 from cofuse.shared.live_sim import (
     DEFAULT_PERIOD_S,
     NS,
@@ -50,7 +50,7 @@ from cofuse.shared.service import (
     ZenohSettings,
     add_service_arguments,
     now_ns,
-    setup_logging,
+    run_service,
     zenoh_settings,
 )
 
@@ -154,13 +154,12 @@ def build_config(args: argparse.Namespace) -> SimCoordinatorConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args.log_level)
-    try:
-        config = build_config(args)
-        simulators = build_simulators(config)
-    except ConfigError as error:
-        return report_config_error(f"cofuse {SERVICE}", error)
-    return main(config, simulators)
+    return run_service(args, SERVICE, build, lambda built: main(*built))
+
+
+def build(args: argparse.Namespace) -> tuple[SimCoordinatorConfig, list[BeaconSimulator]]:
+    config = build_config(args)
+    return config, build_simulators(config)
 
 
 def build_simulators(config: SimCoordinatorConfig) -> list[BeaconSimulator]:

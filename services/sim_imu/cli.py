@@ -28,7 +28,7 @@ import msgspec
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cofuse.shared.config import ConfigError, load_site_config, report_config_error
+from cofuse.shared.config import ConfigError, load_site_config
 from cofuse.shared.imu_formats import (
     Attitude,
     RawImuSample,
@@ -46,7 +46,7 @@ from cofuse.shared.service import (
     ZenohSettings,
     add_service_arguments,
     now_ns,
-    setup_logging,
+    run_service,
     zenoh_settings,
 )
 
@@ -124,12 +124,7 @@ def build(args: argparse.Namespace) -> tuple[SimImuConfig, AttitudeWalk]:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args.log_level)
-    try:
-        config, walk = build(args)
-    except ConfigError as error:
-        return report_config_error(f"cofuse {SERVICE}", error)
-    return main(config, walk)
+    return run_service(args, SERVICE, build, lambda built: main(*built))
 
 
 class Wt901Output:
