@@ -98,8 +98,9 @@ class ZenohSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         return config
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    """`--connect`, `--listen`, `--mode`, `--config`: how this process joins the Zenoh network."""
+def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_mode: Mode | None = None) -> None:
+    """`--connect`, `--listen`, `--mode`, `--config`: how this process joins the Zenoh network.
+    `default_mode` None means client unless the --config file says otherwise."""
     group = parser.add_argument_group("Zenoh network")
     group.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
                        help=f"Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
@@ -107,8 +108,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--listen", metavar="ENDPOINT", action="append", default=[],
                        help="Zenoh endpoint to listen on (repeatable; a router with none listens "
                             f"on {DEFAULT_ROUTER})")
-    group.add_argument("--mode", choices=["client", "peer", "router"], default=None,
-                       help="Zenoh session mode (default: client, or the mode of --config)")
+    group.add_argument("--mode", choices=["client", "peer", "router"], default=default_mode,
+                       help=f"Zenoh session mode (default: {default_mode or 'client, or the mode of --config'})")
     group.add_argument("--config", metavar="FILE", default=None,
                        help="Zenoh json5 configuration file used as the base (TLS, access "
                             "control, ...); the options above override it")
@@ -123,7 +124,8 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     return zenoh_settings(args).to_config()
 
 
-def add_service_arguments(parser: argparse.ArgumentParser, *, site_config: bool = True) -> None:
+def add_service_arguments(parser: argparse.ArgumentParser, *, site_config: bool = True,
+                          default_mode: Mode | None = None) -> None:
     """The options every service has: Zenoh, `--site-config`, `--health-period`, `--log-level`."""
     if site_config:
         parser.add_argument("--site-config", metavar="FILE", default="configs/site.toml",
@@ -136,7 +138,7 @@ def add_service_arguments(parser: argparse.ArgumentParser, *, site_config: bool 
     parser.add_argument("--log-level", default="info",
                         choices=["debug", "info", "warning", "error"],
                         help="logging threshold on stderr (default: %(default)s)")
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, default_mode=default_mode)
 
 
 def run_service(args: argparse.Namespace, service: str, build: Callable[[argparse.Namespace], T],

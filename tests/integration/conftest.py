@@ -83,10 +83,10 @@ class Service:
         except subprocess.TimeoutExpired:
             return None
 
-    def stop(self, timeout: float = 5.0) -> tuple[int | None, float]:
-        """SIGTERM; (exit code or None, seconds until it exited)."""
+    def stop(self, timeout: float = 5.0, signum: int = signal.SIGTERM) -> tuple[int | None, float]:
+        """Send `signum` (SIGTERM; SIGINT is Ctrl-C); (exit code or None, seconds to exit)."""
         started = time.monotonic()
-        self.process.send_signal(signal.SIGTERM)
+        self.process.send_signal(signum)
         code = self.wait(timeout)
         return code, time.monotonic() - started
 

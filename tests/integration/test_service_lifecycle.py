@@ -4,6 +4,7 @@ SIGTERM exits 0 within 2 s; the simulators drive ingest and attitude end to end.
 from __future__ import annotations
 
 import math
+import signal
 import time
 from pathlib import Path
 
@@ -98,11 +99,12 @@ def test_sigterm_stops_every_service_within_2_s(router, session, launch, tmp_pat
     assert code == 0 and seconds < 2.0, f"router: exit {code} after {seconds:.2f} s"
 
 
-def test_service_waiting_for_an_absent_router_stops_on_sigterm(launch, tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "Ctrl-C"])
+def test_service_waiting_for_an_absent_router_stops_on_a_signal(launch, tmp_path, signum):
     service = launch("attitude", "--node", "mn1a", "--port", "loop://", "--site-config",
                      SITE_FILE, "--connect", "tcp/127.0.0.1:9")
     assert service.wait(1.5) is None, service.output()
-    code, seconds = service.stop()
+    code, seconds = service.stop(signum=signum)
     assert code == 0 and seconds < 2.0
 
 
