@@ -153,23 +153,36 @@ class StudyResult:
         return [result.row for result in self.results]
 
 
-def filter_path_loss_models(names: tuple[str, ...], truth: PathLossModel,
-                            seed: np.random.SeedSequence) -> dict[str, PathLossModel]:
-    """The filter's path-loss model for each column name.
+@dataclass(frozen=True)
+class FilterModel:
+    """A filter's path-loss model and the link length it was fitted for (None: any length).
+
+    A reading weaker than the model's mean RSS at ``max_range`` is outside what the model knows
+    and is not used.
+    """
+
+    path_loss: PathLossModel
+    max_range: float | None = None
+
+
+def filter_models(names: tuple[str, ...], truth: PathLossModel,
+                  seed: np.random.SeedSequence) -> dict[str, FilterModel]:
+    """The filter's model for each column name.
 
     `fitted` and `log8.1` come from one calibration campaign drawn from the truth (the same
     readings; log8.1 keeps those within 8.1 m), so selecting columns does not change any of them.
+    log8.1 is only valid within 8.1 m, the range it was fitted on, and says so.
     """
-    models: dict[str, PathLossModel] = {}
+    models: dict[str, FilterModel] = {}
     for name in names:
         if name == "log":
-            models[name] = PAPER_LOG
+            models[name] = FilterModel(PAPER_LOG)
         elif name == "ieee":
-            models[name] = PAPER_IEEE
+            models[name] = FilterModel(PAPER_IEEE)
         else:
             rng = np.random.default_rng(seed)
             max_range = LOG81_MAX_RANGE_M if name == "log8.1" else None
-            models[name] = calibration_fit(truth, rng, max_range=max_range)
+            models[name] = FilterModel(calibration_fit(truth, rng, max_range=max_range), max_range)
     return models
 
 
@@ -177,27 +190,35 @@ def initial_covariance(D: int, position_std: float, velocity_std: float) -> np.n
     return np.diag([position_std**2] * D + [velocity_std**2] * D)
 
 
-def track(simulation: Simulation, path_loss: PathLossModel, settings: FilterSettings,
+def track(simulation: Simulation, model: FilterModel, settings: FilterSettings,
           x0: np.ndarray, P0: np.ndarray, constrain: bool = True,
           progress: tqdm | None = None) -> tuple[np.ndarray, float]:
     """Run the batched EKF over every run of ``simulation`` at once.
 
     The prior x̂₀ ~ N(x₀, P0) is the estimate before the first readings; each sample is then
     predict (over the time since the previous sample) and update, and with ``constrain`` the
-    position estimate is projected into the scenario's box. Returns the host-position error (R, T)
-    after each update and the share of readings the robust update rejected.
+    position estimate is projected into the scenario's box. A model with a fitted range uses only
+    the readings it places within that range (RSS at or above its mean RSS at ``max_range``), as
+    the paper meant its 8.1 m model to be used; selecting on the predicted distance instead was
+    tried and is worse: a track that drifts then ignores the very links that would pull it back.
+    Returns the host-position error (R, T) after each update and the share of readings the robust
+    update rejected.
     """
     D = simulation.scenario.D
     K = simulation.runs
-    measurement = RssMeasurementModel(simulation.scenario.rn_positions, path_loss, None, None)
+    rn_positions = simulation.scenario.rn_positions
+    measurement = RssMeasurementModel(rn_positions, model.path_loss, None, None)
     engine = BatchedEngine(settings, measurement, x0, np.broadcast_to(P0, (K, *P0.shape)).copy())
     lo, hi = simulation.scenario.bounds
+    floor = -np.inf if model.max_range is None else float(model.path_loss.mean_rss(np.array(model.max_range)))
     errors = np.empty((K, len(simulation.t)))
     rejected = 0
     for k, step in enumerate(simulation.time_steps):
         engine.predict(np.full(K, step))
         offsets = np.broadcast_to(simulation.offsets_world[k], (K, *simulation.offsets_world.shape[1:]))
-        report = engine.update(simulation.rss[:, k], offsets)
+        z = simulation.rss[:, k]
+        z = np.where(z >= floor, z, np.nan) if model.max_range is not None else z
+        report = engine.update(z, offsets)
         rejected += int(np.sum(report.rejected))
         if constrain:
             np.clip(engine.x[:, :D], lo, hi, out=engine.x[:, :D])
@@ -215,7 +236,7 @@ def run_study(config: MonteCarloConfig) -> StudyResult:
                          f"cannot run with {max(config.nodes)}")
     truth = TRUTH_MODELS[config.truth]
     calibration_seed, simulation_seed, initial_seed = np.random.SeedSequence(config.seed).spawn(3)
-    models = filter_path_loss_models(config.filter_models, truth, calibration_seed)
+    models = filter_models(config.filter_models, truth, calibration_seed)
 
     # (nlos share, robust kind) variants: the study's own, plus the clean reference under NLOS.
     variants = [(config.nlos, kind) for kind in config.robust]
@@ -244,8 +265,8 @@ def run_study(config: MonteCarloConfig) -> StudyResult:
             for nlos, kind in variants:
                 simulation = simulations[nlos].first_nodes(nodes)
                 settings = FilterSettings(D=D, q=config.q, robust=RobustUpdate(kind=kind))
-                for name, path_loss in models.items():
-                    errors, rejected = track(simulation, path_loss, settings, x0, P0, config.constrain, progress)
+                for name, model in models.items():
+                    errors, rejected = track(simulation, model, settings, x0, P0, config.constrain, progress)
                     rmse = float(np.sqrt(np.mean(errors**2)))
                     row = MonteCarloRow(
                         scenario=scenario.name, nodes=nodes, truth=config.truth, filter_model=name,

@@ -12,6 +12,7 @@ import pytest
 
 from cofuse.services.montecarlo import cli
 from cofuse.services.montecarlo.study import MonteCarloConfig, format_tables, run_study, write_json
+from cofuse.shared.pathloss import PAPER_LOG
 
 REPO = Path(__file__).resolve().parents[2]
 COFUSE = Path(sys.executable).with_name("cofuse")
@@ -101,3 +102,36 @@ def test_command_line_rejects_an_unknown_filter_model(tmp_path):
         capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert completed.returncode == 2
     assert "expected 'all' or a comma-separated list" in completed.stderr
+
+
+def _small_track_inputs():
+    from cofuse.shared.scenarios import load_scenario
+    from cofuse.shared.simulate import simulate
+    from cofuse.services.montecarlo.study import initial_covariance
+    simulation = simulate(load_scenario("paper-2d"), truth=PAPER_LOG, period=0.5, runs=4,
+                          rng=np.random.default_rng(0), nodes=2, duration=5.0)
+    P0 = initial_covariance(2, 1.0, 0.5)
+    x0 = np.random.default_rng(1).multivariate_normal(simulation.truth_states[0], P0, size=4)
+    return simulation, x0, P0
+
+
+def test_a_model_with_a_fitted_range_ignores_readings_it_places_beyond_it():
+    from cofuse.services.montecarlo.study import FilterModel, track
+    from cofuse.shared.ekf import FilterSettings
+    simulation, x0, P0 = _small_track_inputs()
+    # Within 0.05 m of an RN no reading of this walk reaches: the filter only coasts on its prior.
+    errors, _ = track(simulation, FilterModel(PAPER_LOG, max_range=0.05), FilterSettings(D=2), x0, P0, constrain=False)
+    coasting = x0[:, None, :2] + simulation.t[None, :, None] * x0[:, None, 2:]
+    np.testing.assert_allclose(errors, np.linalg.norm(coasting - simulation.host_positions, axis=2), atol=1e-12)
+    heard, _ = track(simulation, FilterModel(PAPER_LOG), FilterSettings(D=2), x0, P0, constrain=False)
+    assert heard[:, -1].mean() < errors[:, -1].mean()
+
+
+def test_the_constraint_keeps_the_track_inside_the_space():
+    from cofuse.services.montecarlo.study import FilterModel, track
+    from cofuse.shared.ekf import FilterSettings
+    simulation, x0, P0 = _small_track_inputs()
+    x0[:, :2] = [-3.0, 7.0]  # outside the 32 x 5 m corridor
+    errors, _ = track(simulation, FilterModel(PAPER_LOG, max_range=0.05), FilterSettings(D=2), x0, P0, constrain=True)
+    # With no reading used the estimate is the clipped coasting prior, never outside the box.
+    assert errors[:, 0] == pytest.approx(np.linalg.norm(np.array([0.0, 5.0]) - simulation.host_positions[0], axis=0))
