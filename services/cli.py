@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "attitude": ("cofuse.services.attitude.cli", "read one mobile node's IMU (WT901 or raw lines), publish its attitude"),
     "sim-coordinator": ("cofuse.services.sim_coordinator.cli", "simulated coordinator: real MT frames from a scenario into a pty or socket, plus ground truth"),
     "sim-imu": ("cofuse.services.sim_imu.cli", "simulated IMU: WT901 packets or raw IMU lines from a scenario into a pty or socket"),
+    "calibrate": ("cofuse.services.calibrate.cli", "fit the path-loss model from RSS at known distances, serve it to every fuser"),
+    "fuse": ("cofuse.services.fuse.cli", "cooperative EKF of the formations: RSS batches and attitude in, estimates out"),
 }
 
 EXIT_USAGE = 2

@@ -1,0 +1,255 @@
+"""Cooperative EKF of a site's formations: RSS batches and attitude in, fused positions out.
+
+Subscribes to the RSS batches of its formations (cofuse/{site}/rss/{formation}/*), their nodes'
+attitude (cofuse/{site}/attitude/{formation}/*) and the calibration model
+(cofuse/{site}/calibration/model, queried at start so that a fuser started long after
+`cofuse calibrate` has the current model at once). It groups each formation's batches into beacon
+rounds, takes each node's attitude nearest in time (within --max-attitude-age, else the estimate
+is flagged `attitude_stale`), advances the track by the time between rounds' timestamps, fuses
+the round with the batched EKF and publishes one Estimate on cofuse/{site}/estimate/{formation}
+per round. Batches of a round already fused, or older than the formation's last update, are
+dropped and counted; so are malformed payloads, which never reach the filter. Until a model is
+known (from `cofuse calibrate`, or --model FILE) batches are counted as `no_model_yet` and dropped.
+
+Filter settings come from --service-config FILE (TOML: q, robust, huber_k, gate_probability,
+max_attitude_age, epoch_timeout; unknown keys are an error), each overridden by its flag.
+Health counters go to cofuse/{site}/health/fuse/{instance}.
+
+examples:
+  cofuse fuse --site-config configs/site.toml
+  cofuse fuse --formation cart1 --formation cart2 --instance east --robust gate
+  cofuse fuse --model calibration.json        # pin a model fitted by `cofuse calibrate-offline`
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import time
+from pathlib import Path
+
+import msgspec
+
+from cofuse.services.fuse.current_model import CurrentModel
+from cofuse.services.fuse.settings import FuseSettings, load_settings
+from cofuse.shared import keys
+from cofuse.shared.config import (
+    ConfigError,
+    Formation,
+    SiteConfig,
+    load_site_config,
+    report_config_error,
+)
+from cofuse.shared.messages import PathLossModelMsg, encode
+from cofuse.shared.recording import RecordingError, load_model
+from cofuse.shared.service import (
+    Counters,
+    ServiceRuntime,
+    ZenohSettings,
+    add_service_arguments,
+    offer,
+    setup_logging,
+    zenoh_settings,
+)
+
+log = logging.getLogger("cofuse.fuse")
+
+SERVICE = "fuse"
+INBOX_CAPACITY = 10_000  # 10 s of 10 Hz beacons from 50 two-node formations
+POLL_S = 0.02  # the longest the loop sleeps: bounds the idle-flush and shutdown latency
+MODEL_QUERY_TIMEOUT_S = 2.0
+MODEL_RETRY_S = 1.0  # while no model is known, ask again this often (a calibration service
+# started later publishes on its own, but a put racing the fuser's subscription can be missed)
+
+COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "attitude_stale",
+            "dropped_late", "malformed", "no_model_yet")
+
+# Inbox item kinds.
+RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
+
+
+class FuseConfig(msgspec.Struct, frozen=True):
+    zenoh: ZenohSettings
+    site: SiteConfig
+    formations: tuple[str, ...]
+    """Formations this fuser runs (all of the site's when every one is listed)."""
+    settings: FuseSettings
+    model: PathLossModelMsg | None
+    """A pinned model (--model FILE); None follows the calibration service."""
+    instance: str = "main"
+    health_period: float = 2.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--formation", metavar="NAME", action="append", default=[],
+                        help="run this formation of the site file (repeatable; default: all). "
+                             "Split a large site over several fusers with distinct --instance")
+    parser.add_argument("--model", metavar="FILE", type=Path, default=None,
+                        help="use this path-loss model (JSON, as `cofuse calibrate-offline` "
+                             "writes and `cofuse calibrate --state` keeps) and ignore the "
+                             "calibration service's")
+    parser.add_argument("--service-config", metavar="FILE", type=Path, default=None,
+                        help="TOML file of filter settings (q, robust, huber_k, gate_probability, "
+                             "max_attitude_age, epoch_timeout); flags below override it")
+    parser.add_argument("--q", type=float, default=None, metavar="M2/S3",
+                        help="white-noise acceleration intensity of the constant-velocity motion "
+                             "model (default 0.05, for people walking at about 0.5 m/s)")
+    parser.add_argument("--robust", choices=("none", "huber", "gate"), default=None,
+                        help="update: none (plain EKF), huber (IRLS re-weighting of outlying "
+                             "readings) or gate (χ² NIS gate drops them); default huber")
+    parser.add_argument("--max-attitude-age", type=float, default=None, metavar="S",
+                        help="an attitude sample further than S seconds from a round is stale: "
+                             "the last known one is used and the estimate flagged (default 0.5)")
+    parser.add_argument("--epoch-timeout", type=float, default=None, metavar="S",
+                        help="fuse an incomplete round after S seconds without a batch of its "
+                             "formation (default 0.25)")
+    parser.add_argument("--instance", default="main",
+                        help="name of this fuser in its liveliness token and health key "
+                             "(default: %(default)s)")
+    add_service_arguments(parser)
+
+
+def build_config(args: argparse.Namespace) -> FuseConfig:
+    site = load_site_config(args.site_config)
+    known = [f.name for f in site.formations]
+    unknown = [name for name in args.formation if name not in known]
+    if unknown:
+        raise ConfigError(f"{args.site_config}: --formation {unknown[0]!r} is not in "
+                          f"`$.formations` (known: {', '.join(known) or 'none'})")
+    formations = tuple(dict.fromkeys(args.formation)) or tuple(known)
+    if not formations:
+        raise ConfigError(f"{args.site_config}: `$.formations` is empty: nothing to fuse")
+    settings = load_settings(args.service_config, {
+        "q": args.q, "robust": args.robust, "max_attitude_age": args.max_attitude_age,
+        "epoch_timeout": args.epoch_timeout})
+    model = None
+    if args.model is not None:
+        try:
+            model = load_model(args.model)
+        except RecordingError as exc:
+            raise ConfigError(str(exc)) from None
+    try:
+        keys.check_chunk(args.instance, "--instance")
+    except keys.KeyExprError as exc:
+        raise ConfigError(str(exc)) from None
+    return FuseConfig(zenoh=zenoh_settings(args), site=site, formations=formations,
+                      settings=settings, model=model, instance=args.instance,
+                      health_period=args.health_period)
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.log_level)
+    try:
+        config = build_config(args)
+    except ConfigError as error:
+        return report_config_error(f"cofuse {SERVICE}", error)
+    return main(config)
+
+
+def _describe(model: PathLossModelMsg) -> str:
+    return (f"{model.kind} A={model.A:.2f} dBm n={model.n:.3f} sigma={model.sigma:.2f} dB "
+            f"from {model.n_samples} samples")
+
+
+def _next(inbox: queue.Queue) -> tuple[str, object] | None:
+    try:
+        return inbox.get(timeout=POLL_S)
+    except queue.Empty:
+        return None
+
+
+def main(config: FuseConfig) -> int:
+    site = config.site
+    formations: list[Formation] = [site.formation_by_name[name] for name in config.formations]
+    every_formation = len(formations) == len(site.formations)
+    counters = Counters(COUNTERS)
+    current = CurrentModel(counters, config.model)
+    with ServiceRuntime(config.zenoh, site.site, SERVICE, config.instance, counters,
+                        health_period=config.health_period) as runtime:
+        if runtime.session is None:
+            return 0
+        session = runtime.session
+        inbox: queue.Queue = queue.Queue(maxsize=INBOX_CAPACITY)
+
+        def enqueue(kind: str):
+            return lambda item: offer(inbox, (kind, item), counters)
+
+        chunks = [keys.ANY] if every_formation else [f.name for f in formations]
+        for chunk in chunks:
+            session.declare_subscriber(keys.rss(site.site, chunk), enqueue(RSS))
+            session.declare_subscriber(keys.attitude(site.site, chunk), enqueue(ATTITUDE))
+        model_key = keys.calibration_model(site.site)
+        if current.model is None:
+            session.declare_subscriber(model_key, enqueue(MODEL))
+        publishers = {f.name: session.declare_publisher(keys.estimate(site.site, f.name))
+                      for f in formations}
+
+        def ask_for_model() -> None:
+            session.get(model_key, enqueue(MODEL_REPLY), timeout=MODEL_QUERY_TIMEOUT_S)
+
+        def take_model(kind: str, item: object) -> PathLossModelMsg | None:
+            if kind == MODEL_REPLY:
+                item = item.ok  # a Reply: its sample, or None for an error reply
+                if item is None:
+                    counters.drop("model_query_errors", "the calibration service answered with "
+                                                        "an error")
+                    return None
+            model = current.offer(item.payload)
+            if model is not None:
+                log.info("using the calibration service's model: %s", _describe(model))
+                runtime.publish_health()  # let observers see the model arrive at once
+            return model
+
+        # Phase 1: join the network and take the current model. The filter's modules (scipy,
+        # filterpy) take over a second to import on a 2-core gateway PC, so they are loaded only
+        # once the model is known: a fuser started late still has the model within a second.
+        next_query = 0.0
+        while current.model is None and not runtime.stopping:
+            if time.monotonic() >= next_query:
+                ask_for_model()
+                next_query = time.monotonic() + MODEL_RETRY_S
+            item = _next(inbox)
+            if item is not None:
+                kind, value = item
+                if kind in (MODEL, MODEL_REPLY):
+                    take_model(kind, value)
+                elif kind == RSS:
+                    counters.add("batches")
+                    counters.drop("no_model_yet", "no path-loss model yet: start `cofuse "
+                                                  "calibrate` or give --model FILE")
+                else:
+                    counters.add("attitude_samples")
+            runtime.tick()
+        if runtime.stopping:
+            return 0
+        if current.pinned:
+            log.info("using the model of %s: %s", config.model, _describe(current.model))
+
+        from cofuse.services.fuse.fusion import Fuser  # the numerical stack, see phase 1
+
+        fuser = Fuser(site, formations, config.settings, current.model, counters)
+        log.info("fusing %s", ", ".join(config.formations))
+
+        def publish(estimates) -> None:
+            for estimate in estimates:
+                publishers[estimate.formation].put(encode(estimate))
+                counters.add("estimates")
+
+        # Phase 2: fuse.
+        while not runtime.stopping:
+            item = _next(inbox)
+            now = time.monotonic()
+            if item is not None:
+                kind, value = item
+                if kind == RSS:
+                    publish(fuser.rss(value.payload, now))
+                elif kind == ATTITUDE:
+                    fuser.attitude_sample(value.payload)
+                else:
+                    model = take_model(kind, value)
+                    if model is not None:
+                        fuser.set_model(model)
+            publish(fuser.flush_idle(now))
+            runtime.tick()
+    return 0

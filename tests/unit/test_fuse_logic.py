@@ -1,0 +1,272 @@
+"""The fuser's logic without Zenoh: payload bytes in, Estimates out (services/fuse)."""
+
+import argparse
+
+import msgspec
+import numpy as np
+import pytest
+
+from cofuse.services.fuse import cli
+from cofuse.services.fuse.current_model import CurrentModel
+from cofuse.services.fuse.fusion import Fuser
+from cofuse.services.fuse.settings import FuseSettings, load_settings
+from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
+from cofuse.shared.messages import AttitudeSample, PathLossModelMsg, RssBatch, encode
+from cofuse.shared.pathloss import PAPER_LOG
+from cofuse.shared.recording import format_model
+from cofuse.shared.service import Counters
+
+SITE = load_site_config("configs/site.toml")
+RN = [rn.name for rn in SITE.reference_nodes]
+RN_POSITIONS = np.array([rn.position for rn in SITE.reference_nodes])
+CART = SITE.formation_by_name["cart1"]
+T0 = 1_800_000_000_000_000_000
+PERIOD = 100_000_000
+
+
+def model(A=PAPER_LOG.A, fitted_at_ns=1, **fields) -> PathLossModelMsg:
+    return PathLossModelMsg(t_ns=fitted_at_ns, kind="log", A=A, n=PAPER_LOG.n,
+                            sigma=PAPER_LOG.sigma, n_samples=100, residual_sigma=PAPER_LOG.sigma,
+                            fitted_at_ns=fitted_at_ns, **fields)
+
+
+def beacon(node: str, seq: int, host: np.ndarray, yaw: float = 0.0, t_ns: int | None = None,
+           path_loss=PAPER_LOG) -> bytes:
+    """The noiseless RssBatch of `node` of cart1 with the host at `host`, carrier heading yaw."""
+    i = CART.nodes.index(node)
+    c, s = np.cos(yaw), np.sin(yaw)
+    offset = np.array([[c, -s], [s, c]]) @ np.array(CART.body_offsets[i])
+    rss = path_loss.mean_rss(np.linalg.norm(RN_POSITIONS - (host + offset), axis=1))
+    return encode(RssBatch(t_ns=T0 + seq * PERIOD if t_ns is None else t_ns, gateway="gw0",
+                           formation="cart1", node=node, beacon_seq=seq, rn=RN,
+                           rss_dbm=rss.tolist()))
+
+
+def attitude(node: str, t_ns: int, yaw: float) -> bytes:
+    return encode(AttitudeSample(t_ns=t_ns, formation="cart1", node=node, roll=0.0, pitch=0.0,
+                                 yaw=yaw))
+
+
+def make_fuser(settings: FuseSettings = FuseSettings(), site: SiteConfig = SITE,
+               formations=None) -> tuple[Fuser, Counters]:
+    counters = Counters(cli.COUNTERS)
+    chosen = [site.formation_by_name["cart1"]] if formations is None else formations
+    return Fuser(site, chosen, settings, model(), counters), counters
+
+
+def round_of(fuser: Fuser, seq: int, host, now: float = 0.0, yaw: float = 0.0):
+    estimates = []
+    for node in CART.nodes:
+        estimates += fuser.rss(beacon(node, seq, np.asarray(host), yaw), now)
+    return estimates
+
+
+def test_a_round_is_fused_once_every_node_reported():
+    fuser, counters = make_fuser()
+    assert fuser.rss(beacon("mn1a", 0, np.array([4.0, 3.0])), 0.0) == []
+    [estimate] = fuser.rss(beacon("mn1b", 0, np.array([4.0, 3.0])), 0.0)
+    assert estimate.formation == "cart1" and estimate.t_ns == T0
+    assert estimate.node == ["mn1a", "mn1b"]
+    assert estimate.readings_used == 2 * len(RN)
+    assert estimate.covariance_dim == 4 and len(estimate.covariance) == 16
+    assert counters["batches"] == 2 and counters["epochs"] == 1
+
+
+def test_noiseless_rounds_converge_on_the_carrier():
+    fuser, _ = make_fuser()
+    host = np.array([4.0, 3.0])
+    for seq in range(30):
+        [estimate] = round_of(fuser, seq, host)
+    assert np.linalg.norm(np.subtract(estimate.position, host)) < 0.05
+    np.testing.assert_allclose(estimate.node_position[1], host + [0.0, -0.5], atol=0.05)
+
+
+def test_without_attitude_the_estimate_is_flagged_stale_and_counted():
+    fuser, counters = make_fuser()
+    [estimate] = round_of(fuser, 0, [4.0, 3.0])
+    assert estimate.attitude_stale and estimate.attitude_age_ns == -1
+    assert counters["attitude_stale"] == 1
+
+
+def test_fresh_attitude_is_used_and_an_old_one_is_stale():
+    fuser, counters = make_fuser(FuseSettings(max_attitude_age=0.2))
+    fuser.attitude_sample(attitude("mn1a", T0 - 50_000_000, np.pi / 2))
+    [estimate] = round_of(fuser, 0, [4.0, 3.0], yaw=np.pi / 2)
+    assert not estimate.attitude_stale and estimate.attitude_age_ns == 50_000_000
+    # Yaw +90° turns mn1b's body offset (0, -0.5) into (0.5, 0) in the site frame.
+    np.testing.assert_allclose(np.subtract(estimate.node_position[1], estimate.position),
+                               [0.5, 0.0], atol=1e-9)
+    # 0.35 s after the only sample: beyond the 0.2 s limit; the last one is reused, flagged.
+    [late] = round_of(fuser, 3, [4.0, 3.0], yaw=np.pi / 2)
+    assert late.attitude_stale
+    np.testing.assert_allclose(np.subtract(late.node_position[1], late.position), [0.5, 0.0],
+                               atol=1e-9)
+    assert counters["attitude_stale"] == 1 and counters["attitude_samples"] == 1
+
+
+def test_a_one_node_formation_is_never_stale():
+    raw = msgspec.to_builtins(SITE)
+    raw["formations"] = [{"name": "solo", "nodes": ["mn1a"], "body_offsets": [[0.0, 0.0]]}]
+    raw["mobile_nodes"] = [{"name": "mn1a", "address": 0x0211}]
+    site = msgspec.convert(raw, SiteConfig)
+    fuser, counters = make_fuser(site=site, formations=site.formations)
+    payload = msgspec.structs.replace(msgspec.msgpack.decode(beacon("mn1a", 0, np.array([4.0, 3.0])),
+                                                             type=RssBatch), formation="solo")
+    [estimate] = fuser.rss(encode(payload), 0.0)
+    assert not estimate.attitude_stale and counters["attitude_stale"] == 0
+
+
+def test_batches_of_a_round_already_fused_are_dropped_and_counted():
+    fuser, counters = make_fuser()
+    round_of(fuser, 5, [4.0, 3.0])
+    assert fuser.rss(beacon("mn1a", 4, np.array([4.0, 3.0])), 0.0) == []
+    assert fuser.rss(beacon("mn1b", 5, np.array([4.0, 3.0])), 0.0) == []
+    assert counters["dropped_late"] == 2
+
+
+def test_a_newer_round_stamped_before_the_last_update_is_dropped():
+    fuser, counters = make_fuser()
+    round_of(fuser, 5, [4.0, 3.0])
+    earlier = T0 + 4 * PERIOD  # the gateway's clock stepped back
+    for node in CART.nodes:
+        assert fuser.rss(beacon(node, 6, np.array([4.0, 3.0]), t_ns=earlier), 0.0) == []
+    assert counters["dropped_late"] == 1 and counters["epochs"] == 2
+
+
+def test_an_incomplete_round_is_fused_after_the_idle_timeout():
+    fuser, counters = make_fuser(FuseSettings(epoch_timeout=0.25))
+    assert fuser.rss(beacon("mn1a", 0, np.array([4.0, 3.0])), now=10.0) == []
+    assert fuser.flush_idle(10.2) == []
+    [estimate] = fuser.flush_idle(10.3)
+    assert estimate.readings_used == len(RN)
+    assert counters["partial_epochs"] == 1
+    assert fuser.flush_idle(11.0) == []
+
+
+def test_malformed_payloads_are_counted_and_never_reach_the_filter():
+    fuser, counters = make_fuser()
+    good = msgspec.msgpack.decode(beacon("mn1a", 0, np.array([4.0, 3.0])))
+    nan = dict(good, rss_dbm=[float("nan")] + good["rss_dbm"][1:])
+    ragged = dict(good, rn=good["rn"][:-1])
+    for payload in (b"\xc1garbage", b"", msgspec.msgpack.encode(nan),
+                    msgspec.msgpack.encode(ragged), msgspec.msgpack.encode({"t_ns": 1})):
+        assert fuser.rss(payload, 0.0) == []
+    fuser.attitude_sample(b"\x93\x01")
+    assert counters["malformed"] == 6 and counters["epochs"] == 0
+    assert len(round_of(fuser, 1, [4.0, 3.0])) == 1
+
+
+def test_batches_of_formations_it_does_not_run_are_dropped():
+    fuser, counters = make_fuser()
+    other = msgspec.structs.replace(msgspec.msgpack.decode(beacon("mn1a", 0, np.array([4.0, 3.0])),
+                                                           type=RssBatch), formation="cart2")
+    assert fuser.rss(encode(other), 0.0) == []
+    fuser.attitude_sample(encode(AttitudeSample(t_ns=T0, formation="cart2", node="mn2a",
+                                                roll=0.0, pitch=0.0, yaw=0.0)))
+    assert counters["unknown_formation"] == 2
+
+
+def test_a_newer_model_replaces_the_current_one_and_an_older_does_not():
+    counters = Counters()
+    current = CurrentModel(counters)
+    assert current.offer(encode(model(fitted_at_ns=10))) is not None
+    assert current.offer(encode(model(A=-30.0, fitted_at_ns=5))) is None
+    assert current.offer(encode(model(A=-30.0, fitted_at_ns=10))) is None
+    assert current.model.A == PAPER_LOG.A
+    assert current.offer(encode(model(A=-30.0, fitted_at_ns=11))).A == -30.0
+    assert current.offer(b"not msgpack") is None
+    assert counters["models"] == 2 and counters["models_not_newer"] == 2
+    assert counters["malformed"] == 1
+
+
+def test_a_pinned_model_ignores_the_network():
+    counters = Counters()
+    current = CurrentModel(counters, pinned=model(fitted_at_ns=1))
+    assert current.offer(encode(model(A=-30.0, fitted_at_ns=99))) is None
+    assert current.model.A == PAPER_LOG.A and counters["models_ignored"] == 1
+
+
+def test_a_model_switch_changes_the_measurement_from_the_next_update():
+    # Readings from a model 6 dB weaker than the fuser's: the host seems further from every RN.
+    weaker = type(PAPER_LOG)(A=PAPER_LOG.A - 6.0, n=PAPER_LOG.n, sigma=PAPER_LOG.sigma)
+    host = np.array([12.0, 2.5])
+    stale, _ = make_fuser()
+    switched, _ = make_fuser()
+    switched.set_model(model(A=weaker.A, fitted_at_ns=2))
+
+    def track(fuser):
+        for seq in range(40):
+            estimates = []
+            for node in CART.nodes:
+                estimates += fuser.rss(beacon(node, seq, host, path_loss=weaker), 0.0)
+        return np.array(estimates[0].position)
+
+    assert np.linalg.norm(track(switched) - host) < 0.05
+    assert np.linalg.norm(track(stale) - host) > 0.5
+
+
+def test_model_offsets_apply_per_rn():
+    # An RN whose radio reads 10 dB hot: known to the model, the track ends on the carrier;
+    # unknown, it is pulled metres towards that RN.
+    host = np.array([20.0, 2.0])
+
+    def track(rx_offsets):
+        fuser, _ = make_fuser()
+        fuser.set_model(model(fitted_at_ns=2, rx_offsets=rx_offsets))
+        for seq in range(100):
+            estimates = []
+            for node in CART.nodes:
+                batch = msgspec.msgpack.decode(beacon(node, seq, host), type=RssBatch)
+                hot = [r + 10.0 if rn == "rn05" else r for rn, r in zip(batch.rn, batch.rss_dbm)]
+                estimates += fuser.rss(encode(msgspec.structs.replace(batch, rss_dbm=hot)), 0.0)
+        return np.linalg.norm(np.subtract(estimates[0].position, host))
+
+    assert track({"rn05": 10.0}) < 0.05
+    assert track({}) > 1.0
+
+
+def test_settings_file_is_strict_and_flags_override_it(tmp_path):
+    path = tmp_path / "fuse.toml"
+    path.write_text('q = 0.1\nrobust = "gate"\n')
+    settings = load_settings(path, {"q": 0.2, "robust": None})
+    assert settings.q == 0.2 and settings.robust == "gate"
+    path.write_text("qq = 0.1\n")
+    with pytest.raises(ConfigError, match=r"fuse.toml.*qq"):
+        load_settings(path, {})
+    path.write_text('robust = "median"\n')
+    with pytest.raises(ConfigError, match=r"robust"):
+        load_settings(path, {})
+    with pytest.raises(ConfigError, match=r"--q"):
+        load_settings(None, {"q": -1.0})
+
+
+def args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def test_config_reads_a_model_file_in_the_calibration_state_format(tmp_path):
+    path = tmp_path / "model.json"
+    path.write_text(format_model(model(A=-40.0, rx_offsets={"rn01": 1.5})) + "\n")
+    config = cli.build_config(args("--model", str(path), "--formation", "cart2"))
+    assert config.model.A == -40.0 and config.model.rx_offsets == {"rn01": 1.5}
+    assert config.formations == ("cart2",)
+    assert cli.build_config(args()).formations == tuple(f.name for f in SITE.formations)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (("--formation", "cart9"), "cart9"),
+    (("--max-attitude-age", "-1"), "max_attitude_age"),
+    (("--instance", "a/b"), "--instance"),
+])
+def test_bad_options_are_config_errors(argv, message):
+    with pytest.raises(ConfigError, match=message):
+        cli.build_config(args(*argv))
+
+
+def test_a_malformed_model_file_is_a_config_error(tmp_path):
+    path = tmp_path / "model.json"
+    path.write_text('{"kind": "log", "A": -40}')
+    with pytest.raises(ConfigError, match="model.json"):
+        cli.build_config(args("--model", str(path)))
