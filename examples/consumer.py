@@ -1,0 +1,36 @@
+"""Print the fused positions of a running cofuse pipeline (schema: docs/wire.md, Estimate).
+
+Needs only a Zenoh client and a msgpack decoder, no cofuse:
+    python examples/consumer.py --connect tcp/127.0.0.1:7447 --site demo-2d
+"""
+
+import argparse
+import json
+import time
+
+import msgspec  # any msgpack decoder does: msgpack.unpackb(payload) gives the same dict
+import zenoh
+
+parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+parser.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh router endpoint")
+parser.add_argument("--site", default="demo-2d", help="site name, as in the site file")
+parser.add_argument("--duration", type=float, help="stop after this many seconds")
+args = parser.parse_args()
+
+config = zenoh.Config()
+config.insert_json5("mode", '"client"')
+config.insert_json5("connect/endpoints", json.dumps([args.connect]))
+config.insert_json5("scouting/multicast/enabled", "false")
+with zenoh.open(config) as session:
+    estimates = session.declare_subscriber(f"cofuse/{args.site}/estimate/*")  # a FIFO channel
+    stop = None if args.duration is None else time.monotonic() + args.duration
+    while stop is None or time.monotonic() < stop:
+        sample = estimates.try_recv()
+        if sample is None:
+            time.sleep(0.02)
+            continue
+        estimate = msgspec.msgpack.decode(sample.payload.to_bytes())  # a plain dict
+        nodes = " ".join(f"{name}=({', '.join(f'{c:.2f}' for c in xyz)})"
+                         for name, xyz in zip(estimate["node"], estimate["node_position"]))
+        print(f"{estimate['t_ns']} {estimate['formation']} "
+              f"host=({', '.join(f'{c:.2f}' for c in estimate['position'])}) {nodes}", flush=True)

@@ -1,0 +1,137 @@
+"""`cofuse calibrate` and `cofuse fuse` as real processes: a fuser started 10 s after the
+calibration service has its model within 1 s; a calibration service restarted without new
+samples publishes the model it had."""
+
+from __future__ import annotations
+
+import re
+import time
+
+import numpy as np
+import pytest
+
+from cofuse.shared import keys
+from cofuse.shared.config import load_site_config
+from cofuse.shared.messages import CalibrationSamples, Health, MessageError, PathLossModelMsg, decode, encode
+from cofuse.shared.pathloss import PAPER_LOG
+from cofuse.shared.recording import load_model
+
+from .conftest import SITE_FILE, Collector, poll, wait_alive
+
+pytestmark = pytest.mark.integration
+
+SITE = load_site_config(SITE_FILE)
+MODEL_KEY = keys.calibration_model(SITE.site)
+LATE_JOIN_S = 10.0  # issue 4: "a fuser started 10 s after the calibration service"
+MODEL_WITHIN_S = 1.0
+
+
+def report(rng: np.random.Generator, receiver: int, seq: int) -> bytes:
+    """RN `receiver` reporting every other RN's beacon, drawn from the paper's log model."""
+    rns = SITE.reference_nodes
+    others = [rn for k, rn in enumerate(rns) if k != receiver]
+    d = [float(np.linalg.norm(np.subtract(rn.position, rns[receiver].position))) for rn in others]
+    rss = PAPER_LOG.mean_rss(np.array(d)) + rng.normal(0.0, PAPER_LOG.sigma, len(d))
+    return encode(CalibrationSamples(t_ns=time.time_ns(), gateway="gw0", beacon_seq=seq,
+                                     tx=[rn.name for rn in others],
+                                     rx=[rns[receiver].name] * len(others), distance_m=d,
+                                     rss_dbm=np.clip(rss, -119.0, -1.0).tolist()))
+
+
+def start_calibration(launch, router, state):
+    return launch("calibrate", "--connect", router.endpoint, "--site-config", SITE_FILE,
+                  "--state", state, "--min-samples", "150", "--health-period", "0.2")
+
+
+def feed_until_fitted(session, models: Collector, timeout: float = 15.0) -> PathLossModelMsg:
+    """Publish RN↔RN reports until the service publishes a model; that model."""
+    publisher = session.declare_publisher(keys.calibration_samples(SITE.site, "gw0"))
+    rng = np.random.default_rng(11)
+    seq = iter(range(1 << 30))
+
+    def fitted():
+        k = next(seq)
+        publisher.put(report(rng, k % len(SITE.reference_nodes), k))
+        return models.snapshot()[-1] if models.snapshot() else None
+
+    model = poll(fitted, timeout)
+    publisher.undeclare()
+    assert model is not None, "the calibration service published no model"
+    return model
+
+
+def same_fit(a: PathLossModelMsg, b: PathLossModelMsg) -> bool:
+    """Equal but for the publication time."""
+    return (a.fitted_at_ns, a.A, a.n, a.sigma, a.rx_offsets, a.n_samples) == \
+        (b.fitted_at_ns, b.A, b.n, b.sigma, b.rx_offsets, b.n_samples)
+
+
+def test_a_fuser_started_10_s_after_calibration_has_the_model_within_1_s(
+        launch, router, session, tmp_path):
+    calibration_started = time.monotonic()
+    calibration = start_calibration(launch, router, tmp_path / "state.json")
+    models = Collector(session, MODEL_KEY, PathLossModelMsg)
+    assert wait_alive(session, keys.alive(SITE.site, "calibrate", "main")), calibration.output()
+    published = feed_until_fitted(session, models)
+    fitted_after = time.monotonic() - calibration_started
+    assert poll(lambda: time.monotonic() >= calibration_started + LATE_JOIN_S, LATE_JOIN_S + 1)
+
+    health = Collector(session, keys.health(SITE.site, "fuse", "main"), Health)
+    fuser_started = time.monotonic()
+    fuser = launch("fuse", "--connect", router.endpoint, "--site-config", SITE_FILE,
+                   "--health-period", "5")
+    has_model = health.wait_for(
+        lambda messages: any(m.counters.get("models", 0) >= 1 for m in messages), timeout=10)
+    latency = time.monotonic() - fuser_started
+    assert has_model, fuser.output()
+    # The fuser's own log: when it joined the network and when it took the model.
+    log = fuser.output()
+    stamps = {name: re.search(rf"(\d\d):(\d\d):(\d\d),(\d{{3}}) \S+ INFO {pattern}", log)
+              for name, pattern in (("joined", r"fuse/main joined"), ("model", r"using the"))}
+    joined_to_model = float("nan")
+    if all(stamps.values()):
+        seconds = {name: int(m[1]) * 3600 + int(m[2]) * 60 + int(m[3]) + int(m[4]) / 1000
+                   for name, m in stamps.items()}
+        joined_to_model = seconds["model"] - seconds["joined"]
+    print(f"\nmodel fitted {fitted_after:.2f} s after the calibration service started; fuser "
+          f"started {fuser_started - calibration_started:.2f} s after it; model in the fuser "
+          f"{latency:.3f} s after its start ({joined_to_model:.3f} s after it joined)")
+    assert latency < MODEL_WITHIN_S
+    assert f"A={published.A:.2f} dBm n={published.n:.3f}" in log
+    code, seconds = fuser.stop()
+    assert code == 0 and seconds < 2.0, (code, seconds, fuser.output())
+
+
+def test_a_restarted_calibration_service_publishes_the_model_it_had(
+        launch, router, session, tmp_path):
+    state = tmp_path / "state.json"
+    first = start_calibration(launch, router, state)
+    models = Collector(session, MODEL_KEY, PathLossModelMsg)
+    assert wait_alive(session, keys.alive(SITE.site, "calibrate", "main")), first.output()
+    had = feed_until_fitted(session, models)
+    assert had.A == pytest.approx(PAPER_LOG.A, abs=2.0)
+    assert had.n == pytest.approx(PAPER_LOG.n, abs=0.3)
+    code, seconds = first.stop()
+    assert code == 0 and seconds < 2.0, (code, seconds, first.output())
+    # The newest fit is the one on disk, in the model-file format.
+    assert poll(lambda: state.exists() and same_fit(load_model(state), models.snapshot()[-1]), 2)
+    kept = models.snapshot()[-1]
+
+    after_restart = Collector(session, MODEL_KEY, PathLossModelMsg)
+    second = start_calibration(launch, router, state)
+    assert after_restart.wait_for(lambda m: m, timeout=15), second.output()
+    assert same_fit(after_restart.snapshot()[0], kept)
+
+    # And a late joiner's query gets it too, from any Zenoh client.
+    def queried():
+        replies = [r.ok for r in session.get(MODEL_KEY, timeout=1.0) if r.ok is not None]
+        try:
+            return [decode(PathLossModelMsg, sample.payload) for sample in replies]
+        except MessageError:
+            return None
+
+    answers = poll(queried, timeout=5)
+    assert answers and same_fit(answers[0], kept)
+    code, seconds = second.stop()
+    assert code == 0 and seconds < 2.0, (code, seconds, second.output())
+    assert "publishing the model saved in" in second.output()

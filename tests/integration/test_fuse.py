@@ -1,0 +1,182 @@
+"""`cofuse fuse` as a real process on a real router: simulated RSS batches and attitude in,
+estimates out; malformed payloads counted without harm; SIGTERM exits 0 within 2 s."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+import zenoh
+
+from cofuse.shared import keys
+from cofuse.shared.config import load_site_config
+from cofuse.shared.live_sim import site_scenario
+from cofuse.shared.messages import AttitudeSample, Estimate, PathLossModelMsg, RssBatch, encode
+from cofuse.shared.pathloss import PAPER_LOG
+from cofuse.shared.recording import format_model
+from cofuse.shared.scenarios import load_scenario
+from cofuse.shared.service import now_ns
+from cofuse.shared.simulate import Simulation, simulate
+
+from .conftest import SITE_FILE, Collector, poll, wait_alive, wait_health
+
+pytestmark = pytest.mark.integration
+
+SITE = load_site_config(SITE_FILE)
+FORMATION = SITE.formation_by_name["cart1"]
+RN_NAMES = [rn.name for rn in SITE.reference_nodes]
+PERIOD_S = 0.1
+WARM_UP_S = 3.0  # issue 4 scores the error after the first 3 s
+
+
+def write_model(path: Path, model=PAPER_LOG) -> Path:
+    """A model file (the format `cofuse calibrate` keeps and `cofuse fuse --model` reads)."""
+    path.write_text(format_model(PathLossModelMsg(
+        t_ns=1, kind="log", A=model.A, n=model.n, sigma=model.sigma, n_samples=1000,
+        residual_sigma=model.sigma, fitted_at_ns=1)) + "\n")
+    return path
+
+
+@dataclass
+class SimulatedFeed:
+    """cart1 walking paper-2d in the demo site, as the RSS batches and attitude samples that
+    `cofuse ingest` and `cofuse attitude` would publish, stamped from `t0_ns`."""
+
+    simulation: Simulation
+    t0_ns: int
+
+    @classmethod
+    def walk(cls, seconds: float, seed: int = 7) -> SimulatedFeed:
+        scenario = site_scenario(load_scenario("paper-2d"), SITE, FORMATION)
+        simulation = simulate(scenario, truth=PAPER_LOG, period=PERIOD_S, runs=1,
+                              rng=np.random.default_rng(seed), nodes=len(FORMATION.nodes),
+                              duration=seconds)
+        return cls(simulation, now_ns())
+
+    @property
+    def rounds(self) -> int:
+        return len(self.simulation.t)
+
+    def t_ns(self, k: int) -> int:
+        return self.t0_ns + round(self.simulation.t[k] * 1e9)
+
+    def messages(self, k: int) -> list[tuple[str, bytes]]:
+        """(key, payload) of round k: each node's attitude, then each node's RSS batch."""
+        t_ns, N = self.t_ns(k), len(RN_NAMES)
+        roll, pitch, yaw = self.simulation.attitude[k].tolist()
+        out = [(keys.attitude(SITE.site, FORMATION.name, node),
+                encode(AttitudeSample(t_ns=t_ns, formation=FORMATION.name, node=node, roll=roll,
+                                      pitch=pitch, yaw=yaw)))
+               for node in FORMATION.nodes]
+        for i, node in enumerate(FORMATION.nodes):
+            rss = self.simulation.rss[0, k, i * N:(i + 1) * N]
+            heard = np.isfinite(rss)
+            out.append((keys.rss(SITE.site, FORMATION.name, "gw0"),
+                        encode(RssBatch(t_ns=t_ns, gateway="gw0", formation=FORMATION.name,
+                                        node=node, beacon_seq=k,
+                                        rn=[n for n, h in zip(RN_NAMES, heard) if h],
+                                        rss_dbm=rss[heard].tolist()))))
+        return out
+
+    def errors(self, estimates: list[Estimate]) -> np.ndarray:
+        """Host position error of each estimate after the warm-up, by its round's time."""
+        index = {self.t_ns(k): k for k in range(self.rounds)}
+        D = SITE.dim
+        return np.array([np.linalg.norm(np.subtract(e.position,
+                                                    self.simulation.truth_states[index[e.t_ns], :D]))
+                         for e in estimates if self.simulation.t[index[e.t_ns]] >= WARM_UP_S])
+
+
+class Publisher:
+    """Puts payloads on any key; blocking congestion control so that a burst loses nothing."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._next = time.monotonic()
+
+    def pace(self, seconds: float) -> None:
+        """Return `seconds` after the previous call (keeps a feed at a steady rate)."""
+        self._next = max(self._next + seconds, time.monotonic())
+        while time.monotonic() < self._next:
+            time.sleep(self._next - time.monotonic())
+
+    def put(self, key: str, payload: bytes) -> None:
+        if key not in self._publishers:
+            self._publishers[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._publishers[key].put(payload)
+
+
+def start_fuser(launch, router, model_file: Path, *extra: str):
+    fuser = launch("fuse", "--connect", router.endpoint, "--site-config", SITE_FILE,
+                   "--model", model_file, "--formation", FORMATION.name, "--health-period", "0.2",
+                   *extra)
+    return fuser
+
+
+def test_fuser_tracks_a_simulated_formation_and_shrugs_off_malformed_payloads(
+        launch, router, session, tmp_path):
+    fuser = start_fuser(launch, router, write_model(tmp_path / "model.json"))
+    estimates = Collector(session, keys.estimate(SITE.site, FORMATION.name), Estimate)
+    assert wait_alive(session, keys.alive(SITE.site, "fuse", "main")), fuser.output()
+    # Its subscriptions follow its token within milliseconds; the filter modules take longer.
+    assert wait_health(session, SITE.site, "fuse", "main", lambda c: True, timeout=15)
+
+    feed = SimulatedFeed.walk(seconds=12.0)
+    publisher = Publisher(session)
+    rss_key = keys.rss(SITE.site, FORMATION.name, "gw0")
+    good = msgspec.msgpack.decode(feed.messages(0)[-1][1])
+    malformed = [b"\xc1 not msgpack", b"",
+                 msgspec.msgpack.encode(dict(good, rss_dbm=[float("nan")] * len(good["rn"]))),
+                 msgspec.msgpack.encode(dict(good, rn=good["rn"][:1])),
+                 msgspec.msgpack.encode({"schema": 1, "t_ns": 5})]
+    for k in range(feed.rounds):
+        for key, payload in feed.messages(k):
+            publisher.put(key, payload)
+        if k % 20 == 10:
+            publisher.put(rss_key, malformed[(k // 20) % len(malformed)])
+        # 10 times real time. Zenoh hands each subscription's samples to the fuser on its own
+        # thread, so attitude and RSS sent in one burst may arrive seconds apart in message
+        # time; at 10 Hz, as the hardware sends them, they arrive within a round of each other.
+        publisher.pace(PERIOD_S / 10)
+    sent_malformed = sum(1 for k in range(feed.rounds) if k % 20 == 10)
+
+    got = estimates.wait_for(lambda m: len(m) == feed.rounds, timeout=20)
+    assert got, f"{len(estimates.snapshot())} of {feed.rounds} estimates\n{fuser.output()}"
+    health = wait_health(session, SITE.site, "fuse", "main",
+                         lambda c: c.get("malformed") == sent_malformed, timeout=5)
+    assert health is not None, fuser.output()
+    counters = health.counters
+    errors = feed.errors(estimates.snapshot())
+    print(f"\nfuser: {feed.rounds} rounds -> {len(estimates.snapshot())} estimates; host error "
+          f"after {WARM_UP_S} s: mean {errors.mean():.3f} m, max {errors.max():.3f} m; "
+          f"counters {counters}")
+    assert errors.mean() < 0.5
+    assert not any(e.attitude_stale for e in estimates.snapshot())
+    assert counters["dropped_late"] == 0 and counters["no_model_yet"] == 0
+
+    code, seconds = fuser.stop()
+    assert code == 0 and seconds < 2.0, (code, seconds, fuser.output())
+
+
+def test_fuser_without_a_model_counts_batches_and_stops_on_sigterm(launch, router, session):
+    fuser = launch("fuse", "--connect", router.endpoint, "--site-config", SITE_FILE,
+                   "--health-period", "0.2")
+    assert wait_alive(session, keys.alive(SITE.site, "fuse", "main")), fuser.output()
+    feed = SimulatedFeed.walk(seconds=1.0)
+    publisher = Publisher(session)
+
+    def fed_and_counted() -> bool:
+        for key, payload in feed.messages(0):
+            publisher.put(key, payload)
+        return wait_health(session, SITE.site, "fuse", "main",
+                           lambda c: c.get("no_model_yet", 0) >= 2, timeout=0.5) is not None
+
+    assert poll(fed_and_counted, timeout=10), fuser.output()
+    code, seconds = fuser.stop()
+    assert code == 0 and seconds < 2.0, (code, seconds, fuser.output())
