@@ -5,7 +5,7 @@ reference node (CalibrationSamples from `cofuse ingest`, ClusterId 0xFC02) and m
 mobile node inside one formation (the `peer` readings of RSS batches, at the rigid distance
 between the two nodes' body offsets) — keeping the newest --per-link readings of every link. Once
 it holds --min-samples readings it fits the log-distance model (robust fit, one receive offset
-per receiving node) and refits after every --refit-every new readings.
+per reference node) and refits after every --refit-every new readings.
 
 Each model is published on cofuse/{site}/calibration/model and served there to queries (a
 queryable with complete=True), so a fuser that starts long after this service still gets the
@@ -57,9 +57,10 @@ log = logging.getLogger("cofuse.calibrate")
 SERVICE = "calibrate"
 INBOX_CAPACITY = 10_000
 POLL_S = 0.02  # the longest a query waits for its answer when the service is idle
-# A first fit needs readings at several distances and enough per receiver for its offset: with
-# the demo site that is a few seconds of RN-to-RN reports and buddy beacons.
-DEFAULT_MIN_SAMPLES = 200
+# A first fit needs readings at two or more distances. On the simulated demo site (two carts)
+# 100 readings take about 2.5 s — one or two RN-to-RN reports and the buddy beacons — and already
+# give A within 0.3 dB and n within 0.03; the fuser's error after 3 s was the same as with 200.
+DEFAULT_MIN_SAMPLES = 100
 DEFAULT_REFIT_EVERY = 500
 # 500 readings per link: the newest ~50 s of a 10 Hz buddy link, ~8 min of one RN-to-RN link
 # reported once a second in turn by 10 RNs. Bounds memory to (nodes² × 500) readings.
@@ -100,7 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fit only links up to M metres long, e.g. 8.1 for the paper's "
                              "'Log model (8.1 m)' (default: every link)")
     parser.add_argument("--offsets", choices=("rx", "none"), default="rx",
-                        help="rx: fit a receive offset per receiving node (radios differ); "
+                        help="rx: fit a receive offset per reference node (radios differ); "
                              "none: one A for every link (default: %(default)s)")
     parser.add_argument("--instance", default="main",
                         help="name of this service in its liveliness token and health key "

@@ -12,13 +12,24 @@ Two kinds of link have a known length while the system runs:
 Each directed link (transmitter, receiver) keeps its newest `per_link` readings in a ring, so
 memory is bounded by the site's links and the fit follows a building whose furniture moves.
 
-The fit is the estimation core's robust log-distance fit with one receive offset per receiving
-node (`rx_offsets`, mean zero over the receivers, so A is the site-wide RSS at 1 m). Transmit
-offsets are not fitted: what the fuser needs is a mobile node's offset *as heard by reference
-nodes*, and no link of known length between a mobile and a reference node exists at run time
-(`cofuse calibrate-offline` fits those from a recording with ground truth). Splitting each
-RN↔RN link into receive and transmit parts as well would leave the fit one degree of freedom it
-cannot determine as soon as MN↔MN links (a separate group of nodes) join it.
+The fit is the estimation core's robust log-distance fit (`pathloss.fit_log_distance`) of A, n
+and σ to every link, with — by default — a receive offset g_j per reference node, the receive
+gain of that RN's radio relative to the site (what the fuser adds to the mean RSS of every
+beacon that RN hears). The offsets are fitted by backfitting: A and n are fitted to the readings
+with the current offsets removed, then each RN's offset is the median of its readings' residuals,
+shrunk towards 0 by m / (m + OFFSET_SHRINK) for an RN with m readings; three passes. The buddy
+links, which have no offset, tie A down; without any, the offsets are kept at mean zero.
+
+Why not the core fit's own offsets (one per receiver, mean zero over the receivers)? The buddy
+links form a group of nodes apart from the RNs: with a free offset per receiving MN they only
+calibrate those offsets and no longer pin A and n at short range, while the RN↔RN links of a
+building are all several metres long, where A and n are hard to tell apart. On the simulated
+demo site that fit extrapolated A 1 dB low and n 0.1 too small, and doubled the fuser's error.
+Here the buddy links share A with the RN↔RN links, so both anchor the curve.
+
+Transmit offsets are not fitted: what the fuser needs is a mobile node's offset *as heard by
+reference nodes*, and no link of known length between a mobile and a reference node exists at
+run time (`cofuse calibrate-offline` fits those from a recording with ground truth).
 """
 
 from __future__ import annotations
@@ -37,6 +48,12 @@ from cofuse.shared.service import Counters
 RSS_RANGE_DBM = (-120.0, 0.0)
 """SPEC §3: an RSS at or above 0 dBm, or below -120 dBm, is not a reading."""
 
+OFFSET_SHRINK = 20
+"""Readings at which an RN's offset counts half: one report (9 readings in a 10-RN site) moves
+an RN's offset by less than a third of its residuals' median, so early fits stay close to 0 dB
+instead of carrying ±1 dB of noise into every beacon that RN hears."""
+OFFSET_PASSES = 3
+
 Offsets = Literal["rx", "none"]
 
 
@@ -49,7 +66,7 @@ class FitSettings:
     max_range: float | None = None
     """Fit only links up to this length (the paper's "Log model (8.1 m)"); None: all."""
     offsets: Offsets = "rx"
-    """"rx": a receive offset per receiving node; "none": one A for every link."""
+    """"rx": a receive offset per reference node; "none": one A for every link."""
 
 
 class SampleStore:
@@ -120,6 +137,38 @@ class SampleStore:
         made (too few readings, all at one distance) or is not physical (RSS rising with
         distance). Either way `added_since_fit` starts again from 0."""
         self.added_since_fit = 0
+        distance, rss, receiver = self._readings(settings.max_range)
+        if not distance.size:
+            raise FitError("no calibration readings (within --max-range) yet")
+        offsets = np.zeros(len(self.names))
+        receivers = [j for j in np.unique(receiver) if self.names[j] in self._rns]
+        anchored_by_buddies = len(receivers) < np.unique(receiver).size
+        for _ in range(OFFSET_PASSES if settings.offsets == "rx" else 1):
+            try:
+                result = fit_log_distance(distance, rss - offsets[receiver], robust=True)
+            except ValueError as exc:
+                raise FitError(str(exc)) from None
+            residual = rss - result.model.mean_rss(distance)
+            for j in receivers:
+                mine = residual[receiver == j]
+                offsets[j] = np.median(mine) * mine.size / (mine.size + OFFSET_SHRINK)
+            if anchored_by_buddies:
+                continue
+            # Only RNs: A and the mean offset are one unknown; keep the offsets' mean at 0 dB.
+            offsets[receivers] -= offsets[receivers].mean()
+        model = result.model
+        if not model.n > 0:
+            raise FitError(f"the fit gives a path-loss exponent n = {model.n:.3f}: RSS does not "
+                           "fall with distance in these readings")
+        rx_offsets = ({self.names[j]: float(offsets[j]) for j in receivers}
+                      if settings.offsets == "rx" else {})
+        return PathLossModelMsg(
+            t_ns=t_ns, kind="log", A=model.A, n=model.n, sigma=model.sigma, d0=model.d0,
+            max_range=settings.max_range, rx_offsets=rx_offsets, n_samples=result.n_samples,
+            residual_sigma=result.residual_sigma, fitted_at_ns=t_ns)
+
+    def _readings(self, max_range: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(distance, rss, receiver index) of every reading held, up to max_range metres."""
         distance, rss, receiver = [], [], []
         for (_, rx), ring in self._links.items():
             if ring:
@@ -127,25 +176,7 @@ class SampleStore:
                 distance.extend(d)
                 rss.extend(r)
                 receiver.extend([rx] * len(ring))
-        if not distance:
-            raise FitError("no calibration readings yet")
-        with_offsets = settings.offsets == "rx"
-        try:
-            result = fit_log_distance(
-                np.array(distance), np.array(rss), robust=True, max_range=settings.max_range,
-                rx_index=np.array(receiver, dtype=np.intp) if with_offsets else None,
-                n_rx=len(self.names) if with_offsets else None)
-        except ValueError as exc:
-            raise FitError(str(exc)) from None
-        model = result.model
-        if not model.n > 0:
-            raise FitError(f"the fit gives a path-loss exponent n = {model.n:.3f}: RSS does not "
-                           "fall with distance in these readings")
-        used = sorted({rx for rx, d in zip(receiver, distance)
-                       if settings.max_range is None or d <= settings.max_range})
-        rx_offsets = ({self.names[i]: float(result.rx_offsets[i]) for i in used}
-                      if result.rx_offsets is not None else {})
-        return PathLossModelMsg(
-            t_ns=t_ns, kind="log", A=model.A, n=model.n, sigma=model.sigma, d0=model.d0,
-            max_range=settings.max_range, rx_offsets=rx_offsets, n_samples=result.n_samples,
-            residual_sigma=result.residual_sigma, fitted_at_ns=t_ns)
+        distance, rss = np.array(distance), np.array(rss)
+        receiver = np.array(receiver, dtype=np.intp)
+        keep = np.ones(distance.size, bool) if max_range is None else distance <= max_range
+        return distance[keep], rss[keep], receiver[keep]

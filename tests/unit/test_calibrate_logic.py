@@ -54,7 +54,7 @@ def test_the_fit_recovers_the_model_and_the_receive_gains():
     assert fitted.sigma == pytest.approx(TRUTH.sigma, rel=0.1)
     assert set(fitted.rx_offsets) == set(GAINS) and fitted.tx_offsets == {}
     for name, gain in GAINS.items():
-        assert fitted.rx_offsets[name] == pytest.approx(gain, abs=0.3)
+        assert fitted.rx_offsets[name] == pytest.approx(gain, abs=0.4)
     assert samples.added_since_fit == 0
 
 
@@ -84,8 +84,10 @@ def test_buddy_readings_join_the_fit_at_the_rigid_distance():
         assert samples.add_peer_readings(peer_batch("mn1b", "mn1a", close + rng.normal(0, 2))) == 1
     fitted = samples.fit(FitSettings(), t_ns=1)
     assert fitted.n_samples == 900 + 400
-    assert {"mn1a", "mn1b"} <= set(fitted.rx_offsets)
-    assert fitted.n == pytest.approx(TRUTH.n, abs=0.15)
+    # The RNs' receive gains are offsets; the buddy links share A and pin the curve at 0.5 m.
+    assert set(fitted.rx_offsets) == set(GAINS)
+    assert fitted.A == pytest.approx(TRUTH.A, abs=0.3)
+    assert fitted.n == pytest.approx(TRUTH.n, abs=0.1)
     # A node of another formation is no rigid link; a reading of 0 dBm is not a reading.
     foreign = RssBatch(t_ns=1, gateway="gw0", formation="cart1", node="mn1a", beacon_seq=1,
                        rn=[], rss_dbm=[], peer=["mn2a"], peer_rss_dbm=[-50.0])
