@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim-imu": ("cofuse.services.sim_imu.cli", "simulated IMU: WT901 packets or raw IMU lines from a scenario into a pty or socket"),
     "calibrate": ("cofuse.services.calibrate.cli", "fit the path-loss model from RSS at known distances, serve it to every fuser"),
     "fuse": ("cofuse.services.fuse.cli", "cooperative EKF of the formations: RSS batches and attitude in, estimates out"),
+    "viz": ("cofuse.services.viz.cli", "Rerun logger: site, estimates with covariance and trail, truth, error and RSS over time"),
+    "up": ("cofuse.services.up.cli", "run the whole pipeline on simulated hardware, one process per service, with a live status"),
 }
 
 EXIT_USAGE = 2

@@ -1,0 +1,1 @@
+"""cofuse up: the whole pipeline on simulated hardware, one process per service."""

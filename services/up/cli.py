@@ -1,0 +1,393 @@
+"""The whole pipeline on simulated hardware, every part its own process, with a live status.
+
+Starts, on 127.0.0.1 only:
+
+  cofuse router                      the Zenoh router (a free port unless --router-port)
+  cofuse sim-coordinator             the simulated coordinator, writing MT frames into a pty
+  cofuse sim-imu       (one per MN)  a simulated WT901 IMU per mobile node, into a pty
+  cofuse ingest                      reads the coordinator's pty, publishes RSS batches
+  cofuse attitude      (one per MN)  reads each IMU's pty, publishes attitude
+  cofuse calibrate                   fits the path-loss model from the live readings
+  cofuse fuse                        the cooperative EKF, one estimate per formation per beacon
+  cofuse viz                         the Rerun logger (with --rerun-save, or a native viewer)
+
+With --formations K, K formations walk the scenario's path, each its own k/K of a back-and-forth
+cycle ahead, so they are spread through the space. The site file of the run is generated from the
+scenario (its reference nodes; K formations of its body offsets) unless --site-config names one
+(the scenario must fit it, and it must have K formations).
+
+While it runs it shows, per formation, the estimate rate and the current and mean error against
+the simulators' ground truth (mean after each formation's first 3 s of estimates), and per service
+whether its liveliness token is up and its Health counters: redrawn in place on a terminal,
+as a plain line every few seconds otherwise. --duration counts from the moment every service is
+alive. At the end, or on Ctrl-C/SIGTERM, it stops the processes in order (simulators first, the
+router last: SIGTERM, then SIGKILL after --stop-timeout), prints a summary per formation
+(estimate rate, mean error) and writes it as JSON with --summary-json. It exits 1 naming the
+service if one dies, fails to start or does not stop cleanly; 2 for a bad option or site file.
+
+examples:
+  cofuse up --scenario paper-2d --formations 2 --duration 30 --rerun-save out/demo.rrd
+  cofuse up --scenario paper-3d --duration 60 --summary-json out/summary.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import queue
+import shutil
+import socket
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import msgspec
+
+from cofuse.services.up.monitor import Monitor, status_line, status_lines
+from cofuse.services.up.plan import STAGE_ROUTER, RunOptions, generated_site, plan_processes, write_site
+from cofuse.services.up.supervisor import Child, Supervisor
+from cofuse.shared import keys
+from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, report_config_error
+from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
+from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
+from cofuse.shared.service import Shutdown, ZenohSettings, open_session, setup_logging
+
+log = logging.getLogger("cofuse.up")
+
+EXIT_FAILED = 1
+LOCALHOST = "127.0.0.1"
+TTY_REFRESH_S = 0.5
+POLL_S = 0.05
+
+
+class UpConfig(msgspec.Struct, frozen=True):
+    scenario: str
+    formations: int
+    duration_s: float
+    viz_args: tuple[str, ...] | None
+    site_config: Path | None = None
+    summary_json: Path | None = None
+    run_dir: Path | None = None
+    router_port: int = 0
+    seed: int = 0
+    imu_rate_hz: float = 20.0
+    start_timeout_s: float = 60.0
+    stop_timeout_s: float = 10.0
+    status_period_s: float = 5.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", required=True,
+                        help=f"scenario to simulate: {', '.join(BUILTIN_SCENARIOS)}, a name from "
+                             "configs/scenarios/ or a TOML file")
+    parser.add_argument("--formations", type=int, default=1, metavar="K",
+                        help="number of formations walking the scenario (default: %(default)s)")
+    parser.add_argument("--duration", type=float, default=60.0, metavar="SECONDS",
+                        help="how long to run once every service is alive; Ctrl-C stops "
+                             "earlier (default: %(default)s)")
+    viewer = parser.add_mutually_exclusive_group()
+    viewer.add_argument("--rerun-save", metavar="FILE", type=Path, default=None,
+                        help="record the run to FILE (.rrd) with `cofuse viz --save` (default: "
+                             "open the native Rerun viewer if there is a display, else no viewer)")
+    viewer.add_argument("--rerun-connect", metavar="URL", default=None,
+                        help="stream the run to a running Rerun viewer "
+                             "(e.g. rerun+http://127.0.0.1:9876/proxy)")
+    viewer.add_argument("--no-viewer", action="store_true", help="start no `cofuse viz`")
+    parser.add_argument("--site-config", metavar="FILE", type=Path, default=None,
+                        help="site file to run (default: generated from the scenario, written "
+                             "into the run directory)")
+    parser.add_argument("--summary-json", metavar="FILE", type=Path, default=None,
+                        help="also write the final summary (per formation: estimates, rate, mean "
+                             "error; per service: exit code) as JSON to FILE")
+    parser.add_argument("--run-dir", metavar="DIR", type=Path, default=None,
+                        help="where the ptys, the site file, the calibration state and each "
+                             "process's log go (default: a temporary directory, removed after a "
+                             "clean run and kept after a failed one)")
+    parser.add_argument("--router-port", type=int, default=0, metavar="PORT",
+                        help="TCP port of the router on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="random seed of the simulators (default: %(default)s)")
+    parser.add_argument("--imu-rate", type=float, default=20.0, metavar="HZ",
+                        help="output rate of each simulated IMU (default: %(default)s)")
+    parser.add_argument("--start-timeout", type=float, default=60.0, metavar="SECONDS",
+                        help="how long every service may take to come alive (default: "
+                             "%(default)s)")
+    parser.add_argument("--stop-timeout", type=float, default=10.0, metavar="SECONDS",
+                        help="how long each group of services may take to stop after SIGTERM "
+                             "before it is killed (default: %(default)s)")
+    parser.add_argument("--status-period", type=float, default=5.0, metavar="SECONDS",
+                        help="how often a status line is printed when stdout is not a terminal "
+                             "(default: %(default)s)")
+    parser.add_argument("--log-level", default="warning",
+                        choices=["debug", "info", "warning", "error"],
+                        help="logging threshold of `cofuse up` itself on stderr (default: "
+                             "%(default)s; each service logs to its file in the run directory)")
+
+
+def build_config(args: argparse.Namespace) -> UpConfig:
+    if args.formations < 1:
+        raise ConfigError(f"--formations must be at least 1, not {args.formations}")
+    for name in ("duration", "imu_rate", "start_timeout", "stop_timeout", "status_period"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"--{name.replace('_', '-')} must be a positive number, not {value}")
+    if not 0 <= args.router_port <= 65535:
+        raise ConfigError(f"--router-port must be a TCP port, not {args.router_port}")
+    if args.rerun_save is not None:
+        viz_args: tuple[str, ...] | None = ("--save", str(args.rerun_save.resolve()))
+    elif args.rerun_connect is not None:
+        viz_args = ("--connect", args.rerun_connect)
+    elif args.no_viewer or not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        viz_args = None
+    else:
+        viz_args = ()  # `cofuse viz` opens the native viewer
+    return UpConfig(scenario=args.scenario, formations=args.formations,
+                    duration_s=args.duration, viz_args=viz_args,
+                    site_config=args.site_config, summary_json=args.summary_json,
+                    run_dir=args.run_dir, router_port=args.router_port, seed=args.seed,
+                    imu_rate_hz=args.imu_rate, start_timeout_s=args.start_timeout,
+                    stop_timeout_s=args.stop_timeout, status_period_s=args.status_period)
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.log_level)
+    try:
+        config = build_config(args)
+    except ConfigError as error:
+        return report_config_error("cofuse up", error)
+    return main(config)
+
+
+def run_site(config: UpConfig, run_dir: Path) -> tuple[SiteConfig, Path]:
+    """The site of the run and the file the services read it from; ConfigError if unusable."""
+    try:
+        scenario = load_scenario(config.scenario)
+    except ScenarioError as error:
+        raise ConfigError(str(error)) from None
+    if config.site_config is None:
+        site = generated_site(scenario, config.formations)
+        path = run_dir / "site.toml"
+        write_site(site, path)
+        return site, path
+    site = load_site_config(config.site_config)
+    if site.dim != scenario.D:
+        raise ConfigError(f"{config.site_config}: `dim` is {site.dim} but scenario "
+                          f"{scenario.name!r} is {scenario.D}-D")
+    if len(site.formations) < config.formations:
+        raise ConfigError(f"{config.site_config}: --formations {config.formations} but "
+                          f"`$.formations` has {len(site.formations)}")
+    if not site.gateways:
+        raise ConfigError(f"{config.site_config}: `$.gateways` is empty; the simulated "
+                          "coordinator needs one")
+    return site, config.site_config.resolve()
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind((LOCALHOST, 0))
+        return probe.getsockname()[1]
+
+
+def _accepts(port: int) -> bool:
+    try:
+        with socket.create_connection((LOCALHOST, port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+class _Screen:
+    """The live status: redrawn in place on a terminal, a plain line now and then otherwise."""
+
+    def __init__(self, title: str, status_period_s: float) -> None:
+        self.title = title
+        self.tty = sys.stdout.isatty()
+        self.period = TTY_REFRESH_S if self.tty else status_period_s
+        self._next = 0.0
+
+    def show(self, monitor: Monitor, elapsed_s: float, force: bool = False) -> None:
+        now = time.monotonic()
+        if now < self._next and not force:
+            return
+        self._next = now + self.period
+        if self.tty:
+            width = shutil.get_terminal_size((100, 40)).columns
+            lines = status_lines(monitor, title=self.title, elapsed_s=elapsed_s, width=width)
+            sys.stdout.write("\x1b[H\x1b[J" + "\n".join(lines) + "\n")
+        else:
+            sys.stdout.write(status_line(monitor, elapsed_s=elapsed_s) + "\n")
+        sys.stdout.flush()
+
+
+def _died(child: Child) -> str:
+    return (f"cofuse up: {child.name} (pid {child.process.pid}) exited with code "
+            f"{child.exit_code}; the end of its log {child.log_path}:\n{child.tail()}")
+
+
+def main(config: UpConfig) -> int:
+    own_dir = config.run_dir is None
+    run_dir = Path(tempfile.mkdtemp(prefix="cofuse-up-")) if own_dir else config.run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        site, site_file = run_site(config, run_dir)
+    except ConfigError as error:
+        return report_config_error("cofuse up", error)
+    port = config.router_port or _free_port()
+    options = RunOptions(scenario=config.scenario, formations=config.formations, run_dir=run_dir,
+                         site_file=site_file, router_port=port, epoch_s=time.time(),
+                         seed=config.seed, imu_rate_hz=config.imu_rate_hz,
+                         viz_args=config.viz_args)
+    specs = plan_processes(site, options)
+    formations = [f.name for f in site.formations[: config.formations]]
+    monitor = Monitor(formations, [spec.name for spec in specs])
+    supervisor = Supervisor(run_dir / "logs")
+    shutdown = Shutdown()
+    if config.viz_args is None:
+        print("cofuse up: no Rerun viewer (no display; use --rerun-save FILE to record the run)",
+              file=sys.stderr)
+    failure = _run(config, site, specs, supervisor, monitor, shutdown, port)
+    summary = {
+        "scenario": config.scenario, "site": site.site, "formations": monitor.summary(),
+        "services": {c.name: {"exit_code": c.exit_code,
+                              "stop_seconds": None if c.stop_seconds is None
+                              else round(c.stop_seconds, 3)} for c in supervisor.children},
+        "failure": failure, "rerun_save": None if not config.viz_args or config.viz_args[0] != "--save"
+        else config.viz_args[1], "run_dir": str(run_dir),
+    }
+    unclean = [c for c in supervisor.children if c.exit_code != 0]
+    if failure is None and unclean:
+        failure = "did not stop cleanly: " + ", ".join(f"{c.name} (exit code {c.exit_code})"
+                                                       for c in unclean)
+        summary["failure"] = failure
+    _print_summary(summary)
+    if config.summary_json is not None:
+        config.summary_json.parent.mkdir(parents=True, exist_ok=True)
+        config.summary_json.write_text(json.dumps(summary, indent=2) + "\n")
+    if failure is not None:
+        print(f"cofuse up: {failure}; logs in {run_dir / 'logs'}", file=sys.stderr)
+        return EXIT_FAILED
+    if own_dir:
+        shutil.rmtree(run_dir, ignore_errors=True)
+    return 0
+
+
+def _run(config: UpConfig, site: SiteConfig, specs, supervisor: Supervisor, monitor: Monitor,
+         shutdown: Shutdown, port: int) -> str | None:
+    """Start, watch and stop every process; the failure, or None if the run went well."""
+    try:
+        router = supervisor.start(specs[0])
+        deadline = time.monotonic() + config.start_timeout_s
+        while not _accepts(port):
+            if router.poll() is not None:
+                print(_died(router), file=sys.stderr)
+                return f"{router.name} exited at start"
+            if time.monotonic() > deadline or shutdown.requested:
+                return None if shutdown.requested else f"{router.name} did not listen on {port}"
+            time.sleep(POLL_S)
+        for spec in specs[1:]:
+            # A reader starts once its simulator's pty exists, so it opens it at the first try.
+            while not all(path.exists() for path in spec.needs):
+                dead = supervisor.dead()
+                if dead:
+                    print(_died(dead[0]), file=sys.stderr)
+                    return f"died at start: {dead[0].name}"
+                if time.monotonic() > deadline or shutdown.requested:
+                    return None if shutdown.requested else (
+                        f"{spec.name} cannot start: no {', '.join(map(str, spec.needs))}")
+                time.sleep(POLL_S)
+            supervisor.start(spec)
+        zenoh_settings = ZenohSettings(mode="client", connect=(f"tcp/{LOCALHOST}:{port}",))
+        session = open_session(zenoh_settings, shutdown.event)
+        if session is None:
+            return None
+        try:
+            return _watch(config, site, session, supervisor, monitor, shutdown)
+        finally:
+            supervisor.stop(config.stop_timeout_s,
+                            stages=[s for s in range(STAGE_ROUTER)])
+            session.close()
+    finally:
+        supervisor.stop(config.stop_timeout_s)
+
+
+def _watch(config: UpConfig, site: SiteConfig, session, supervisor: Supervisor, monitor: Monitor,
+           shutdown: Shutdown) -> str | None:
+    inbox: queue.Queue = queue.Queue(maxsize=100_000)
+
+    def enqueue(kind: str):
+        def put(sample) -> None:
+            try:
+                inbox.put_nowait((kind, sample))
+            except queue.Full:
+                pass  # the status falls behind rather than stalling Zenoh's callback thread
+        return put
+
+    session.declare_subscriber(keys.estimate(site.site), enqueue("estimate"))
+    session.declare_subscriber(keys.truth(site.site), enqueue("truth"))
+    session.declare_subscriber(keys.health(site.site), enqueue("health"))
+    session.liveliness().declare_subscriber(keys.alive(site.site), enqueue("alive"), history=True)
+    screen = _Screen(f"cofuse up: {config.scenario}, {config.formations} formation(s), site "
+                     f"{site.site}", config.status_period_s)
+    start_deadline = time.monotonic() + config.start_timeout_s
+    started: float | None = None
+    while not shutdown.requested:
+        _drain(inbox, monitor)
+        dead = supervisor.dead()
+        if dead:
+            for child in dead:
+                print(_died(child), file=sys.stderr)
+            return "died: " + ", ".join(child.name for child in dead)
+        now = time.monotonic()
+        if started is None:
+            if monitor.all_alive():
+                started = now
+                log.info("every service is alive; running for %.0f s", config.duration_s)
+            elif now > start_deadline:
+                missing = [n for n, s in monitor.services.items() if not s.alive]
+                return "not alive after --start-timeout: " + ", ".join(missing)
+        elif now - started >= config.duration_s:
+            break
+        screen.show(monitor, 0.0 if started is None else now - started)
+        time.sleep(POLL_S)
+    _drain(inbox, monitor)
+    screen.show(monitor, 0.0 if started is None else time.monotonic() - started, force=True)
+    return None
+
+
+def _drain(inbox: queue.Queue, monitor: Monitor) -> None:
+    import zenoh
+
+    while True:
+        try:
+            kind, sample = inbox.get_nowait()
+        except queue.Empty:
+            return
+        try:
+            if kind == "alive":
+                parsed = keys.parse(str(sample.key_expr))
+                monitor.liveliness(parsed.service, parsed.instance,
+                                   sample.kind == zenoh.SampleKind.PUT)
+            elif kind == "estimate":
+                monitor.estimate(decode(Estimate, sample.payload))
+            elif kind == "truth":
+                monitor.truth(decode(GroundTruth, sample.payload))
+            else:
+                monitor.health(decode(Health, sample.payload))
+        except (MessageError, keys.KeyExprError) as error:
+            log.warning("ignored a sample on %s: %s", sample.key_expr, error)
+
+
+def _print_summary(summary: dict) -> None:
+    print(f"\nsummary: {summary['scenario']} on site {summary['site']}")
+    print(f"{'formation':<12} {'estimates':>9} {'seconds':>8} {'rate Hz':>8} "
+          f"{'mean error m (after 3 s)':>25}")
+    for name, figures in summary["formations"].items():
+        def show(value, fmt):
+            return "-" if value is None else format(value, fmt)
+        print(f"{name:<12} {figures['estimates']:>9} {show(figures['duration_s'], '.1f'):>8} "
+              f"{show(figures['rate_hz'], '.2f'):>8} {show(figures['mean_error_m'], '.3f'):>25}")
+    sys.stdout.flush()

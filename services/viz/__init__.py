@@ -1,0 +1,1 @@
+"""cofuse viz: the Rerun logger of a running pipeline."""
