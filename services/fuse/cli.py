@@ -58,6 +58,7 @@ log = logging.getLogger("cofuse.fuse")
 SERVICE = "fuse"
 INBOX_CAPACITY = 10_000  # 10 s of 10 Hz beacons from 50 two-node formations
 POLL_S = 0.02  # the longest the loop sleeps: bounds the idle-flush and shutdown latency
+DRAIN_MAX = 1000
 MODEL_QUERY_TIMEOUT_S = 2.0
 MODEL_RETRY_S = 1.0  # while no model is known, ask again this often (a calibration service
 # started later publishes on its own, but a put racing the fuser's subscription can be missed)
@@ -152,11 +153,19 @@ def _describe(model: PathLossModelMsg) -> str:
             f"from {model.n_samples} samples")
 
 
-def _next(inbox: queue.Queue) -> tuple[str, object] | None:
+def _drain(inbox: queue.Queue, limit: int = DRAIN_MAX) -> list[tuple[str, object]]:
+    """What the inbox holds (up to `limit` items), waiting up to POLL_S for the first: the
+    per-pass work (idle flush, health) then costs once per burst, not once per sample."""
     try:
-        return inbox.get(timeout=POLL_S)
+        items = [inbox.get(timeout=POLL_S)]
     except queue.Empty:
-        return None
+        return []
+    while len(items) < limit:
+        try:
+            items.append(inbox.get_nowait())
+        except queue.Empty:
+            break
+    return items
 
 
 def main(config: FuseConfig) -> int:
@@ -209,9 +218,8 @@ def main(config: FuseConfig) -> int:
             if time.monotonic() >= next_query:
                 ask_for_model()
                 next_query = time.monotonic() + MODEL_RETRY_S
-            item = _next(inbox)
-            if item is not None:
-                kind, value = item
+            # One at a time: the batches after the model's arrival are for the filter.
+            for kind, value in _drain(inbox, limit=1):
                 if kind in (MODEL, MODEL_REPLY):
                     take_model(kind, value)
                 elif kind == RSS:
@@ -224,7 +232,7 @@ def main(config: FuseConfig) -> int:
         if runtime.stopping:
             return 0
         if current.pinned:
-            log.info("using the model of %s: %s", config.model, _describe(current.model))
+            log.info("using the model given by --model: %s", _describe(current.model))
 
         from cofuse.services.fuse.fusion import Fuser  # the numerical stack, see phase 1
 
@@ -238,10 +246,9 @@ def main(config: FuseConfig) -> int:
 
         # Phase 2: fuse.
         while not runtime.stopping:
-            item = _next(inbox)
+            items = _drain(inbox)
             now = time.monotonic()
-            if item is not None:
-                kind, value = item
+            for kind, value in items:
                 if kind == RSS:
                     publish(fuser.rss(value.payload, now))
                 elif kind == ATTITUDE:
