@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fuse": ("cofuse.services.fuse.cli", "cooperative EKF of the formations: RSS batches and attitude in, estimates out"),
     "viz": ("cofuse.services.viz.cli", "Rerun logger: site, estimates with covariance and trail, truth, error and RSS over time"),
     "up": ("cofuse.services.up.cli", "run the whole pipeline on simulated hardware, one process per service, with a live status"),
+    "record": ("cofuse.services.record.cli", "write a live pipeline's readings, attitude, model and truth to a recording"),
+    "replay": ("cofuse.services.replay.cli", "publish a recording into a live pipeline, paced by its timestamps"),
 }
 
 EXIT_USAGE = 2
