@@ -1,0 +1,107 @@
+"""compose.yaml and the Dockerfile, checked statically (Docker is not available here): the YAML
+parses, every service runs a real `cofuse` subcommand whose own parser accepts its arguments and
+whose site file (through the mounted configs/) names its gateway or node, every image is pinned,
+serial devices are passed through to the services that read them."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+from cofuse.services.cli import COMMANDS
+from cofuse.shared.config import load_site_config
+
+REPO = Path(__file__).resolve().parents[2]
+COMPOSE = yaml.safe_load((REPO / "compose.yaml").read_text())
+SERVICES = COMPOSE["services"]
+COFUSE_SERVICES = {name: s for name, s in SERVICES.items() if "build" in s}
+# name:tag or name@sha256:digest, with a tag other than latest
+PINNED = re.compile(r"^[\w./-]+(:(?!latest$)[\w.-]+|@sha256:[0-9a-f]{64})$")
+
+
+class ParserExit(Exception):
+    pass
+
+
+class StrictParser(argparse.ArgumentParser):
+    def error(self, message: str):
+        raise ParserExit(message)
+
+
+def parse(command: list[str]) -> argparse.Namespace:
+    module_name, _ = COMMANDS[command[0]]
+    parser = StrictParser(prog=f"cofuse {command[0]}")
+    importlib.import_module(module_name).add_arguments(parser)
+    return parser.parse_args(command[1:])
+
+
+def host_path(service: dict, container_path: str) -> Path:
+    """The file on the host that a container path of `service` is mounted from."""
+    for volume in service.get("volumes", []):
+        source, target = volume.split(":")[:2]
+        if container_path.startswith(target.rstrip("/") + "/") and source.startswith("."):
+            return REPO / source / container_path[len(target.rstrip("/")) + 1:]
+    raise AssertionError(f"{container_path} is not mounted from the repository")
+
+
+def test_the_router_is_the_official_zenoh_image_of_the_projects_version():
+    assert SERVICES["zenoh"]["image"] == "eclipse/zenoh:1.10.2"
+    for port in SERVICES["zenoh"].get("ports", []):
+        assert port.startswith("127.0.0.1:"), f"the router is published beyond loopback: {port}"
+
+
+@pytest.mark.parametrize("name", sorted(SERVICES))
+def test_every_image_is_pinned(name):
+    image = SERVICES[name]["image"]
+    assert PINNED.match(image), f"{name}: image {image!r} has no tag or digest, or is latest"
+
+
+def test_the_dockerfile_base_image_is_pinned_and_installs_the_project():
+    dockerfile = (REPO / "Dockerfile").read_text()
+    bases = re.findall(r"^FROM\s+(\S+)", dockerfile, flags=re.MULTILINE)
+    assert bases and all(PINNED.match(base) for base in bases), bases
+    assert all(base.startswith("python:3.11") for base in bases), bases
+    assert re.search(r"^RUN pip install \.", dockerfile, flags=re.MULTILINE)
+    assert 'ENTRYPOINT ["cofuse"]' in dockerfile
+    for copied in re.findall(r"^COPY\s+(.+?)\s+\S+$", dockerfile, flags=re.MULTILINE):
+        for source in copied.split():
+            assert (REPO / source).exists(), f"the Dockerfile copies {source}, which is missing"
+
+
+def test_every_service_but_the_router_is_built_from_the_projects_dockerfile():
+    assert set(COFUSE_SERVICES) == set(SERVICES) - {"zenoh"}
+    for name, service in COFUSE_SERVICES.items():
+        assert service["build"] == ".", name
+        assert "zenoh" in service.get("depends_on", []), name
+
+
+@pytest.mark.parametrize("name", sorted(COFUSE_SERVICES))
+def test_every_command_is_a_cofuse_subcommand_its_parser_accepts(name):
+    command = COFUSE_SERVICES[name]["command"]
+    assert command[0] in COMMANDS, f"{name}: `cofuse {command[0]}` does not exist"
+    args = parse(command)
+    assert args.connect == ["tcp/zenoh:7447"], f"{name} does not join the compose router"
+    site = load_site_config(host_path(COFUSE_SERVICES[name], args.site_config))
+    if command[0] == "ingest":
+        assert args.gateway in {g.name for g in site.gateways}
+    if command[0] == "attitude":
+        assert args.node in site.formation_of_node
+
+
+@pytest.mark.parametrize("name", sorted(n for n, s in COFUSE_SERVICES.items()
+                                        if s["command"][0] in ("ingest", "attitude")))
+def test_serial_readers_get_their_device_passed_through(name):
+    service = COFUSE_SERVICES[name]
+    port = parse(service["command"]).port
+    targets = [device.rsplit(":", 1)[1] for device in service.get("devices", [])]
+    assert port in targets, f"{name} reads {port}, which is not among its devices {targets}"
+
+
+def test_the_parser_check_is_not_vacuous():
+    with pytest.raises(ParserExit):
+        parse(["fuse", "--no-such-option"])
