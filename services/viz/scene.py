@@ -51,15 +51,26 @@ def set_message_time(recording: rr.RecordingStream, t_ns: int) -> None:
     recording.set_time(TIMELINE, timestamp=np.datetime64(int(t_ns), "ns"))
 
 
+WIDE_SITE = 2.5
+"""A 2-D site whose reference nodes span this many times more in x than in y (a corridor) is
+drawn above the plots rather than beside them, so it gets the screen's width."""
+
+
 def blueprint(site: SiteConfig) -> rrb.Blueprint:
-    """The viewer layout: the site on the left, error and per-formation RSS plots on the right."""
+    """The viewer layout: the site, beside (or, for a corridor, above) the error plot and the
+    per-formation RSS plots."""
     view = rrb.Spatial2DView if site.dim == 2 else rrb.Spatial3DView
     spatial = view(origin="/world", name=f"site {site.site}")
     error = rrb.TimeSeriesView(origin="/error", name="host position error (m)")
     rss = [rrb.TimeSeriesView(origin=f"/rss/{f.name}", name=f"RSS {f.name} (dBm)")
            for f in site.formations]
-    plots = rrb.Vertical(error, rrb.Tabs(*rss) if len(rss) > 1 else rss[0], row_shares=[1, 1])
-    return rrb.Blueprint(rrb.Horizontal(spatial, plots, column_shares=[3, 2]),
+    rss_view = rrb.Tabs(*rss) if len(rss) > 1 else rss[0]
+    span = np.ptp(np.array([rn.position for rn in site.reference_nodes]), axis=0)
+    if site.dim == 2 and span[0] > WIDE_SITE * max(span[1], 1e-9):
+        layout = rrb.Vertical(spatial, rrb.Horizontal(error, rss_view), row_shares=[1, 1])
+    else:
+        layout = rrb.Horizontal(spatial, rrb.Vertical(error, rss_view), column_shares=[3, 2])
+    return rrb.Blueprint(layout,
                          rrb.BlueprintPanel(state="collapsed"),
                          rrb.SelectionPanel(state="collapsed"),
                          rrb.TimePanel(state="collapsed"))

@@ -4,7 +4,7 @@ Starts `rerun --headless` bound to 127.0.0.1 on a free port (it renders with wha
 adapter there is; Mesa's lavapipe software rasterizer — Debian's mesa-vulkan-drivers and
 libvulkan1 — is enough), opens the recording, moves the time cursor to its end so every trail and
 plot is complete, waits for the viewer's start-up notifications to fade, saves the screenshot and
-stops the viewer. This is how docs/rerun-demo.png is made:
+stops the viewer; the PNG is then stored with a 256-colour palette. This is how docs/rerun-demo.png is made:
 
   cofuse up --scenario paper-2d --formations 2 --duration 30 --rerun-save out/demo.rrd
   cofuse viz --screenshot out/demo.rrd docs/rerun-demo.png
@@ -77,6 +77,7 @@ def render(config: ScreenshotConfig) -> int:
         time.sleep(NOTIFICATION_FADE_S)
         config.image.parent.mkdir(parents=True, exist_ok=True)
         client.save_screenshot(str(config.image.resolve()))
+        _compact(config.image)
     finally:
         _stop(viewer)
     log.info("wrote %s", config.image)
@@ -94,6 +95,16 @@ def _connect(client_type, port: int, viewer: subprocess.Popen):
         except Exception:  # noqa: BLE001 - the viewer's server is not up yet: any failure means retry
             time.sleep(0.2)
     return None
+
+
+def _compact(image: Path) -> None:
+    """Rewrite the PNG with a 256-colour palette: the viewer's flat UI colours survive, and a
+    1600×900 picture shrinks from about 500 KB to under 200 KB (small enough for the docs)."""
+    from PIL import Image  # Pillow comes with matplotlib, one of cofuse's dependencies
+
+    with Image.open(image) as picture:
+        palette = picture.convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT)
+    palette.save(image, optimize=True)
 
 
 def _stop(viewer: subprocess.Popen) -> None:
