@@ -198,17 +198,17 @@ class Recorder:
         return None
 
     def _storable(self, model: PathLossModelMsg) -> PathLossModelMsg:
-        """`model` without offsets the recording format cannot hold: it keeps receive offsets of
-        reference nodes and transmit offsets of mobile nodes. (`cofuse calibrate` also fits
-        receive offsets of mobile nodes from buddy links; no tracker uses those.)"""
+        """`model` without the offsets a recording's model.json cannot hold (the loader refuses
+        them): it keeps receive offsets of reference nodes and transmit offsets of mobile nodes,
+        the only ones a tracker applies to anchor readings."""
         rx = {k: v for k, v in model.rx_offsets.items() if k in self._rns}
         tx = {k: v for k, v in model.tx_offsets.items() if k in self._mns}
         dropped = (len(model.rx_offsets) - len(rx)) + (len(model.tx_offsets) - len(tx))
         if not dropped:
             return model
         self.counters.drop("model_offsets_not_recorded",
-                           "receive offsets of mobile nodes (or offsets of unknown nodes) are "
-                           "not part of the recording format", n=dropped)
+                           "the recording format keeps receive offsets of reference nodes and "
+                           "transmit offsets of mobile nodes only", n=dropped)
         return msgspec.structs.replace(model, rx_offsets=rx, tx_offsets=tx)
 
     def _write_estimate(self, estimate: Estimate) -> tuple[str, str] | None:

@@ -29,9 +29,11 @@ import zenoh
 
 from cofuse.shared import keys
 from cofuse.shared.config import load_site_config
-from cofuse.shared.messages import AttitudeSample, Estimate, PathLossModelMsg
+from cofuse.services.replay.stream import LOOP_GAP_NS
+from cofuse.shared.messages import AttitudeSample, Estimate, PathLossModelMsg, RssBatch, decode
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import format_model
+from cofuse.shared.tracker import seq_newer
 
 from .conftest import (
     SITE_FILE,
@@ -40,6 +42,7 @@ from .conftest import (
     client_config,
     free_port,
     poll,
+    wait_alive,
     wait_health,
 )
 
@@ -181,3 +184,64 @@ def test_a_recorded_run_replays_and_tracks_to_the_live_estimates(router, session
     assert sorted((replay_rec / "rss.csv").read_text().splitlines()) == \
         sorted((live_rec / "rss.csv").read_text().splitlines())
     assert _csv_positions(replay_rec / "estimates.csv") == _positions(replay_estimates)
+
+
+def _small_recording(folder: Path, rounds: int = 20) -> PathLossModelMsg:
+    """Two seconds of cart1 beacons with attitude and truth, and a model; returns the model."""
+    from cofuse.services.record.sites import recording_site
+    from cofuse.shared.recording import RecordingWriter
+
+    model = PathLossModelMsg(t_ns=1, kind="log", A=-40.0, n=2.0, sigma=3.0, n_samples=10,
+                             residual_sigma=3.0, fitted_at_ns=2)
+    site = recording_site(SITE, source="integration test")
+    with RecordingWriter(folder, site, beacon_seq=True, model=model) as writer:
+        for k in range(rounds):
+            t = 10**18 + k * 100_000_000
+            writer.write_attitude(t - 1000, "mn1a", 0.0, 0.0, 0.0)
+            for node in ("mn1a", "mn1b"):
+                for rn, rss in (("rn01", -50.0 - k / 10), ("rn02", -60.0), ("rn03", -65.0)):
+                    writer.write_rss(t, rn, node, rss, k)
+            writer.write_truth(t, "cart1", [1.0 + 0.05 * k, 3.0])
+    return model
+
+
+@pytest.mark.timeout(120)
+def test_replay_loops_serves_its_model_and_stops_on_sigterm(router, session, launch, tmp_path):
+    model = _small_recording(tmp_path / "rec")
+    batches = Collector(session, keys.rss(NAME, "cart1", "replay"), RssBatch)
+    player = launch("replay", tmp_path / "rec", "--loop", "--speed", "4", "--lead-in", "0",
+                    "--site-config", SITE_FILE, "--connect", router.endpoint)
+    assert wait_alive(session, keys.alive(NAME, "replay", "main"), 30), player.output()
+    # A fuser started now would ask for the current model and get the recording's.
+    replies = poll(lambda: [r.ok for r in session.get(keys.calibration_model(NAME), timeout=2.0)
+                            if r.ok is not None], 10)
+    assert replies and decode(PathLossModelMsg, replies[0].payload).A == model.A
+    per_lap = 2 * 20
+    assert batches.wait_for(lambda got: len(got) >= 2 * per_lap + 2, 30), player.output()
+    code, seconds = player.stop()
+    assert code == 0 and seconds < 2.0, f"exit {code} after {seconds:.2f} s"
+    got = batches.snapshot()
+    lap0, lap1 = got[per_lap - 1], got[per_lap]
+    assert seq_newer(lap1.beacon_seq, lap0.beacon_seq)
+    assert lap1.t_ns - lap0.t_ns > LOOP_GAP_NS
+    assert [b.rss_dbm for b in got[per_lap:2 * per_lap]] == [b.rss_dbm for b in got[:per_lap]]
+
+
+@pytest.mark.timeout(120)
+def test_record_stops_after_its_duration_and_refuses_bad_input(router, launch, tmp_path):
+    common = ["--site-config", SITE_FILE, "--connect", router.endpoint]
+    recorder = launch("record", "--out", tmp_path / "rec", "--duration", "1", *common)
+    assert recorder.wait(30) == 0, recorder.output()
+    assert (tmp_path / "rec" / "site.toml").is_file()
+    again = launch("record", "--out", tmp_path / "rec", *common)
+    assert again.wait(30) == 2 and "--overwrite" in again.output()
+
+    _small_recording(tmp_path / "bad")
+    rss = tmp_path / "bad" / "rss.csv"
+    lines = rss.read_text().splitlines()
+    assert ",-60.0," in lines[2]
+    lines[2] = lines[2].replace(",-60.0,", ",loud,")
+    rss.write_text("\n".join(lines) + "\n")
+    player = launch("replay", tmp_path / "bad", *common)
+    assert player.wait(30) == 2
+    assert f"{rss}:3:4" in player.output(), player.output()
