@@ -73,9 +73,14 @@ def test_viz_records_what_is_published_at_the_messages_time(launch, router, sess
     model = PathLossModelMsg(t_ns=T0, kind="log", A=-37.3, n=1.92, sigma=3.0, n_samples=500,
                              residual_sigma=3.1, fitted_at_ns=T0, rx_offsets={"rn01": 0.5})
     put(keys.calibration_model(SITE.site), encode(model))
+    # Samples on different keys may be delivered in any order: the truth goes first, as it does
+    # in a live pipeline, where the estimate of a beacon comes through ingest and the fuser.
     for k in range(BEACONS):
-        truth, estimate, rss = messages(k)
-        put(keys.truth(SITE.site, "cart1"), encode(truth))
+        put(keys.truth(SITE.site, "cart1"), encode(messages(k)[0]))
+    assert wait_health(session, SITE.site, "viz", "main",
+                       lambda c: c.get("truths") == BEACONS, 20), viz.output()
+    for k in range(BEACONS):
+        _, estimate, rss = messages(k)
         put(keys.estimate(SITE.site, "cart1"), encode(estimate))
         put(keys.rss(SITE.site, "cart1", "gw0"), encode(rss))
     put(keys.estimate(SITE.site, "cart1"), b"\x93not an estimate")
