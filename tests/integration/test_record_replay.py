@@ -209,6 +209,9 @@ def _small_recording(folder: Path, rounds: int = 20) -> PathLossModelMsg:
 def test_replay_loops_serves_its_model_and_stops_on_sigterm(router, session, launch, tmp_path):
     model = _small_recording(tmp_path / "rec")
     batches = Collector(session, keys.rss(NAME, "cart1", "replay"), RssBatch)
+    arrivals: list[float] = []
+    session.declare_subscriber(keys.rss(NAME, "cart1", "replay"),
+                               lambda _sample: arrivals.append(time.monotonic()))
     player = launch("replay", tmp_path / "rec", "--loop", "--speed", "4", "--lead-in", "0",
                     "--site-config", SITE_FILE, "--connect", router.endpoint)
     assert wait_alive(session, keys.alive(NAME, "replay", "main"), 30), player.output()
@@ -221,6 +224,8 @@ def test_replay_loops_serves_its_model_and_stops_on_sigterm(router, session, lau
     code, seconds = player.stop()
     assert code == 0 and seconds < 2.0, f"exit {code} after {seconds:.2f} s"
     got = batches.snapshot()
+    # Paced: lap 0's 1.9 s of beacons take 1.9 / 4 s; late is possible, early is not.
+    assert arrivals[per_lap - 1] - arrivals[0] >= 1.9 / 4 - 0.05
     lap0, lap1 = got[per_lap - 1], got[per_lap]
     assert seq_newer(lap1.beacon_seq, lap0.beacon_seq)
     assert lap1.t_ns - lap0.t_ns > LOOP_GAP_NS
