@@ -36,7 +36,6 @@ from cofuse.shared.messages import (
     CalibrationSamples,
     GroundTruth,
     PathLossModelMsg,
-    RssBatch,
 )
 from cofuse.shared.recording import Recording, Track, inter_formation_links, rss_batches
 from cofuse.shared.tracker import (
