@@ -9,12 +9,12 @@ bind.
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 import shutil
 import signal
 import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -45,11 +45,16 @@ class Sink:
 
 
 def rerun_executable() -> str | None:
-    """The Rerun CLI/viewer: the one installed beside this Python (the rerun-sdk package's), else
-    the first on PATH."""
-    beside = Path(sys.executable).with_name("rerun")
-    if beside.is_file() and os.access(beside, os.X_OK):
-        return str(beside)
+    """The Rerun CLI/viewer binary: the one the rerun-sdk package ships (its `rerun_cli` module),
+    else the first `rerun` on PATH.
+
+    Not the `rerun` entry-point script beside this Python: that is a Python process that runs the
+    binary as its child, so signalling it would leave the binary (and its open ports) behind."""
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin is not None:
+        binary = Path(spec.origin).with_name("rerun")
+        if binary.is_file() and os.access(binary, os.X_OK):
+            return str(binary)
     return shutil.which("rerun")
 
 

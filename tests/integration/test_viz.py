@@ -172,3 +172,39 @@ def test_the_3d_ellipsoid_axes_follow_the_covariance():
         direction = turned.apply(axis)
         assert direction @ np.linalg.inv(covariance) @ direction * half ** 2 == pytest.approx(4.0)
     assert sorted(half_sizes) == pytest.approx(sorted(2.0 * axes))
+
+
+def listeners(port: int) -> set[str]:
+    """Local addresses (hex, as in /proc/net/tcp) with a socket listening on `port`."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = open(table).read().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            local, state = line.split()[1], line.split()[3]
+            address, hex_port = local.rsplit(":", 1)
+            if state == "0A" and int(hex_port, 16) == port:  # 0A = LISTEN
+                found.add(address)
+    return found
+
+
+@pytest.mark.integration
+def test_serve_hosts_a_web_viewer_on_loopback_only_and_takes_it_down(launch, router, session):
+    import urllib.request
+
+    from .conftest import free_port
+
+    grpc_port, web_port = free_port(), free_port()
+    viz = launch("viz", "--serve", "--grpc-port", grpc_port, "--web-port", web_port,
+                 "--site-config", SITE_FILE, "--connect", router.endpoint)
+    assert wait_alive(session, keys.alive(SITE.site, "viz", "main"), 30), viz.output()
+    assert poll(lambda: listeners(web_port) and listeners(grpc_port), 20), viz.output()
+    assert listeners(web_port) == listeners(grpc_port) == {"0100007F"}  # 127.0.0.1
+    with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10) as page:
+        assert page.status == 200
+    code, seconds = viz.stop()
+    assert code == 0 and seconds < 2.0, viz.output()
+    assert poll(lambda: not listeners(web_port) and not listeners(grpc_port), 5), \
+        "the web viewer outlived cofuse viz"
