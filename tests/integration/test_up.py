@@ -20,7 +20,7 @@ from .test_viz import rrd_entities
 pytestmark = pytest.mark.integration
 
 RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
-DURATION_S = 12
+DURATION_S = 18  # 15 s scored after the 3 s warm-up: short windows of a 0.3 m mean error scatter by ±0.1 m
 
 
 class Up:
