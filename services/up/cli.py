@@ -53,6 +53,7 @@ from cofuse.services.up.supervisor import Child, Supervisor
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, report_config_error
 from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
+from cofuse.shared.live_sim import site_scenario
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
 from cofuse.shared.service import Shutdown, ZenohSettings, open_session, setup_logging
 
@@ -183,6 +184,12 @@ def run_site(config: UpConfig, run_dir: Path) -> tuple[SiteConfig, Path]:
     if not site.gateways:
         raise ConfigError(f"{config.site_config}: `$.gateways` is empty; the simulated "
                           "coordinator needs one")
+    try:  # the simulators' own check: every RN and node path inside the scenario's space
+        for formation in site.formations[: config.formations]:
+            site_scenario(scenario, site, formation)
+    except ScenarioError as error:
+        raise ConfigError(f"{config.site_config} does not fit scenario {scenario.name!r}: "
+                          f"{error}") from None
     return site, config.site_config.resolve()
 
 
@@ -235,6 +242,8 @@ def main(config: UpConfig) -> int:
     try:
         site, site_file = run_site(config, run_dir)
     except ConfigError as error:
+        if own_dir:
+            shutil.rmtree(run_dir, ignore_errors=True)
         return report_config_error("cofuse up", error)
     port = config.router_port or _free_port()
     options = RunOptions(scenario=config.scenario, formations=config.formations, run_dir=run_dir,

@@ -184,3 +184,31 @@ def test_the_status_shows_formations_and_services():
     assert "fuse/main" in screen and "alive" in screen and "estimates=7 malformed=2" in screen
     line = status_line(monitor, elapsed_s=1.0)
     assert "cart1 1 est" in line and "services alive 1/2" in line
+
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("scenario, site_file, formations, message", [
+    ("paper-3d", "configs/site.toml", 1, "`dim` is 2"),
+    ("paper-2d", "configs/site.toml", 5, "--formations 5"),
+    ("exp-2d", "configs/site.toml", 1, "does not fit scenario 'exp-2d'"),
+])
+def test_a_given_site_that_cannot_run_the_scenario_is_a_configuration_error(
+        tmp_path, scenario, site_file, formations, message):
+    from cofuse.services.up.cli import run_site
+
+    config = build_config(up_args("--scenario", scenario, "--site-config",
+                                  str(REPO / site_file), "--formations", str(formations)))
+    with pytest.raises(ConfigError, match=message):
+        run_site(config, tmp_path)
+
+
+def test_a_given_site_that_fits_is_used_as_it_is(tmp_path):
+    from cofuse.services.up.cli import run_site
+
+    config = build_config(up_args("--scenario", "paper-3d", "--site-config",
+                                  str(REPO / "configs/site-3d.toml"), "--formations", "4"))
+    site, path = run_site(config, tmp_path)
+    assert path == REPO / "configs/site-3d.toml" and site.site == "demo-3d"
+    assert not list(tmp_path.iterdir())
