@@ -46,6 +46,7 @@ import time
 from pathlib import Path
 
 import msgspec
+import zenoh
 
 from cofuse.services.up.monitor import Monitor, status_line, status_lines
 from cofuse.services.up.plan import STAGE_ROUTER, RunOptions, generated_site, plan_processes, write_site
@@ -368,8 +369,6 @@ def _watch(config: UpConfig, site: SiteConfig, session, supervisor: Supervisor, 
 
 
 def _drain(inbox: queue.Queue, monitor: Monitor) -> None:
-    import zenoh
-
     while True:
         try:
             kind, sample = inbox.get_nowait()

@@ -35,7 +35,10 @@ import uuid
 from pathlib import Path
 
 import msgspec
+import rerun as rr
 
+from cofuse.services.viz.scene import SceneError, SceneLogger, blueprint
+from cofuse.services.viz.sinks import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, Sink, SinkError, open_sink
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
 from cofuse.shared.messages import Estimate, GroundTruth, MessageError, PathLossModelMsg, RssBatch, decode
@@ -49,7 +52,6 @@ from cofuse.shared.service import (
     setup_logging,
     zenoh_settings,
 )
-from cofuse.services.viz.sinks import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, Sink, SinkError
 
 log = logging.getLogger("cofuse.viz")
 
@@ -61,11 +63,12 @@ MODEL_QUERY_TIMEOUT_S = 2.0
 EXIT_SINK = 2
 RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
-COUNTERS = ("estimates", "truths", "rss_batches", "models", "malformed", "unknown")
+COUNTERS = ("estimates", "truths", "rss_batches", "models", "malformed", "unknown",
+            "wrong_dimension")
 
-# kind of key -> message type
-MESSAGE_TYPES = {"estimate": Estimate, "truth": GroundTruth, "rss": RssBatch,
-                 "calibration_model": PathLossModelMsg}
+# kind of key (shared/keys.py) -> (message type, counter of the messages logged)
+ROUTES = {"estimate": (Estimate, "estimates"), "truth": (GroundTruth, "truths"),
+          "rss": (RssBatch, "rss_batches"), "calibration_model": (PathLossModelMsg, "models")}
 
 
 class VizConfig(msgspec.Struct, frozen=True):
@@ -155,11 +158,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(config: VizConfig) -> int:
-    import rerun as rr  # after the arguments are checked: importing Rerun takes a while
-
-    from cofuse.services.viz.scene import SceneLogger, blueprint
-    from cofuse.services.viz.sinks import open_sink
-
     site = config.site
     counters = Counters(COUNTERS)
     recording = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
@@ -173,8 +171,6 @@ def main(config: VizConfig) -> int:
                         flush_period_s=config.flush_period_s)
     handlers = {"estimate": scene.estimate, "truth": scene.truth, "rss": scene.rss,
                 "calibration_model": scene.model}
-    counter_of = {"estimate": "estimates", "truth": "truths", "rss": "rss_batches",
-                  "calibration_model": "models"}
     try:
         scene.log_static()
         with ServiceRuntime(config.zenoh, site.site, SERVICE, config.instance, counters,
@@ -203,7 +199,7 @@ def main(config: VizConfig) -> int:
                 except queue.Empty:
                     sample = None
                 if sample is not None:
-                    _log_sample(sample, handlers, counter_of, counters)
+                    _log_sample(sample, handlers, counters)
                 runtime.tick()
     finally:
         scene.flush()
@@ -214,10 +210,10 @@ def main(config: VizConfig) -> int:
     return 0
 
 
-def _log_sample(sample, handlers, counter_of, counters: Counters) -> None:
+def _log_sample(sample, handlers, counters: Counters) -> None:
     try:
         kind = keys.parse(str(sample.key_expr)).kind
-        message_type = MESSAGE_TYPES[kind]
+        message_type, counter = ROUTES[kind]
     except (keys.KeyExprError, KeyError):
         counters.drop("unknown", f"a sample on {sample.key_expr} is not one this logger draws")
         return
@@ -228,8 +224,7 @@ def _log_sample(sample, handlers, counter_of, counters: Counters) -> None:
         return
     try:
         handlers[kind](message)
-    except KeyError as exc:
-        counters.drop("unknown", f"{message_type.__name__} names {exc}, which is not in the "
-                                 "site file")
+    except SceneError as exc:
+        counters.drop(exc.reason, str(exc))
         return
-    counters.add(counter_of[kind])
+    counters.add(counter)

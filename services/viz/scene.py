@@ -125,9 +125,18 @@ class _FormationScene:
     truth: TruthHistory = field(default_factory=TruthHistory)
 
 
+class SceneError(ValueError):
+    """A message that does not fit the site: `reason` is the Health counter it is dropped under
+    ("unknown": a formation, node or RN the site file does not have; "wrong_dimension")."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(detail)
+        self.reason = reason
+
+
 class SceneLogger:
-    """Logs a site's messages to one Rerun recording. Unknown formations or nodes raise KeyError
-    (the caller counts and drops them)."""
+    """Logs a site's messages to one Rerun recording. A message that does not fit the site
+    raises SceneError before anything of it is logged (the caller counts and drops it)."""
 
     def __init__(self, recording: rr.RecordingStream, site: SiteConfig, *, trail_s: float = 10.0,
                  confidence: float = 0.95, flush_period_s: float = 0.5) -> None:
@@ -164,7 +173,7 @@ class SceneLogger:
 
     def estimate(self, estimate: Estimate) -> float | None:
         """Log one estimate; its host-position error against the truth, if there is truth."""
-        scene = self._formations[estimate.formation]
+        scene = self._formation(estimate.formation, estimate.position)
         name = estimate.formation
         t_ns = estimate.t_ns
         position = np.asarray(estimate.position)
@@ -194,7 +203,7 @@ class SceneLogger:
         return error
 
     def truth(self, truth: GroundTruth) -> None:
-        scene = self._formations[truth.formation]
+        scene = self._formation(truth.formation, truth.position)
         scene.truth.add(truth)
         set_message_time(self.recording, truth.t_ns)
         light = _lighter(scene.color)
@@ -207,10 +216,13 @@ class SceneLogger:
 
     def rss(self, batch: RssBatch) -> None:
         """Buffer one beacon's readings as a row of N values (NaN where an RN did not hear it)."""
-        if batch.node not in self._nodes[batch.formation]:
-            raise KeyError(batch.node)
+        if batch.node not in self._nodes.get(batch.formation, ()):
+            raise SceneError("unknown", f"node {batch.node!r} of formation {batch.formation!r} "
+                                        "is not in the site file")
         row = np.full(len(self.rn_names), np.nan)
         for rn, value in zip(batch.rn, batch.rss_dbm):
+            if rn not in self._rn_index:
+                raise SceneError("unknown", f"reference node {rn!r} is not in the site file")
             row[self._rn_index[rn]] = value
         self._column(f"rss/{batch.formation}/{batch.node}", len(row)).add(batch.t_ns, row)
         self._maybe_flush(batch.t_ns)
@@ -228,6 +240,15 @@ class SceneLogger:
         """Send every buffered time series now."""
         for entity, columns in self._columns.items():
             columns.send(self.recording, entity)
+
+    def _formation(self, name: str, position: list[float]) -> _FormationScene:
+        scene = self._formations.get(name)
+        if scene is None:
+            raise SceneError("unknown", f"formation {name!r} is not in the site file")
+        if len(position) != self.dim:
+            raise SceneError("wrong_dimension", f"a {len(position)}-D position of {name!r} in a "
+                                                f"{self.dim}-D site")
+        return scene
 
     def _column(self, entity: str, width: int) -> _Columns:
         columns = self._columns.get(entity)

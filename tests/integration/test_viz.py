@@ -87,9 +87,14 @@ def test_viz_records_what_is_published_at_the_messages_time(launch, router, sess
     _, stray, _ = messages(0)
     put(keys.estimate(SITE.site, "nowhere"), encode(Estimate(**{
         **{f: getattr(stray, f) for f in stray.__struct_fields__}, "formation": "nowhere"})))
+    put(keys.estimate(SITE.site, "cart1"), encode(Estimate(**{
+        **{f: getattr(stray, f) for f in stray.__struct_fields__}, "position": [1.0, 2.0, 3.0],
+        "velocity": [0.0, 0.0, 0.0], "covariance": [0.0] * 36, "covariance_dim": 6,
+        "node_position": [[1.0, 2.0, 3.0], [1.0, 2.0, 3.5]]})))
     health = wait_health(session, SITE.site, "viz", "main",
                          lambda c: c.get("estimates") == BEACONS and c.get("malformed") == 1
-                         and c.get("unknown") == 1 and c.get("rss_batches") == BEACONS, 20)
+                         and c.get("unknown") == 1 and c.get("wrong_dimension") == 1
+                         and c.get("rss_batches") == BEACONS, 20)
     assert health is not None, viz.output()
     code, seconds = viz.stop()
     assert code == 0 and seconds < 2.0, viz.output()
