@@ -158,17 +158,28 @@ class SceneLogger:
         self._strips = rr.LineStrips2D if self.dim == 2 else rr.LineStrips3D
 
     def log_static(self) -> None:
-        """The reference nodes and the series' names and colours, once."""
+        """What never changes, once: the reference nodes, and the styling (colours, sizes, labels)
+        of every formation's entities and series, so each message logs its geometry alone."""
         log = self.recording.log
         log("world/reference_nodes",
             self._points([rn.position for rn in self.site.reference_nodes], labels=self.rn_names,
                          colors=RN_COLOR, radii=0.12), static=True)
+        points, strips = self._points.from_fields, self._strips.from_fields
         for formation in self.site.formations:
-            color = self._formations[formation.name].color
-            log(f"error/{formation.name}", rr.SeriesLines(names=formation.name, colors=color),
+            name = formation.name
+            color = self._formations[name].color
+            light = _lighter(color)
+            log(f"world/{name}/estimate", points(labels=formation.nodes, colors=color, radii=0.1),
                 static=True)
+            log(f"world/{name}/trail", strips(colors=color, radii=0.03), static=True)
+            log(f"world/{name}/truth", points(colors=light, radii=0.06), static=True)
+            log(f"world/{name}/truth_trail", strips(colors=light, radii=0.015), static=True)
+            log(f"world/{name}/covariance",
+                strips(colors=color, radii=0.02) if self.dim == 2 else
+                rr.Ellipsoids3D.from_fields(colors=color, fill_mode="MajorWireframe"), static=True)
+            log(f"error/{name}", rr.SeriesLines(names=name, colors=color), static=True)
             for node in formation.nodes:
-                log(f"rss/{formation.name}/{node}",
+                log(f"rss/{name}/{node}",
                     rr.SeriesLines(names=[f"{node}→{rn}" for rn in self.rn_names]), static=True)
 
     def estimate(self, estimate: Estimate) -> float | None:
@@ -181,21 +192,17 @@ class SceneLogger:
         position_covariance = covariance[: self.dim, : self.dim]
         set_message_time(self.recording, t_ns)
         log = self.recording.log
-        log(f"world/{name}/estimate",
-            self._points(estimate.node_position, labels=estimate.node, colors=scene.color,
-                         radii=0.1))
+        log(f"world/{name}/estimate", self._points.from_fields(positions=estimate.node_position))
         if self.dim == 2:
-            log(f"world/{name}/covariance",
-                rr.LineStrips2D([covariance_ellipse(position, position_covariance, self.scale)],
-                                colors=scene.color, radii=0.02))
+            outline = covariance_ellipse(position, position_covariance, self.scale)
+            log(f"world/{name}/covariance", rr.LineStrips2D.from_fields(strips=[outline]))
         else:
             half_sizes, quaternion = covariance_ellipsoid(position_covariance, self.scale)
             log(f"world/{name}/covariance",
-                rr.Ellipsoids3D(centers=[position], half_sizes=[half_sizes],
-                                quaternions=[rr.Quaternion(xyzw=quaternion)], colors=scene.color,
-                                fill_mode="MajorWireframe"))
-        log(f"world/{name}/trail", self._strips([self._extend(scene.trail, t_ns, position)],
-                                                 colors=scene.color, radii=0.03))
+                rr.Ellipsoids3D.from_fields(centers=[position], half_sizes=[half_sizes],
+                                            quaternions=[rr.Quaternion(xyzw=quaternion)]))
+        log(f"world/{name}/trail",
+            self._strips.from_fields(strips=[self._extend(scene.trail, t_ns, position)]))
         error = position_error(estimate, scene.truth)
         if error is not None:
             self._column(f"error/{name}", 1).add(t_ns, np.array([error]))
@@ -206,13 +213,11 @@ class SceneLogger:
         scene = self._formation(truth.formation, truth.position)
         scene.truth.add(truth)
         set_message_time(self.recording, truth.t_ns)
-        light = _lighter(scene.color)
-        self.recording.log(f"world/{truth.formation}/truth",
-                           self._points(truth.node_position, colors=light, radii=0.06))
-        self.recording.log(f"world/{truth.formation}/truth_trail",
-                           self._strips([self._extend(scene.truth_trail, truth.t_ns,
-                                                      np.asarray(truth.position))],
-                                        colors=light, radii=0.015))
+        log = self.recording.log
+        log(f"world/{truth.formation}/truth",
+            self._points.from_fields(positions=truth.node_position))
+        trail = self._extend(scene.truth_trail, truth.t_ns, np.asarray(truth.position))
+        log(f"world/{truth.formation}/truth_trail", self._strips.from_fields(strips=[trail]))
 
     def rss(self, batch: RssBatch) -> None:
         """Buffer one beacon's readings as a row of N values (NaN where an RN did not hear it)."""
