@@ -56,7 +56,14 @@ from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, repo
 from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
 from cofuse.shared.live_sim import site_scenario
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
-from cofuse.shared.service import Shutdown, ZenohSettings, open_session, setup_logging
+from cofuse.shared.service import (
+    Counters,
+    Shutdown,
+    ZenohSettings,
+    offer,
+    open_session,
+    setup_logging,
+)
 
 log = logging.getLogger("cofuse.up")
 
@@ -257,22 +264,21 @@ def main(config: UpConfig) -> int:
     supervisor = Supervisor(run_dir / "logs")
     shutdown = Shutdown()
     if config.viz_args is None:
-        print("cofuse up: no Rerun viewer (no display; use --rerun-save FILE to record the run)",
-              file=sys.stderr)
+        print("cofuse up: no Rerun viewer (--no-viewer, or no display); --rerun-save FILE "
+              "records the run", file=sys.stderr)
     failure = _run(config, site, specs, supervisor, monitor, shutdown, port)
+    unclean = [c for c in supervisor.children if c.exit_code != 0]
+    if failure is None and unclean:
+        failure = "did not stop cleanly: " + ", ".join(f"{c.name} (exit code {c.exit_code})"
+                                                       for c in unclean)
     summary = {
         "scenario": config.scenario, "site": site.site, "formations": monitor.summary(),
         "services": {c.name: {"exit_code": c.exit_code,
                               "stop_seconds": None if c.stop_seconds is None
                               else round(c.stop_seconds, 3)} for c in supervisor.children},
-        "failure": failure, "rerun_save": None if not config.viz_args or config.viz_args[0] != "--save"
-        else config.viz_args[1], "run_dir": str(run_dir),
+        "viz": None if config.viz_args is None else list(config.viz_args),
+        "failure": failure, "run_dir": str(run_dir),
     }
-    unclean = [c for c in supervisor.children if c.exit_code != 0]
-    if failure is None and unclean:
-        failure = "did not stop cleanly: " + ", ".join(f"{c.name} (exit code {c.exit_code})"
-                                                       for c in unclean)
-        summary["failure"] = failure
     _print_summary(summary)
     if config.summary_json is not None:
         config.summary_json.parent.mkdir(parents=True, exist_ok=True)
@@ -317,8 +323,7 @@ def _run(config: UpConfig, site: SiteConfig, specs, supervisor: Supervisor, moni
         try:
             return _watch(config, site, session, supervisor, monitor, shutdown)
         finally:
-            supervisor.stop(config.stop_timeout_s,
-                            stages=[s for s in range(STAGE_ROUTER)])
+            supervisor.stop(config.stop_timeout_s, stages=range(STAGE_ROUTER))
             session.close()
     finally:
         supervisor.stop(config.stop_timeout_s)
@@ -327,14 +332,10 @@ def _run(config: UpConfig, site: SiteConfig, specs, supervisor: Supervisor, moni
 def _watch(config: UpConfig, site: SiteConfig, session, supervisor: Supervisor, monitor: Monitor,
            shutdown: Shutdown) -> str | None:
     inbox: queue.Queue = queue.Queue(maxsize=100_000)
+    counters = Counters()  # a full inbox drops samples (logged once) rather than stall Zenoh
 
     def enqueue(kind: str):
-        def put(sample) -> None:
-            try:
-                inbox.put_nowait((kind, sample))
-            except queue.Full:
-                pass  # the status falls behind rather than stalling Zenoh's callback thread
-        return put
+        return lambda sample: offer(inbox, (kind, sample), counters, "status_inbox_full")
 
     session.declare_subscriber(keys.estimate(site.site), enqueue("estimate"))
     session.declare_subscriber(keys.truth(site.site), enqueue("truth"))
