@@ -35,6 +35,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("cofuse.services.replay.cli", "publish a recording into a live pipeline, paced by its timestamps"),
 }
 
+# Long-running services: they stop cleanly (exit 0) on SIGTERM or Ctrl-C from their first moment.
+SERVICES = frozenset({"router", "ingest", "attitude", "sim-coordinator", "sim-imu", "calibrate",
+                      "fuse", "viz", "up", "record", "replay"})
+
 EXIT_USAGE = 2
 
 
@@ -62,6 +66,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cofuse: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return EXIT_USAGE
     module_name, summary = COMMANDS[name]
+    if name in SERVICES:
+        from cofuse.shared.service import install_stop_handlers
+
+        install_stop_handlers()
     module = importlib.import_module(module_name)
     parser = argparse.ArgumentParser(prog=f"cofuse {name}", description=module.__doc__ or summary,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -158,18 +158,32 @@ def setup_logging(level: str) -> None:
     zenoh.init_log_from_env_or("error")
 
 
+_STOP_REQUESTED = threading.Event()
+"""Process-wide: one service runs per process, and a signal stops all of it."""
+
+
+def _request_stop(signum: int, _frame: FrameType | None) -> None:
+    log.info("received %s, stopping", signal.Signals(signum).name)
+    _STOP_REQUESTED.set()
+
+
+def install_stop_handlers() -> threading.Event:
+    """Make SIGTERM and SIGINT (Ctrl-C) set the process's stop event instead of killing it.
+
+    `cofuse` calls this before it imports a service, which can take a second or more (scipy,
+    Rerun), so a service stopped while it is still starting exits 0 like one stopped later.
+    Install from the main thread."""
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, _request_stop)
+    return _STOP_REQUESTED
+
+
 class Shutdown:
     """SIGTERM and SIGINT (Ctrl-C) set `event` instead of raising, so the main loop finishes its
     step, closes its session and returns 0. Install from the main thread."""
 
     def __init__(self) -> None:
-        self.event = threading.Event()
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(signum, self._handle)
-
-    def _handle(self, signum: int, _frame: FrameType | None) -> None:
-        log.info("received %s, stopping", signal.Signals(signum).name)
-        self.event.set()
+        self.event = install_stop_handlers()
 
     @property
     def requested(self) -> bool:
