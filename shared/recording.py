@@ -119,8 +119,12 @@ class Formation(_Strict):
 
 class Site(_Strict, dict=True):
     """The site of a recording. The same layout as the live site file (shared/config.py), except
-    that radio addresses are optional, 2D sites may give heights, and the file states its units
-    and where the data came from."""
+    that radio addresses are optional, 2D sites may give heights, the floor outline may be
+    given, and the file states its units and where the data came from.
+
+    `outline`: the floor's outline as polygon vertices [x, y] (metres, site frame; closed
+    implicitly): where carriers can be. Trackers and baselines keep their fixes inside it.
+    """
 
     site: Name
     dim: Literal[2, 3]
@@ -129,6 +133,7 @@ class Site(_Strict, dict=True):
     formations: Annotated[list[Formation], msgspec.Meta(min_length=1)]
     format_version: int = FORMAT_VERSION
     units: Units = Units()
+    outline: list[list[float]] | None = None
     source: str | None = None
     licence: str | None = None
 
@@ -147,6 +152,12 @@ class Site(_Strict, dict=True):
                 names[entry.name] = where
         for i, rn in enumerate(self.reference_nodes):
             _check_point(f"$.reference_nodes[{i}].position", rn.position, self.dim)
+        if self.outline is not None:
+            if len(self.outline) < 3:
+                raise ValueError(f"`$.outline` has {len(self.outline)} vertices; a polygon "
+                                 "needs at least 3")
+            for i, vertex in enumerate(self.outline):
+                _check_point(f"$.outline[{i}]", vertex, 2)
         heights = [("reference_nodes", i, rn.height) for i, rn in enumerate(self.reference_nodes)]
         heights += [("mobile_nodes", i, mn.height) for i, mn in enumerate(self.mobile_nodes)]
         given = [h is not None for _, _, h in heights]
@@ -235,6 +246,11 @@ class Site(_Strict, dict=True):
         return {mn.name: float(mn.height) for mn in self.mobile_nodes}
 
     @cached_property
+    def outline_vertices(self) -> np.ndarray | None:
+        """(V, 2) floor outline, or None."""
+        return None if self.outline is None else np.array(self.outline, dtype=float)
+
+    @cached_property
     def formation_by_name(self) -> dict[str, Formation]:
         return {f.name: f for f in self.formations}
 
@@ -316,6 +332,9 @@ def format_site(site: Site) -> str:
     units = site.units
     out.write(f"units = {{ length = \"{units.length}\", angle = \"{units.angle}\", "
               f"rss = \"{units.rss}\", time = \"{units.time}\" }}\n")
+    if site.outline is not None:
+        vertices = ", ".join(_toml_floats(v) for v in site.outline)
+        out.write(f"outline = [{vertices}]\n")
     for rn in site.reference_nodes:
         out.write(f"\n[[reference_nodes]]\nname = {_toml_str(rn.name)}\n")
         out.write(f"position = {_toml_floats(rn.position)}\n")

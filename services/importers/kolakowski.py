@@ -7,17 +7,21 @@ doi:10.5281/zenodo.5457591, CC BY 4.0.
 
 Input (the data set's own layout, see its README):
   anchors.csv                    id,x,y,z
+  layout.csv                     x,y: the flat's outer walls, written as the floor outline
   calibration/calibration_df.csv ,ts,x,heading,y,rssi_1..rssi_6   (4104 fingerprints)
   tests/test_robot_df.csv        ,ts,x,heading,y,rssi_1..rssi_6   (the 352 s robot run)
 
 Output: OUT/calibration and OUT/robot, two recordings of one site with anchors `anchor1`..`anchor6`
 (the data set's renumbered ids) and one formation `robot` carrying one tag `tag`.
 
-Geometry: the anchors are 1.85-2.62 m high and the tag rides 1.3 m high on the robot's mast, so
-the default site is 2D with heights: the filter estimates the horizontal position and uses the
-slant range sqrt(horizontal² + Δh²) in the path-loss model. The height is known, so estimating
-it (`--geometry 3d`) only adds a weakly observable state (all anchors are at similar heights); ignoring
-it (a plain 2D site) biases every short link. docs/real-data.md compares the three.
+Geometry: the anchors are 1.85-2.62 m high and the tag rides 1.3 m high on the robot's mast.
+Three ways to model that are offered: `2d-flat` (default) tracks x, y with horizontal distances;
+`2d-heights` tracks x, y with the slant range sqrt(horizontal² + Δh²) from the known heights;
+`3d` tracks x, y, z. Tracking the calibration fingerprints (never the test run), the flat
+geometry did best; the slant range, although physically exact, did slightly worse (the
+anchors' antennas are weak straight below them, which no log-distance fit captures), and a 3D
+filter has a barely observable height because the anchors are all at similar heights.
+docs/real-data.md has the figures.
 
 The RSSI cells are already averaged over the anchors' two antenna modules; an empty cell is a
 missing packet and gives no row. `ts` is printed in floating-point notation; it is parsed as a
@@ -45,7 +49,7 @@ from cofuse.shared.recording import (
 
 TAG_HEIGHT_M = 1.3
 Geometry = Literal["2d-heights", "3d", "2d-flat"]
-GEOMETRIES: tuple[Geometry, ...] = ("2d-heights", "3d", "2d-flat")
+GEOMETRIES: tuple[Geometry, ...] = ("2d-flat", "2d-heights", "3d")
 SOURCE = ("M. Kolakowski, BLE RSS dataset for fingerprinting radio map calibration, "
           "doi:10.5281/zenodo.5457591; paper: Sensors 21, 6270 (2021), doi:10.3390/s21186270. "
           "Converted by `cofuse import kolakowski`.")
@@ -113,12 +117,24 @@ def build_site(dataset: Path, geometry: Geometry) -> Site:
             anchors.append(ReferenceNode(name=f"anchor{ident}", position=[x, y], height=z))
         else:
             anchors.append(ReferenceNode(name=f"anchor{ident}", position=[x, y]))
+    outline = _outline(dataset / "layout.csv")
     tag = MobileNode(name=TAG, height=TAG_HEIGHT_M if geometry == "2d-heights" else None)
     dim = 3 if geometry == "3d" else 2
     return Site(site="kolakowski-flat", dim=dim, reference_nodes=anchors,
                 mobile_nodes=[tag], formations=[Formation(name=FORMATION, nodes=[TAG],
                                                           body_offsets=[[0.0] * dim])],
-                source=SOURCE, licence=LICENCE)
+                outline=outline, source=SOURCE, licence=LICENCE)
+
+
+def _outline(path: Path) -> list[list[float]]:
+    """The flat's walls (layout.csv, a closed polyline of x, y vertices) as the floor outline."""
+    header, rows = _rows(path)
+    x, y = _column(path, header, "x"), _column(path, header, "y")
+    vertices = [[float(_decimal(path, line, x, row[x])), float(_decimal(path, line, y, row[y]))]
+                for line, row in rows]
+    if len(vertices) > 1 and vertices[0] == vertices[-1]:
+        vertices.pop()
+    return vertices
 
 
 def _convert(source: Path, out: Path, site: Site) -> ImportSummary:
@@ -144,7 +160,7 @@ def _convert(source: Path, out: Path, site: Site) -> ImportSummary:
     return ImportSummary(out, len(rows), readings, missing)
 
 
-def import_kolakowski(dataset: Path, out: Path, geometry: Geometry = "2d-heights"
+def import_kolakowski(dataset: Path, out: Path, geometry: Geometry = "2d-flat"
                       ) -> list[ImportSummary]:
     """Write OUT/calibration and OUT/robot from the data set folder `dataset`."""
     site = build_site(dataset, geometry)

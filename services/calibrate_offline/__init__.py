@@ -1,0 +1,1 @@
+"""`cofuse calibrate-offline`: fit the path-loss model from a recording with ground truth."""

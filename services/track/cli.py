@@ -1,0 +1,155 @@
+"""Track a recording offline with the live fuser's per-formation code, as fast as the CPU
+allows, and report the accuracy against its ground truth next to two per-epoch baselines
+(non-linear least-squares multilateration and a weighted centroid) on the same readings.
+
+The path-loss model is --model FILE (as written by `cofuse calibrate-offline` or published by
+`cofuse calibrate`), else the recording's model.json and model-updates.jsonl. Exit code 2 for a
+malformed recording or model (the message names file, line and column).
+
+examples:
+  cofuse track rec/robot --model model.json --out estimates.csv --json report.json --plot cdf.png
+  cofuse track rec/canteen-1 --model yu.json --links      # fuse the phone-to-phone RSS too
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from cofuse.services.track.offline import OfflineConfig, TrackingError, track_recording
+from cofuse.services.track.report import (
+    format_table,
+    pooled,
+    report_dict,
+    score,
+    write_estimates,
+    write_json,
+    write_plot,
+    write_rerun,
+)
+from cofuse.shared.ekf import FilterSettings, RobustUpdate
+from cofuse.shared.recording import RecordingError, load_model, load_recording
+
+EXIT_INPUT = 2
+DEFAULT_Q = 0.05
+DEFAULT_ROBUST = "huber"
+DEFAULT_MAX_GAP_S = 1.0
+DEFAULT_ATTITUDE_AGE_S = 0.5
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    recording: Path
+    model: Path | None
+    q: float
+    robust: RobustUpdate
+    links: bool
+    attitude_max_age_s: float
+    truth_max_gap_s: float
+    out: Path | None
+    json: Path | None
+    plot: Path | None
+    rerun_save: Path | None
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, help="recording folder (docs/recording-format.md)")
+    parser.add_argument("--model", type=Path,
+                        help="path-loss model JSON (default: the recording's model.json and "
+                             "model-updates.jsonl)")
+    parser.add_argument("--robust", choices=("none", "huber", "gate"), default=DEFAULT_ROBUST,
+                        help="EKF update: none, huber (IRLS re-weighting of outlying readings) "
+                             f"or gate (χ² NIS gate); default {DEFAULT_ROBUST}")
+    parser.add_argument("--q", type=_positive, default=DEFAULT_Q,
+                        help="white-noise acceleration intensity of the constant-velocity model, "
+                             f"m²/s³ (default {DEFAULT_Q})")
+    parser.add_argument("--links", action="store_true",
+                        help="also fuse RSS between mobile nodes of different formations (a "
+                             "joint update of both tracks; needs a model with `mn_link`)")
+    parser.add_argument("--attitude-max-age", type=_positive, default=DEFAULT_ATTITUDE_AGE_S,
+                        metavar="S", help="an attitude sample further than S seconds from an "
+                        f"epoch is stale (default {DEFAULT_ATTITUDE_AGE_S})")
+    parser.add_argument("--truth-max-gap", type=_positive, default=DEFAULT_MAX_GAP_S, metavar="S",
+                        help="score an epoch only if truth samples lie within S seconds on both "
+                             f"sides (default {DEFAULT_MAX_GAP_S})")
+    parser.add_argument("--out", type=Path, help="write the estimates as CSV (t_ns, formation, "
+                                                 "x, y, z, ...)")
+    parser.add_argument("--json", type=Path, help="write the report as a JSON object")
+    parser.add_argument("--plot", type=Path, help="write a PNG: error CDF and error over time")
+    parser.add_argument("--rerun-save", type=Path, metavar="PATH",
+                        help="write a Rerun .rrd with anchors, estimates, truth and errors")
+
+
+def run(args: argparse.Namespace) -> int:
+    return main(TrackConfig(
+        recording=args.recording, model=args.model, q=args.q,
+        robust=RobustUpdate(kind=args.robust), links=args.links,
+        attitude_max_age_s=args.attitude_max_age, truth_max_gap_s=args.truth_max_gap,
+        out=args.out, json=args.json, plot=args.plot, rerun_save=args.rerun_save))
+
+
+def main(config: TrackConfig) -> int:
+    try:
+        recording = load_recording(config.recording)
+        if config.model is not None:
+            model, updates = load_model(config.model), ()
+            source = str(config.model)
+        elif recording.model is not None or recording.model_updates:
+            model = recording.model or recording.model_updates[0]
+            updates = recording.model_updates
+            source = f"{config.recording}/model.json"
+        else:
+            raise TrackingError(f"{config.recording} has no model.json: give --model FILE (fit "
+                                "one with `cofuse calibrate-offline`)")
+        settings = FilterSettings(D=recording.site.dim, q=config.q, robust=config.robust)
+        offline = OfflineConfig(settings, int(config.attitude_max_age_s * 1e9), config.links)
+        run = track_recording(recording, model, updates, offline,
+                              getattr(model, "mn_link", None))
+    except RecordingError as exc:
+        print(f"cofuse track: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except TrackingError as exc:
+        print(f"cofuse track: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+
+    scores = score(recording, run, int(config.truth_max_gap_s * 1e9))
+    epochs = sum(len(f.epochs) for f in run.formations.values())
+    print(f"{config.recording}: {len(run.formations)} formation(s), {epochs} epochs tracked in "
+          f"{run.cpu_s:.3f} s CPU; model {source} ({model.kind}, A={model.A:.2f} dBm, "
+          f"n={model.n:.3f}, sigma={model.sigma:.2f} dB); q={config.q:g} m²/s³, robust "
+          f"{config.robust.kind}{', links fused' if config.links else ''}")
+    if config.links:
+        print(f"  phone-to-phone links: {run.links_fused} fused, {run.links_rejected} rejected "
+              "or unusable")
+    if not any(s.scored.any() for s in scores.values()):
+        print("  no ground truth to score against")
+    else:
+        for name, s in scores.items():
+            print(format_table(f"formation {name}: host position error (m)", s.stats))
+        if len(scores) > 1:
+            print(format_table("all formations: host position error (m)", pooled(scores)))
+    settings_record = {"q": config.q, "robust": config.robust.kind, "links": config.links,
+                       "model": source, "attitude_max_age_s": config.attitude_max_age_s,
+                       "truth_max_gap_s": config.truth_max_gap_s}
+    if config.out:
+        write_estimates(config.out, recording, run, scores)
+    if config.json:
+        write_json(config.json, report_dict(scores, run, settings_record))
+    if config.plot:
+        write_plot(config.plot, f"{config.recording} — {source}, q={config.q:g}, "
+                                f"robust {config.robust.kind}", scores)
+    if config.rerun_save:
+        write_rerun(config.rerun_save, recording, scores)
+    return 0

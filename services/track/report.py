@@ -1,0 +1,263 @@
+"""Accuracy of a tracked recording against its ground truth, next to two per-epoch baselines on
+the same readings, and the report's outputs (table, CSV, JSON, plot, Rerun recording).
+
+Error = Euclidean distance between the estimated and the true host position in the site's
+dimensions (the paper's Eq. 33-34), at each epoch whose time lies within the truth samples
+(interpolated linearly, no further than `max_gap` from a truth sample on each side). Every
+method is scored on the same epochs: those with truth and a tracker estimate.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cofuse.services.track.offline import OfflineRun, floor_outline
+from cofuse.shared import baselines, geometry
+from cofuse.shared.recording import Recording
+
+METHODS = ("tracker", "nls", "centroid")
+LABELS = {"tracker": "cofuse EKF", "nls": "NLS multilateration", "centroid": "weighted centroid"}
+OVER_M = 2.0
+
+
+@dataclass(frozen=True)
+class ErrorStats:
+    epochs: int
+    mean: float
+    rmse: float
+    p50: float
+    p90: float
+    p95: float
+    over_2m: float
+
+    @classmethod
+    def of(cls, errors: np.ndarray) -> ErrorStats:
+        if errors.size == 0:
+            return cls(0, *(math.nan,) * 6)
+        p50, p90, p95 = np.percentile(errors, [50, 90, 95])
+        return cls(int(errors.size), float(errors.mean()), float(np.sqrt(np.mean(errors ** 2))),
+                   float(p50), float(p90), float(p95), float(np.mean(errors > OVER_M)))
+
+
+@dataclass(frozen=True)
+class FormationScore:
+    name: str
+    t_ns: np.ndarray
+    """(E,) epoch times."""
+    truth: np.ndarray
+    """(E, D) true host positions (NaN without truth)."""
+    positions: dict[str, np.ndarray]
+    """method -> (E, D) host positions (NaN where the method gave none)."""
+    scored: np.ndarray
+    """(E,) bool: epochs counted in the statistics."""
+    errors: dict[str, np.ndarray]
+    """method -> (E,) errors (NaN where not scored)."""
+    stats: dict[str, ErrorStats]
+
+
+def score(recording: Recording, run: OfflineRun, max_gap_ns: int) -> dict[str, FormationScore]:
+    """Baselines on every epoch's readings and the errors of all three methods."""
+    site = recording.site
+    D = site.dim
+    outline = floor_outline(recording)
+    scores = {}
+    for name, formation in run.formations.items():
+        body = site.body_offsets(name)
+        E = len(formation.epochs)
+        t = np.array([e.t_ns for e in formation.epochs], dtype=np.int64)
+        positions = {m: np.full((E, D), np.nan) for m in METHODS}
+        for k, (epoch, estimate, measurement) in enumerate(
+                zip(formation.epochs, formation.estimates, formation.measurements)):
+            if estimate is not None:
+                positions["tracker"][k] = estimate.position
+            offsets = geometry.world_offsets(body, epoch.carrier_attitude)
+            heights = getattr(measurement, "height_delta", None)
+            positions["nls"][k] = baselines.multilaterate(
+                epoch.z, site.rn_positions, offsets, measurement.path_loss, measurement.bias,
+                heights, outline)
+            positions["centroid"][k] = baselines.weighted_centroid(
+                epoch.z, site.rn_positions, offsets, measurement.bias, outline=outline)
+        truth = _truth(recording, name, t, max_gap_ns)
+        scored = np.isfinite(truth).all(axis=1) & np.isfinite(positions["tracker"]).all(axis=1)
+        errors = {}
+        for method, p in positions.items():
+            e = np.linalg.norm(p - truth, axis=1)
+            e[~scored] = np.nan
+            errors[method] = e
+        stats = {m: ErrorStats.of(e[scored]) for m, e in errors.items()}
+        scores[name] = FormationScore(name, t, truth, positions, scored, errors, stats)
+    return scores
+
+
+def _truth(recording: Recording, formation: str, t: np.ndarray, max_gap_ns: int) -> np.ndarray:
+    """True host position at times t: the formation's truth, else its host node's."""
+    host = recording.site.formation_by_name[formation].nodes[0]
+    track = recording.truth.get(formation) or recording.truth.get(host)
+    if track is None:
+        return np.full((len(t), recording.site.dim), np.nan)
+    return track.at(t, max_gap_ns)
+
+
+def pooled(scores: dict[str, FormationScore]) -> dict[str, ErrorStats]:
+    """Statistics over the scored epochs of every formation together."""
+    return {m: ErrorStats.of(np.concatenate([s.errors[m][s.scored] for s in scores.values()]))
+            for m in METHODS}
+
+
+def format_table(title: str, stats: dict[str, ErrorStats]) -> str:
+    lines = [title,
+             f"  {'method':<20} {'epochs':>6} {'mean':>7} {'rmse':>7} {'p50':>7} {'p90':>7} "
+             f"{'p95':>7} {'>2 m':>6}"]
+    for method in METHODS:
+        s = stats[method]
+        lines.append(f"  {LABELS[method]:<20} {s.epochs:>6} {s.mean:>7.3f} {s.rmse:>7.3f} "
+                     f"{s.p50:>7.3f} {s.p90:>7.3f} {s.p95:>7.3f} {s.over_2m:>6.1%}")
+    return "\n".join(lines)
+
+
+def report_dict(scores: dict[str, FormationScore], run: OfflineRun, settings: dict) -> dict:
+    """The --json object: pooled figures at the top (the keys issue 5 names), then per formation."""
+    overall = pooled(scores)
+    t = overall["tracker"]
+    out = {
+        "epochs": t.epochs, "mean_error_m": t.mean, "rmse_m": t.rmse, "p50_m": t.p50,
+        "p90_m": t.p90, "p95_m": t.p95, "over_2m_fraction": t.over_2m,
+    }
+    for method in ("nls", "centroid"):
+        s = overall[method]
+        out |= {f"{method}_mean_error_m": s.mean, f"{method}_rmse_m": s.rmse,
+                f"{method}_p50_m": s.p50, f"{method}_p90_m": s.p90, f"{method}_p95_m": s.p95,
+                f"{method}_over_2m_fraction": s.over_2m}
+    out["tracking_cpu_s"] = run.cpu_s
+    out["links_fused"] = run.links_fused
+    out["links_rejected"] = run.links_rejected
+    out["settings"] = settings
+    out["formations"] = {
+        name: {method: asdict(s.stats[method]) for method in METHODS}
+        | {"counters": asdict(run.formations[name].tracker.counters),
+           "assembler": asdict(run.formations[name].assembler.counters)}
+        for name, s in scores.items()}
+    return out
+
+
+def write_json(path: Path, report: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2, allow_nan=True) + "\n", encoding="utf-8")
+
+
+def write_estimates(path: Path, recording: Recording, run: OfflineRun,
+                    scores: dict[str, FormationScore]) -> None:
+    """One row per fused epoch: t_ns, formation, x, y, z (z empty in a 2D site without heights,
+    the host's height with heights), velocity, position standard deviations, readings used and
+    rejected, NIS, and the error against the truth (empty where unscored)."""
+    site = recording.site
+    D = site.dim
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name, formation in run.formations.items():
+        s = scores[name]
+        heights = site.node_heights(name)
+        for k, estimate in enumerate(formation.estimates):
+            if estimate is None:
+                continue
+            position = list(estimate.position) + [None] * (3 - D)
+            if D == 2 and heights is not None:
+                position[2] = heights[0]
+            velocity = list(estimate.velocity) + [None] * (3 - D)
+            std = list(np.sqrt(np.diag(estimate.covariance)[:D])) + [None] * (3 - D)
+            error = s.errors["tracker"][k]
+            rows.append((estimate.t_ns, name, *position, *velocity, *std, estimate.used,
+                         estimate.rejected, estimate.nis, error if np.isfinite(error) else None))
+    rows.sort(key=lambda r: r[0])
+    with path.open("w", encoding="utf-8", newline="") as f:
+        writer = csv.writer(f, lineterminator="\n")
+        writer.writerow(["t_ns", "formation", "x", "y", "z", "vx", "vy", "vz", "std_x", "std_y",
+                         "std_z", "readings_used", "readings_rejected", "nis", "error_m"])
+        for row in rows:
+            writer.writerow(["" if v is None else repr(float(v)) if isinstance(v, float | np.floating)
+                             else v for v in row])
+
+
+def write_plot(path: Path, title: str, scores: dict[str, FormationScore]) -> None:
+    """The error CDF of all three methods and the tracker's error over time, per formation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    styles = {"tracker": ("C0", "-"), "nls": ("C3", "--"), "centroid": ("C2", ":")}
+    fig, (cdf, series) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for s in scores.values():
+        prefix = f"{s.name}: " if len(scores) > 1 else ""
+        for method in METHODS:
+            e = np.sort(s.errors[method][s.scored])
+            if e.size == 0:
+                continue
+            color, line = styles[method]
+            cdf.plot(e, np.arange(1, e.size + 1) / e.size, color=color, linestyle=line,
+                     label=f"{prefix}{LABELS[method]} (mean {e.mean():.2f} m)")
+        t = (s.t_ns - s.t_ns[0]) * 1e-9
+        series.plot(t[s.scored], s.errors["tracker"][s.scored], lw=0.8,
+                    label=f"{prefix}{LABELS['tracker']}")
+        series.plot(t[s.scored], s.errors["nls"][s.scored], lw=0.5, alpha=0.5, color="C3",
+                    label=f"{prefix}{LABELS['nls']}")
+    cdf.set(xlabel="host position error (m)", ylabel="fraction of epochs", title="error CDF",
+            ylim=(0, 1))
+    cdf.grid(alpha=0.3)
+    cdf.legend(fontsize=7, loc="lower right")
+    series.set(xlabel="time since first epoch (s)", ylabel="error (m)", title="error over time")
+    series.grid(alpha=0.3)
+    series.legend(fontsize=7, loc="upper right")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def write_rerun(path: Path, recording: Recording, scores: dict[str, FormationScore]) -> None:
+    """An .rrd: anchors, and per formation the estimated, true and baseline host positions and
+    the error series, on a `time` timeline taken from the epochs' timestamps."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    site = recording.site
+    D = site.dim
+    points = rr.Points2D if D == 2 else rr.Points3D
+    stream = rr.RecordingStream("cofuse_track")
+    blueprint = rrb.Blueprint(rrb.Horizontal(
+        (rrb.Spatial2DView if D == 2 else rrb.Spatial3DView)(origin="world", name="site"),
+        rrb.TimeSeriesView(origin="error", name="error (m)")))
+    stream.save(path, default_blueprint=blueprint)
+    stream.log("world/anchors", points(site.rn_positions, labels=list(site.rn_names),
+                                       radii=0.08, colors=[200, 200, 200]), static=True)
+    colors = {"tracker": [40, 120, 255], "nls": [230, 60, 60], "centroid": [60, 180, 90],
+              "truth": [250, 200, 0]}
+    for s in scores.values():
+        tracks = dict(s.positions) | {"truth": s.truth}
+        for label, p in tracks.items():
+            keep = np.isfinite(p).all(axis=1)
+            if not keep.any():
+                continue
+            column_time = rr.TimeColumn("time", timestamp=s.t_ns[keep].astype("datetime64[ns]"))
+            stream.send_columns(f"world/{s.name}/{label}", indexes=[column_time],
+                                columns=points.columns(positions=p[keep]).partition(
+                                    np.ones(int(keep.sum()), dtype=int)))
+            stream.log(f"world/{s.name}/{label}", points.from_fields(
+                colors=[colors[label]], radii=[0.12]), static=True)
+        for method in METHODS:
+            e = s.errors[method]
+            keep = np.isfinite(e)
+            if keep.any():
+                column_time = rr.TimeColumn("time",
+                                            timestamp=s.t_ns[keep].astype("datetime64[ns]"))
+                stream.send_columns(f"error/{s.name}/{method}", indexes=[column_time],
+                                    columns=rr.Scalars.columns(scalars=e[keep]))
+    stream.flush()
+    stream.disconnect()
