@@ -20,7 +20,12 @@ from .test_viz import rrd_entities
 pytestmark = pytest.mark.integration
 
 RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
-DURATION_S = 18  # 15 s scored after the 3 s warm-up: short windows of a 0.3 m mean error scatter by ±0.1 m
+# Seconds of each acceptance run. The mean error of a window scatters from run to run (the
+# calibration's receive offsets, fitted from a few dozen RN-to-RN readings per RN in the first
+# seconds, are off by ±0.5-0.8 dB and bias the ranges): 15 s scored in 2-D (mean about 0.3 m,
+# bound 0.5 m) and the acceptance's own 30 s in 3-D (mean 0.6-0.75 m, bound 1.0 m; 15 s windows
+# reached 1.08 m).
+DURATION_S = {"paper-2d": 18, "paper-3d": 30}
 
 
 class Up:
@@ -96,16 +101,17 @@ def up(tmp_path):
 @pytest.mark.parametrize("scenario, max_error", [("paper-2d", 0.5), ("paper-3d", 1.0)])
 def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scenario, max_error):
     recording = tmp_path / "out.rrd"
-    run = up("--scenario", scenario, "--formations", "2", "--duration", str(DURATION_S),
+    duration = DURATION_S[scenario]
+    run = up("--scenario", scenario, "--formations", "2", "--duration", str(duration),
              "--rerun-save", str(recording))
-    code = run.wait(DURATION_S + 120)
+    code = run.wait(duration + 120)
     assert code == 0, run.output()
     summary = json.loads(run.summary.read_text())
     assert summary["failure"] is None
     assert set(summary["formations"]) == {"cart1", "cart2"}
     for name, figures in summary["formations"].items():
         assert figures["rate_hz"] >= 9.0, (name, figures)
-        assert figures["scored"] >= 5 * (DURATION_S - 5), (name, figures)
+        assert figures["scored"] >= 5 * (duration - 5), (name, figures)
         assert figures["mean_error_m"] <= max_error, (name, figures)
     assert all(service["exit_code"] == 0 for service in summary["services"].values()), summary
     assert "summary:" in run.output() and "cart2" in run.output()
@@ -119,8 +125,8 @@ def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scena
         estimates = summary["formations"][formation]["estimates"]
         assert entities[f"/world/{formation}/estimate"]["rows"] >= estimates - 2
         assert entities[f"/world/{formation}/covariance"]["rows"] >= estimates - 2
-        assert entities[f"/world/{formation}/truth"]["rows"] >= 10 * DURATION_S
-        assert len(entities[f"/error/{formation}"]["times"]) >= 5 * DURATION_S
+        assert entities[f"/world/{formation}/truth"]["rows"] >= 10 * duration
+        assert len(entities[f"/error/{formation}"]["times"]) >= 5 * duration
     shape = "Ellipsoids3D:half_sizes" if scenario == "paper-3d" else "LineStrips2D:strips"
     assert shape in entities["/world/cart1/covariance"]["columns"]
 
