@@ -51,6 +51,7 @@ import zenoh
 from cofuse.services.up.monitor import Monitor, status_line, status_lines
 from cofuse.services.up.plan import STAGE_ROUTER, RunOptions, generated_site, plan_processes, write_site
 from cofuse.services.up.supervisor import Child, Supervisor
+from cofuse.services.viz.sinks import RERUN_SCHEMES
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, report_config_error
 from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
@@ -149,6 +150,9 @@ def build_config(args: argparse.Namespace) -> UpConfig:
     if args.rerun_save is not None:
         viz_args: tuple[str, ...] | None = ("--save", str(args.rerun_save.resolve()))
     elif args.rerun_connect is not None:
+        if not args.rerun_connect.startswith(RERUN_SCHEMES):
+            raise ConfigError(f"--rerun-connect {args.rerun_connect!r} is not a Rerun viewer URL "
+                              f"({', '.join(RERUN_SCHEMES)}...)")
         viz_args = ("--connect", args.rerun_connect)
     elif args.no_viewer or not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         viz_args = None

@@ -38,7 +38,14 @@ import msgspec
 import rerun as rr
 
 from cofuse.services.viz.scene import SceneError, SceneLogger, blueprint
-from cofuse.services.viz.sinks import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, Sink, SinkError, open_sink
+from cofuse.services.viz.sinks import (
+    DEFAULT_GRPC_PORT,
+    DEFAULT_WEB_PORT,
+    RERUN_SCHEMES,
+    Sink,
+    SinkError,
+    open_sink,
+)
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
 from cofuse.shared.messages import Estimate, GroundTruth, MessageError, PathLossModelMsg, RssBatch, decode
@@ -61,7 +68,6 @@ INBOX_CAPACITY = 10_000
 POLL_S = 0.05
 MODEL_QUERY_TIMEOUT_S = 2.0
 EXIT_SINK = 2
-RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 COUNTERS = ("estimates", "truths", "rss_batches", "models", "malformed", "unknown",
             "wrong_dimension")

@@ -17,10 +17,11 @@ import signal
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-import rerun as rr
-import rerun.blueprint as rrb
+if TYPE_CHECKING:  # only annotations: `cofuse up` reads this module without loading Rerun
+    import rerun as rr
+    import rerun.blueprint as rrb
 
 log = logging.getLogger("cofuse.viz")
 
@@ -28,6 +29,9 @@ LOCALHOST = "127.0.0.1"
 DEFAULT_GRPC_PORT = 9876
 DEFAULT_WEB_PORT = 9090
 STOP_TIMEOUT_S = 3.0
+
+RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+"""The schemes of a Rerun viewer's URL (what `connect_grpc` accepts)."""
 
 SinkKind = Literal["save", "connect", "serve", "spawn"]
 

@@ -117,6 +117,7 @@ def up_args(*argv: str) -> argparse.Namespace:
     (("--duration", "0"), "--duration"),
     (("--duration", "nan"), "--duration"),
     (("--router-port", "70000"), "--router-port"),
+    (("--rerun-connect", "http://127.0.0.1:9876"), "not a Rerun viewer URL"),
 ])
 def test_bad_options_are_configuration_errors(argv, message):
     with pytest.raises(ConfigError, match=message):
