@@ -201,11 +201,9 @@ def main(config: VizConfig) -> int:
             log.info("logging site %s to %s", site.site, config.sink.kind)
             while not runtime.stopping:
                 try:
-                    sample = inbox.get(timeout=POLL_S)
+                    _log_sample(inbox.get(timeout=POLL_S), handlers, counters)
                 except queue.Empty:
-                    sample = None
-                if sample is not None:
-                    _log_sample(sample, handlers, counters)
+                    scene.flush()  # a quiet moment: send the buffered series to a live viewer
                 runtime.tick()
     finally:
         scene.flush()
