@@ -304,19 +304,29 @@ def parse_site(text: str, file: Path | str = SITE_FILE) -> Site:
 
 
 def _key_line(text: str, message: str) -> int | None:
-    """The line of the TOML table entry a msgspec error path such as `$.reference_nodes[2]...`
-    points into: the (k+1)-th `[[reference_nodes]]` header. None when the path has no array."""
-    match = re.search(r"\$\.([A-Za-z_]+)\[(\d+)\]", message)
+    """The line a msgspec error path such as `$.reference_nodes[2].position` points to: the key's
+    line inside the (k+1)-th `[[reference_nodes]]` table, else that table's header; for a
+    top-level `$.key`, the key's line. None when it cannot be found."""
+    lines = text.splitlines()
+    match = re.search(r"\$\.([A-Za-z_]+)(?:\[(\d+)\])?(?:\.([A-Za-z_]+))?", message)
     if not match:
         return None
-    table, index = match[1], int(match[2])
-    seen = -1
-    for number, line in enumerate(text.splitlines(), start=1):
-        if line.strip() == f"[[{table}]]":
-            seen += 1
-            if seen == index:
-                return number
-    return None
+    table, index, key = match[1], match[2], match[3]
+    if index is None:
+        return next((n for n, line in enumerate(lines, start=1)
+                     if re.match(rf"\s*{table}\s*=", line)), None)
+    seen, header = -1, None
+    for number, line in enumerate(lines, start=1):
+        if header is None:
+            if line.strip() == f"[[{table}]]":
+                seen += 1
+                if seen == int(index):
+                    header = number
+        elif line.lstrip().startswith("["):
+            break
+        elif key is not None and re.match(rf"\s*{key}\s*=", line):
+            return number
+    return header
 
 
 def format_site(site: Site) -> str:

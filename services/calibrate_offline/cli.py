@@ -7,7 +7,8 @@ g_j per reference node and a transmit offset t_i per mobile node (each set of me
 prints the fit and compares it by BIC with simpler fits and the paper's models on the same
 samples. Readings between mobile nodes of different formations, when the recording has any, get
 their own log-distance fit (`mn_link` in the model file): those radios and antennas are not the
-anchors'.
+anchors'. The link fit is kept only when its distances span a factor of 1.5 and its exponent n is
+between 1 and 6; a narrower span cannot tell A from n apart.
 
 The model file is the JSON rendition of the wire PathLossModelMsg (kind, A, n, sigma, d0,
 rx_offsets per RN, tx_offsets per MN, n_samples, residual_sigma, ...) plus the optional `mn_link`;
@@ -39,6 +40,11 @@ from cofuse.shared.recording import (
 
 EXIT_INPUT = 2
 PAPER_RANGE_M = 8.1
+# A link model is only trusted when its samples span enough distance to separate A from n
+# (a factor of 1.5 is 3.5 dB of path loss at n = 2, about one sigma) and its exponent is one that
+# radio propagation produces indoors; otherwise no link model is written.
+LINK_MIN_SPAN = 1.5
+LINK_EXPONENT = (1.0, 6.0)
 
 
 @dataclass(frozen=True)
@@ -148,13 +154,13 @@ def main(config: CalibrateConfig) -> int:
         print(f"links between formations: {lf.n_samples} readings "
               f"({samples.links.distance.min():.2f}-{samples.links.distance.max():.2f} m): "
               f"A = {lf.model.A:.3f} dBm, n = {lf.model.n:.4f}, sigma = {lf.model.sigma:.3f} dB")
-        if lf.model.n > 0:
+        span = samples.links.distance.max() / samples.links.distance.min()
+        if span >= LINK_MIN_SPAN and LINK_EXPONENT[0] <= lf.model.n <= LINK_EXPONENT[1]:
             link = LinkModel(A=lf.model.A, n=lf.model.n, sigma=lf.model.sigma,
                              n_samples=lf.n_samples, residual_sigma=lf.residual_sigma)
         else:
-            # RSS that grows with distance is not a path-loss model: the samples span too
-            # short a range of distances (or their clocks disagree) to fit one.
-            print("  not written: a path-loss exponent n <= 0 is unphysical")
+            print(f"  not written: it needs distances spanning a factor of {LINK_MIN_SPAN} "
+                  f"(these span {span:.2f}) and an exponent within {LINK_EXPONENT}")
 
     stamp = int(max(s.t_ns.max(), samples.links.t_ns.max(initial=0)))
     model = ModelFile(

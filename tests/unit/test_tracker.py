@@ -1,0 +1,337 @@
+"""shared/tracker.py: epoch assembly, attitude lookups, the per-formation tracker and the joint
+link update between formations."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from cofuse.shared import ekf, pathloss
+from cofuse.shared.ekf import FilterSettings, RobustUpdate, RssMeasurementModel
+from cofuse.shared.messages import Estimate, PathLossModelMsg, RssBatch, decode, encode
+from cofuse.shared.tracker import (
+    AttitudeBuffer,
+    Epoch,
+    EpochAssembler,
+    FloorOutline,
+    FormationTracker,
+    SlantRangeMeasurementModel,
+    joint_link_update,
+    model_for_formation,
+    seq_newer,
+)
+
+RN = np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0]])
+RN_NAMES = ("r0", "r1", "r2", "r3")
+MODEL = pathloss.LogDistance(A=-40.0, n=2.0, sigma=2.0)
+
+
+def batch(node: str, seq: int, t: int, rss: dict[str, float], formation: str = "f") -> RssBatch:
+    return RssBatch(t_ns=t, gateway="g", formation=formation, node=node, beacon_seq=seq,
+                    rn=list(rss), rss_dbm=list(rss.values()))
+
+
+def readings(host: np.ndarray, offsets: np.ndarray, rng=None, sigma: float = 0.0) -> np.ndarray:
+    d = np.linalg.norm(host + offsets[:, None, :] - RN[None], axis=-1)
+    z = MODEL.mean_rss(d)
+    return z if rng is None else z + rng.normal(0.0, sigma, z.shape)
+
+
+def epoch(t: int, z: np.ndarray, attitude=None, formation: str = "f") -> Epoch:
+    return Epoch(formation, t, 0, z, attitude, attitude is None, -1)
+
+
+# ---------------------------------------------------------------------------------- assembly
+
+
+def test_seq_newer_wraps_modulo_2_16():
+    assert seq_newer(1, 0) and not seq_newer(0, 1) and not seq_newer(5, 5)
+    assert seq_newer(0, 65535) and seq_newer(10, 65530) and not seq_newer(65530, 10)
+
+
+def test_a_round_is_emitted_when_every_node_reported():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    assert assembler.add(batch("a", 7, 100, {"r0": -50.0, "r2": -60.0})) == []
+    (out,) = assembler.add(batch("b", 7, 130, {"r1": -55.0}))
+    assert out.beacon_seq == 7 and out.t_ns == 130      # the latest batch time of the round
+    expected = np.full((2, 4), np.nan)
+    expected[0, 0], expected[0, 2], expected[1, 1] = -50.0, -60.0, -55.0
+    np.testing.assert_array_equal(out.z, expected)
+    assert out.attitude is None and out.attitude_stale and out.attitude_age_ns == -1
+    assert assembler.flush() == []
+
+
+def test_a_newer_round_emits_the_open_one_incomplete_and_late_batches_are_dropped():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    assembler.add(batch("a", 65535, 100, {"r0": -50.0}))
+    (partial,) = assembler.add(batch("a", 0, 200, {"r0": -51.0}))   # seq wrapped: newer
+    assert partial.beacon_seq == 65535 and np.isnan(partial.z[1]).all()
+    assert assembler.add(batch("b", 65535, 210, {"r0": -52.0})) == []  # its round is gone
+    assert assembler.add(batch("a", 0, 220, {"r1": -53.0})) == []      # a twice in round 0
+    (last,) = assembler.flush()
+    assert last.beacon_seq == 0 and last.z[0, 0] == -51.0 and np.isnan(last.z[0, 1])
+    c = assembler.counters
+    assert (c.late_batch, c.duplicate_batch, c.partial_epochs) == (1, 1, 2)
+    assert assembler.add(batch("b", 0, 230, {"r0": -50.0})) == []    # emitted round: late
+    assert assembler.counters.late_batch == 2
+
+
+def test_unknown_names_and_bad_readings_are_counted_not_fused():
+    assembler = EpochAssembler("f", ["a"], RN_NAMES)
+    assert assembler.add(batch("zz", 1, 1, {"r0": -50.0})) == []
+    assert assembler.add(batch("a", 1, 1, {"r0": -50.0}, formation="other")) == []
+    # A batch that never went through message validation (the assembler reads any object with
+    # RssBatch's fields).
+    bad = SimpleNamespace(t_ns=2, formation="f", node="a", beacon_seq=2,
+                          rn=["r0", "rX", "r1", "r2"], rss_dbm=[-50.0, -50.0, float("nan"), 3.0])
+    (out,) = assembler.add(bad)
+    assert out.z[0, 0] == -50.0 and np.isnan(out.z[0, 1:]).all()
+    c = assembler.counters
+    assert (c.unknown_node, c.unknown_rn, c.bad_reading) == (2, 1, 2)
+
+
+# ---------------------------------------------------------------------------------- attitude
+
+
+def test_attitude_nearest_in_time_within_the_maximum_age():
+    buffer = AttitudeBuffer(max_age_ns=100, capacity=3)
+    buffer.add("a", 1000, 0.0, 0.0, 1.0)
+    buffer.add("a", 800, 0.0, 0.0, 0.5)       # out of order
+    buffer.add("a", 1200, 0.0, 0.0, 2.0)
+    assert buffer.nearest("a", 1090)[0][2] == 1.0
+    assert buffer.nearest("a", 1100) == (pytest.approx(np.array([0, 0, 1.0])), 100)  # tie: earlier
+    assert buffer.nearest("a", 1500) is None and buffer.nearest("b", 1000) is None
+    buffer.add("a", 1300, 0.0, 0.0, 3.0)      # capacity 3: 800 is dropped
+    assert buffer.nearest("a", 790) is None
+    buffer.add("a", 1400, float("nan"), 0.0, 0.0)
+    assert buffer.rejected == 1
+
+
+def test_the_carrier_attitude_rule():
+    buffer = AttitudeBuffer(max_age_ns=50)
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES, buffer)
+    buffer.add("b", 100, 0.1, 0.2, 0.3)                 # only b has an IMU sample
+    buffer.add("a", 1000, 0.0, 0.0, 1.5)
+    (e1,) = assembler.add(batch("a", 1, 110, {"r0": -50.0})) + \
+        assembler.add(batch("b", 1, 120, {"r0": -50.0}))
+    np.testing.assert_array_equal(e1.attitude, [[0.1, 0.2, 0.3]] * 2)   # b stands in for a
+    assert not e1.attitude_stale and e1.attitude_age_ns == 20
+    assembler.add(batch("a", 2, 500, {"r0": -50.0}))
+    (e2,) = assembler.add(batch("b", 2, 500, {"r0": -50.0}))
+    assert e2.attitude_stale and e2.carrier_attitude.tolist() == [0.1, 0.2, 0.3]  # last known
+    assembler.add(batch("a", 3, 1010, {"r0": -50.0}))
+    (e3,) = assembler.add(batch("b", 3, 1010, {"r0": -50.0}))
+    np.testing.assert_array_equal(e3.attitude, [[0.0, 0.0, 1.5]] * 2)  # the host's own sample
+    never = EpochAssembler("g", ["c", "d"], RN_NAMES, AttitudeBuffer())
+    fresh = EpochAssembler("h", ["e"], RN_NAMES, buffer)
+    assert never.add(batch("c", 1, 1, {"r0": -50.0}, "g")) == []
+    (e4,) = never.flush()
+    assert e4.attitude is None and e4.carrier_attitude.tolist() == [0.0, 0.0, 0.0]
+    assert fresh.flush() == []
+
+
+# ---------------------------------------------------------------------------------- tracker
+
+
+def settings(**kw) -> FilterSettings:
+    return FilterSettings(D=2, q=kw.pop("q", 0.05), **kw)
+
+
+def walk(tracker: FormationTracker, offsets: np.ndarray, n: int, seed: int = 3,
+         attitude=None) -> list:
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        host = np.array([2.0 + 0.05 * k, 3.0])
+        out.append(tracker.step(epoch(k * 100_000_000, readings(host, offsets, rng, 2.0),
+                                      attitude)))
+    return out
+
+
+def test_the_tracker_follows_a_moving_formation_to_sub_metre():
+    offsets = np.array([[0.0, 0.0], [0.0, -0.5]])
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    estimates = walk(tracker, offsets, 80)
+    final = estimates[-1]
+    assert np.linalg.norm(final.position - [2.0 + 0.05 * 79, 3.0]) < 0.5
+    assert final.used == 8 and final.rejected == 0 and np.isfinite(final.nis)
+    np.testing.assert_allclose(final.node_positions[1] - final.node_positions[0], [0.0, -0.5])
+    assert tracker.counters.epochs == 80
+    message = final.to_message(["a", "b"])
+    assert decode(Estimate, encode(message)) == message
+    assert message.covariance_dim == 4 and len(message.covariance) == 16
+
+
+def test_the_same_epochs_give_bit_identical_estimates():
+    offsets = np.array([[0.0, 0.0], [0.3, 0.0]])
+    a = walk(FormationTracker(settings(robust=RobustUpdate("huber")), RN, offsets, MODEL), offsets, 40)
+    b = walk(FormationTracker(settings(robust=RobustUpdate("huber")), RN, offsets, MODEL), offsets, 40)
+    for x, y in zip(a, b):
+        assert x.position.tobytes() == y.position.tobytes()
+        assert x.covariance.tobytes() == y.covariance.tobytes()
+
+
+def test_the_attitude_turns_the_offsets():
+    offsets = np.array([[0.0, 0.0], [0.0, -0.5]])
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    yaw = np.array([[0.0, 0.0, np.pi / 2]] * 2)
+    est = tracker.step(epoch(0, readings(np.array([3.0, 3.0]), np.array([[0, 0], [0.5, 0]])), yaw))
+    np.testing.assert_allclose(est.node_positions[1] - est.node_positions[0], [0.5, 0.0],
+                               atol=1e-12)
+
+
+def test_old_and_silent_epochs_are_counted_and_change_nothing():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    z = readings(np.array([4.0, 3.0]), offsets)
+    tracker.step(epoch(1_000, z))
+    x = tracker.engine.x.copy()
+    assert tracker.step(epoch(999, z)) is None
+    assert tracker.step(epoch(2_000, np.full((1, 4), np.nan))) is None
+    np.testing.assert_array_equal(tracker.engine.x, x)
+    assert (tracker.counters.dropped_old, tracker.counters.silent) == (1, 1)
+
+
+def test_variable_time_steps_come_from_the_epochs():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(q=0.5), RN, offsets, MODEL)
+    z = readings(np.array([4.0, 3.0]), offsets)
+    tracker.step(epoch(0, z))
+    reference = ekf.BatchedEngine(settings(q=0.5), RssMeasurementModel(RN, MODEL),
+                                  tracker.engine.x.copy(), tracker.engine.P.copy())
+    tracker.step(epoch(1_700_000_000, z))
+    reference.predict(np.array([1.7]))
+    reference.update(z.reshape(1, -1), offsets[None])
+    np.testing.assert_array_equal(tracker.engine.x, reference.x)
+
+
+def test_a_long_silence_restarts_the_track():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(), RN, offsets, MODEL, restart_after_ns=10_000)
+    tracker.step(epoch(0, readings(np.array([1.0, 1.0]), offsets)))
+    tracker.engine.x[0, 2:] = [50.0, 50.0]                 # a velocity that would fling it away
+    est = tracker.step(epoch(20_000, readings(np.array([6.0, 5.0]), offsets)))
+    assert tracker.counters.restarts == 1
+    assert np.linalg.norm(est.position - [6.0, 5.0]) < 2.0 and abs(est.velocity).max() < 1.0
+
+
+def test_a_new_model_applies_from_the_next_update_and_keeps_the_track():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    tracker.step(epoch(0, readings(np.array([4.0, 3.0]), offsets)))
+    before = tracker.engine.x.copy()
+    brighter = pathloss.LogDistance(A=-30.0, n=2.0, sigma=2.0)
+    tracker.set_path_loss(brighter, np.full((1, 4), -10.0))  # the same mean RSS as before
+    np.testing.assert_array_equal(tracker.engine.x, before)
+    est = tracker.step(epoch(0, readings(np.array([4.0, 3.0]), offsets)))
+    assert tracker.measurement.path_loss is brighter
+    assert np.linalg.norm(est.position - [4.0, 3.0]) < 0.5
+
+
+def test_model_for_formation_maps_offsets_by_name():
+    msg = PathLossModelMsg(t_ns=0, kind="log", A=-41.0, n=2.1, sigma=3.0, n_samples=1,
+                           residual_sigma=3.0, fitted_at_ns=0,
+                           rx_offsets={"r1": 1.5, "zz": 9.0}, tx_offsets={"b": -2.0})
+    model, bias = model_for_formation(msg, RN_NAMES, ["a", "b"])
+    assert model == pathloss.LogDistance(A=-41.0, n=2.1, sigma=3.0)
+    np.testing.assert_array_equal(bias, [[0, 1.5, 0, 0], [-2.0, -0.5, -2.0, -2.0]])
+    ieee = PathLossModelMsg(t_ns=0, kind="ieee", A=0.0, n=2.0, sigma=2.5, pt_dbm=3.0,
+                            n_samples=1, residual_sigma=2.5, fitted_at_ns=0)
+    assert model_for_formation(ieee, RN_NAMES, ["a"])[0] == pathloss.IEEE802154(3.0, 2.5)
+
+
+# ---------------------------------------------------------------------------------- geometry
+
+
+def test_the_slant_range_model_matches_its_finite_difference_jacobian():
+    heights = np.array([[0.8, 1.1, 0.9, 1.3], [0.5, 0.2, 0.4, 0.6]])
+    model = SlantRangeMeasurementModel(RN, MODEL, None, heights)
+    x = np.array([[2.5, 1.5, 0.3, -0.2]])
+    offsets = np.array([[[0.0, 0.0], [0.4, -0.3]]])
+    H = model.jacobian(x[0], offsets[0])
+    numeric = np.zeros_like(H)
+    for k in range(4):
+        step = np.zeros(4)
+        step[k] = 1e-6
+        numeric[:, k] = (model.h(x[0] + step, offsets[0]) - model.h(x[0] - step, offsets[0])) / 2e-6
+    np.testing.assert_allclose(H, numeric, atol=1e-6)
+    d = np.sqrt(np.sum((x[0, :2] + offsets[0][:, None] - RN) ** 2, axis=-1) + heights ** 2)
+    np.testing.assert_allclose(model.h(x[0], offsets[0]), MODEL.mean_rss(d).ravel())
+    flat = SlantRangeMeasurementModel(RN, MODEL, None, np.zeros((2, 4)))
+    plain = RssMeasurementModel(RN, MODEL)
+    np.testing.assert_allclose(flat.h(x[0], offsets[0]), plain.h(x[0], offsets[0]))
+
+
+def test_the_floor_outline_contains_and_projects():
+    outline = FloorOutline([[0, 0], [4, 0], [4, 2], [2, 2], [2, 4], [0, 4], [0, 0]])  # an L
+    assert outline.contains(np.array([1.0, 3.0])) and not outline.contains(np.array([3.0, 3.0]))
+    point, outward = outline.project(np.array([3.0, 2.5]))
+    np.testing.assert_allclose(point, [3.0, 2.0])
+    np.testing.assert_allclose(outward, [0.0, 1.0])
+    point, outward = outline.project(np.array([1.0, 1.0]))
+    assert outward is None and point.tolist() == [1.0, 1.0]
+    lo, hi = outline.bounds()
+    assert lo.tolist() == [0, 0] and hi.tolist() == [4, 4]
+
+
+def test_the_tracker_keeps_its_host_on_the_floor():
+    offsets = np.zeros((1, 2))
+    outline = FloorOutline([[0, 0], [5, 0], [5, 4], [0, 4]])
+    tracker = FormationTracker(settings(), RN, offsets, MODEL, outline=outline)
+    beyond = readings(np.array([7.0, 5.5]), offsets)         # readings of a place off the floor
+    for k in range(10):
+        est = tracker.step(epoch(k * 100_000_000, beyond))
+        assert est.position[0] <= 5.0 and est.position[1] <= 4.0
+    assert tracker.counters.projected > 0
+    np.testing.assert_allclose(est.position, [5.0, 4.0], atol=0.3)
+
+
+# ---------------------------------------------------------------------------------- links
+
+
+def two_trackers(truth_a, truth_b, P_scale=1.0):
+    trackers = []
+    for truth in (truth_a, truth_b):
+        t = FormationTracker(settings(), RN, np.zeros((1, 2)), MODEL)
+        t.step(epoch(0, readings(np.asarray(truth, float), np.zeros((1, 2)))))
+        t.engine.P[0] *= P_scale
+        trackers.append(t)
+    return trackers
+
+
+def test_a_link_reading_pulls_both_tracks_towards_the_measured_distance():
+    a, b = two_trackers([2.0, 3.0], [6.0, 3.0])
+    a.engine.x[0, :2], b.engine.x[0, :2] = [1.0, 3.0], [7.0, 3.0]     # 6 m apart, truly 4 m
+    link = pathloss.LogDistance(A=-45.0, n=2.0, sigma=1.0)
+    P_before = a.engine.P[0].copy(), b.engine.P[0].copy()
+    rss = float(link.mean_rss(np.array(4.0)))
+    report = joint_link_update(a, 0, b, 0, 1, rss, link)
+    assert report.used and report.nis > 0
+    gap = np.linalg.norm(a.engine.x[0, :2] - b.engine.x[0, :2])
+    assert 4.0 < gap < 6.0
+    assert a.engine.x[0, 0] > 1.0 and b.engine.x[0, 0] < 7.0       # both moved inwards
+    assert np.trace(a.engine.P[0][:2, :2]) < np.trace(P_before[0][:2, :2]) + 1e-9
+    assert a.counters.link_updates == b.counters.link_updates == 1
+
+
+def test_a_link_in_the_past_or_before_a_track_starts_is_dropped():
+    a, b = two_trackers([2.0, 3.0], [6.0, 3.0])
+    link = pathloss.LogDistance(A=-45.0, n=2.0, sigma=1.0)
+    a.step(epoch(1_000, readings(np.array([2.0, 3.0]), np.zeros((1, 2)))))
+    x = a.engine.x.copy()
+    assert not joint_link_update(a, 0, b, 0, 500, -60.0, link).used
+    np.testing.assert_array_equal(a.engine.x, x)
+    idle = FormationTracker(settings(), RN, np.zeros((1, 2)), MODEL)
+    assert not joint_link_update(a, 0, idle, 0, 2_000, -60.0, link).used
+    assert a.counters.links_dropped == 2
+
+
+def test_the_gate_rejects_an_impossible_link_reading():
+    a, b = two_trackers([2.0, 3.0], [6.0, 3.0], P_scale=0.01)
+    link = pathloss.LogDistance(A=-45.0, n=2.0, sigma=1.0)
+    x = a.engine.x.copy()
+    report = joint_link_update(a, 0, b, 0, 1, -110.0, link, RobustUpdate("gate"))
+    assert not report.used and report.nis > 100
+    np.testing.assert_array_equal(a.engine.x, x)
