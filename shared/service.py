@@ -124,9 +124,23 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     return zenoh_settings(args).to_config()
 
 
+def instance_name(value: str) -> str:
+    """The argparse type of `--instance`: a name that can stand as one key-expression chunk."""
+    try:
+        return keys.check_chunk(value, "--instance")
+    except keys.KeyExprError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def add_service_arguments(parser: argparse.ArgumentParser, *, site_config: bool = True,
-                          default_mode: Mode | None = None) -> None:
-    """The options every service has: Zenoh, `--site-config`, `--health-period`, `--log-level`."""
+                          default_mode: Mode | None = None, instance: str | None = None) -> None:
+    """The options every service has: Zenoh, `--site-config`, `--health-period`, `--log-level`;
+    with `instance` (what the service is, for the help text) also `--instance NAME`, for services
+    that several processes may run at once and that no gateway or node name identifies."""
+    if instance is not None:
+        parser.add_argument("--instance", default="main", type=instance_name,
+                            help=f"name of this {instance} in its liveliness token and health key "
+                                 "(default: %(default)s)")
     if site_config:
         parser.add_argument("--site-config", metavar="FILE", default="configs/site.toml",
                             help="site file (TOML) with the nodes, formations and gateways "

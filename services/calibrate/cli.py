@@ -103,10 +103,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--offsets", choices=("rx", "none"), default="rx",
                         help="rx: fit a receive offset per reference node (radios differ); "
                              "none: one A for every link (default: %(default)s)")
-    parser.add_argument("--instance", default="main",
-                        help="name of this service in its liveliness token and health key "
-                             "(default: %(default)s)")
-    add_service_arguments(parser)
+    add_service_arguments(parser, instance="calibration service")
 
 
 def build_config(args: argparse.Namespace) -> CalibrateConfig:
@@ -117,10 +114,6 @@ def build_config(args: argparse.Namespace) -> CalibrateConfig:
             raise ConfigError(f"{flag} must be >= 1, got {value}")
     if args.max_range is not None and not (math.isfinite(args.max_range) and args.max_range > 0):
         raise ConfigError(f"--max-range must be a number of metres > 0, got {args.max_range}")
-    try:
-        keys.check_chunk(args.instance, "--instance")
-    except keys.KeyExprError as exc:
-        raise ConfigError(str(exc)) from None
     return CalibrateConfig(
         zenoh=zenoh_settings(args), site=site,
         state=args.state if args.state is not None else default_state_path(site.site),

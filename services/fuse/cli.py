@@ -105,10 +105,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epoch-timeout", type=float, default=None, metavar="S",
                         help="fuse an incomplete round after S seconds without a batch of its "
                              "formation (default 0.25)")
-    parser.add_argument("--instance", default="main",
-                        help="name of this fuser in its liveliness token and health key "
-                             "(default: %(default)s)")
-    add_service_arguments(parser)
+    add_service_arguments(parser, instance="fuser")
 
 
 def build_config(args: argparse.Namespace) -> FuseConfig:
@@ -130,10 +127,6 @@ def build_config(args: argparse.Namespace) -> FuseConfig:
             model = load_model(args.model)
         except RecordingError as exc:
             raise ConfigError(str(exc)) from None
-    try:
-        keys.check_chunk(args.instance, "--instance")
-    except keys.KeyExprError as exc:
-        raise ConfigError(str(exc)) from None
     return FuseConfig(zenoh=zenoh_settings(args), site=site, formations=formations,
                       settings=settings, model=model, instance=args.instance,
                       health_period=args.health_period)

@@ -110,10 +110,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how far out of time order rows may arrive and still be written "
                              "in order; later ones are dropped and counted (default: "
                              "%(default)s)")
-    parser.add_argument("--instance", default="main",
-                        help="name of this recorder in its liveliness token and health key "
-                             "(default: %(default)s)")
-    add_service_arguments(parser)
+    add_service_arguments(parser, instance="recorder")
 
 
 def build_config(args: argparse.Namespace) -> RecordConfig:
@@ -126,10 +123,6 @@ def build_config(args: argparse.Namespace) -> RecordConfig:
     if not args.overwrite and any((out / name).exists() for name in (SITE_FILE, RSS_FILE)):
         raise ConfigError(f"--out {out}: already holds a recording; give --overwrite to replace "
                           "it, or another folder")
-    try:
-        keys.check_chunk(args.instance, "--instance")
-    except keys.KeyExprError as exc:
-        raise ConfigError(str(exc)) from None
     return RecordConfig(zenoh=zenoh_settings(args), site=site, out=out, duration=args.duration,
                         estimates=args.estimates,
                         reorder_window_ns=round(args.reorder_window * 1e9),

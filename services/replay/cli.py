@@ -140,10 +140,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write a live site file (the layout of configs/site.toml) for the "
                              "recording's nodes, for `cofuse fuse/viz --site-config`, and exit "
                              "without replaying")
-    parser.add_argument("--instance", default="main",
-                        help="name of this replay in its liveliness token and health key "
-                             "(default: %(default)s)")
-    add_service_arguments(parser, site_config=False)
+    add_service_arguments(parser, site_config=False, instance="replay")
 
 
 def build_config(args: argparse.Namespace) -> ReplayConfig:
@@ -153,11 +150,10 @@ def build_config(args: argparse.Namespace) -> ReplayConfig:
         live = load_site_config(args.site_config)
         check_compatible(recording.site, live, args.site_config)
         site = live.site
-    for value, what in ((args.gateway, "--gateway"), (args.instance, "--instance")):
-        try:
-            keys.check_chunk(value, what)
-        except keys.KeyExprError as exc:
-            raise ConfigError(str(exc)) from None
+    try:
+        keys.check_chunk(args.gateway, "--gateway")
+    except keys.KeyExprError as exc:
+        raise ConfigError(str(exc)) from None
     stream = build_stream(recording, site, args.gateway, models=args.models)
     if not stream.events:
         raise ConfigError(f"{args.recording}: the recording holds nothing to publish")

@@ -41,9 +41,7 @@ class RouterConfig(msgspec.Struct, frozen=True):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--instance", default="main",
-                        help="name of this router in its liveliness token (default: %(default)s)")
-    add_service_arguments(parser, default_mode="router")
+    add_service_arguments(parser, default_mode="router", instance="router")
 
 
 def build_config(args: argparse.Namespace) -> RouterConfig:

@@ -116,10 +116,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--confidence", type=float, default=0.95, metavar="P",
                         help="probability mass inside the drawn covariance ellipse/ellipsoid "
                              "(default: %(default)s)")
-    parser.add_argument("--instance", default="main",
-                        help="name of this logger in its liveliness token and health key "
-                             "(default: %(default)s)")
-    add_service_arguments(parser)
+    add_service_arguments(parser, instance="logger")
 
 
 def build_config(args: argparse.Namespace) -> VizConfig:
@@ -128,10 +125,6 @@ def build_config(args: argparse.Namespace) -> VizConfig:
         raise ConfigError(f"--trail must be >= 0 seconds, not {args.trail}")
     if not 0.0 < args.confidence < 1.0:
         raise ConfigError(f"--confidence must lie in (0, 1), not {args.confidence}")
-    try:
-        keys.check_chunk(args.instance, "--instance")
-    except keys.KeyExprError as exc:
-        raise ConfigError(str(exc)) from None
     rerun_urls = [url for url in args.connect if url.startswith(RERUN_SCHEMES)]
     zenoh = msgspec.structs.replace(zenoh_settings(args), connect=tuple(
         endpoint for endpoint in args.connect if endpoint not in rerun_urls))

@@ -187,7 +187,6 @@ def args(*argv: str) -> argparse.Namespace:
     (("--min-samples", "0"), "--min-samples"),
     (("--refit-every", "-5"), "--refit-every"),
     (("--max-range", "nan"), "--max-range"),
-    (("--instance", "x y"), "--instance"),
 ])
 def test_bad_options_are_config_errors(argv, message):
     with pytest.raises(ConfigError, match=message):

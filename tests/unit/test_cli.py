@@ -66,3 +66,16 @@ def test_tools_keep_the_default_interrupt(monkeypatch):
     with pytest.raises(_Imported):
         cli.main(["montecarlo", "--help"])
     assert seen["handler"] is signal.default_int_handler
+
+
+@pytest.mark.parametrize("name", ["router", "calibrate", "fuse", "viz", "record", "replay"])
+def test_an_instance_name_that_cannot_be_a_key_chunk_is_a_usage_error(capsys, name):
+    previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        with pytest.raises(SystemExit) as exit_:
+            cli.main([name, "--instance", "x y"])
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    assert exit_.value.code == 2
+    assert "--instance" in capsys.readouterr().err

@@ -258,7 +258,6 @@ def test_config_reads_a_model_file_in_the_calibration_state_format(tmp_path):
 @pytest.mark.parametrize("argv, message", [
     (("--formation", "cart9"), "cart9"),
     (("--max-attitude-age", "-1"), "max_attitude_age"),
-    (("--instance", "a/b"), "--instance"),
 ])
 def test_bad_options_are_config_errors(argv, message):
     with pytest.raises(ConfigError, match=message):
