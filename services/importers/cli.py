@@ -33,10 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     kolakowski.add_argument("dir", type=Path, help="the data set folder (has anchors.csv)")
     kolakowski.add_argument("out", type=Path, help="output folder for the two recordings")
     kolakowski.add_argument(
-        "--geometry", choices=GEOMETRIES, default="2d-flat",
-        help="2d-flat (default, tracked best on the calibration set): x, y with horizontal "
-             "distances; 2d-heights: x, y with slant ranges from the anchor heights and the "
-             "tag's 1.3 m; 3d: x, y, z")
+        "--geometry", choices=GEOMETRIES, default="3d",
+        help="3d (default, tracked x, y best on the calibration set; its z is not a usable "
+             "height): x, y, z; 2d-flat: x, y with horizontal distances; 2d-heights: x, y with "
+             "slant ranges from the anchor heights and the tag's 1.3 m")
     yu = sub.add_parser(
         "yu", help="Yu 2022 two-phone Wi-Fi data set -> one recording per circle",
         description="Writes one recording per circle, each phone a one-node formation "

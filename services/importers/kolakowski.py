@@ -15,12 +15,12 @@ Output: OUT/calibration and OUT/robot, two recordings of one site with anchors `
 (the data set's renumbered ids) and one formation `robot` carrying one tag `tag`.
 
 Geometry: the anchors are 1.85-2.62 m high and the tag rides 1.3 m high on the robot's mast.
-Three ways to model that are offered: `2d-flat` (default) tracks x, y with horizontal distances;
-`2d-heights` tracks x, y with the slant range sqrt(horizontal² + Δh²) from the known heights;
-`3d` tracks x, y, z. Tracking the calibration fingerprints (never the test run), the flat
-geometry did best; the slant range, although physically exact, did slightly worse (the
-anchors' antennas are weak straight below them, which no log-distance fit captures), and a 3D
-filter has a barely observable height because the anchors are all at similar heights.
+Three sites are offered: `3d` (default) tracks x, y, z; `2d-flat` tracks x, y with horizontal
+distances; `2d-heights` tracks x, y with the slant range sqrt(horizontal² + Δh²) from the known
+heights. Tracking the calibration fingerprints (never the test run) and scoring x, y against
+the LiDAR truth, `3d` did best: the free height absorbs the anchors' weak signal straight below
+them, which no log-distance fit captures — so its z is not a usable height, only its x, y are
+(`cofuse track --error horizontal`). The physically exact slant range did worst of the three.
 docs/real-data.md has the figures.
 
 The RSSI cells are already averaged over the anchors' two antenna modules; an empty cell is a
@@ -49,7 +49,7 @@ from cofuse.shared.recording import (
 
 TAG_HEIGHT_M = 1.3
 Geometry = Literal["2d-heights", "3d", "2d-flat"]
-GEOMETRIES: tuple[Geometry, ...] = ("2d-flat", "2d-heights", "3d")
+GEOMETRIES: tuple[Geometry, ...] = ("3d", "2d-flat", "2d-heights")
 SOURCE = ("M. Kolakowski, BLE RSS dataset for fingerprinting radio map calibration, "
           "doi:10.5281/zenodo.5457591; paper: Sensors 21, 6270 (2021), doi:10.3390/s21186270. "
           "Converted by `cofuse import kolakowski`.")
@@ -160,7 +160,7 @@ def _convert(source: Path, out: Path, site: Site) -> ImportSummary:
     return ImportSummary(out, len(rows), readings, missing)
 
 
-def import_kolakowski(dataset: Path, out: Path, geometry: Geometry = "2d-flat"
+def import_kolakowski(dataset: Path, out: Path, geometry: Geometry = "3d"
                       ) -> list[ImportSummary]:
     """Write OUT/calibration and OUT/robot from the data set folder `dataset`."""
     site = build_site(dataset, geometry)

@@ -6,9 +6,10 @@ The path-loss model is --model FILE (as written by `cofuse calibrate-offline` or
 `cofuse calibrate`), else the recording's model.json and model-updates.jsonl. Exit code 2 for a
 malformed recording or model (the message names file, line and column).
 
-examples:
-  cofuse track rec/robot --model model.json --out estimates.csv --json report.json --plot cdf.png
-  cofuse track rec/canteen-1 --model yu.json --links      # fuse the phone-to-phone RSS too
+examples (docs/real-data.md):
+  cofuse track rec/kolakowski/robot --model model.json --error horizontal --plot cdf.png \
+      --out estimates.csv --json report.json --rerun-save run.rrd
+  cofuse track rec/yu/canteen-2 --model yu.json --links   # fuse the phone-to-phone RSS too
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ class TrackConfig:
     links: bool
     attitude_max_age_s: float
     truth_max_gap_s: float
+    horizontal: bool
     out: Path | None
     json: Path | None
     plot: Path | None
@@ -84,6 +86,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-max-gap", type=_positive, default=DEFAULT_MAX_GAP_S, metavar="S",
                         help="score an epoch only if truth samples lie within S seconds on both "
                              f"sides (default {DEFAULT_MAX_GAP_S})")
+    parser.add_argument("--error", choices=("full", "horizontal"), default="full",
+                        help="score the position error in every dimension of the site (full, "
+                             "default) or in x, y only (horizontal: a 3D track against a "
+                             "floor-plan truth)")
     parser.add_argument("--out", type=Path, help="write the estimates as CSV (t_ns, formation, "
                                                  "x, y, z, ...)")
     parser.add_argument("--json", type=Path, help="write the report as a JSON object")
@@ -97,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
         recording=args.recording, model=args.model, q=args.q,
         robust=RobustUpdate(kind=args.robust), links=args.links,
         attitude_max_age_s=args.attitude_max_age, truth_max_gap_s=args.truth_max_gap,
-        out=args.out, json=args.json, plot=args.plot, rerun_save=args.rerun_save))
+        horizontal=args.error == "horizontal", out=args.out, json=args.json, plot=args.plot, rerun_save=args.rerun_save))
 
 
 def main(config: TrackConfig) -> int:
@@ -124,7 +130,7 @@ def main(config: TrackConfig) -> int:
         print(f"cofuse track: {exc}", file=sys.stderr)
         return EXIT_INPUT
 
-    scores = score(recording, run, int(config.truth_max_gap_s * 1e9))
+    scores = score(recording, run, int(config.truth_max_gap_s * 1e9), config.horizontal)
     epochs = sum(len(f.epochs) for f in run.formations.values())
     print(f"{config.recording}: {len(run.formations)} formation(s), {epochs} epochs tracked in "
           f"{run.cpu_s:.3f} s CPU; model {source} ({model.kind}, A={model.A:.2f} dBm, "
@@ -133,16 +139,18 @@ def main(config: TrackConfig) -> int:
     if config.links:
         print(f"  phone-to-phone links: {run.links_fused} fused, {run.links_rejected} rejected "
               "or unusable")
+    kind = ", horizontal" if config.horizontal else ""
     if not any(s.scored.any() for s in scores.values()):
         print("  no ground truth to score against")
     else:
         for name, s in scores.items():
-            print(format_table(f"formation {name}: host position error (m)", s.stats))
+            print(format_table(f"formation {name}: host position error{kind} (m)", s.stats))
         if len(scores) > 1:
-            print(format_table("all formations: host position error (m)", pooled(scores)))
+            print(format_table(f"all formations: host position error{kind} (m)", pooled(scores)))
     settings_record = {"q": config.q, "robust": config.robust.kind, "links": config.links,
                        "model": source, "attitude_max_age_s": config.attitude_max_age_s,
-                       "truth_max_gap_s": config.truth_max_gap_s}
+                       "truth_max_gap_s": config.truth_max_gap_s,
+                       "error": "horizontal" if config.horizontal else "full"}
     if config.out:
         write_estimates(config.out, recording, run, scores)
     if config.json:

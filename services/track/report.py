@@ -1,8 +1,9 @@
 """Accuracy of a tracked recording against its ground truth, next to two per-epoch baselines on
 the same readings, and the report's outputs (table, CSV, JSON, plot, Rerun recording).
 
-Error = Euclidean distance between the estimated and the true host position in the site's
-dimensions (the paper's Eq. 33-34), at each epoch whose time lies within the truth samples
+Error = Euclidean distance between the estimated and the true host position (the paper's
+Eq. 33-34), in the site's dimensions or, with `horizontal`, in x, y only (a 3D filter judged
+against a floor-plan truth), at each epoch whose time lies within the truth samples
 (interpolated linearly, no further than `max_gap` from a truth sample on each side). Every
 method is scored on the same epochs: those with truth and a tracker estimate.
 """
@@ -61,7 +62,8 @@ class FormationScore:
     stats: dict[str, ErrorStats]
 
 
-def score(recording: Recording, run: OfflineRun, max_gap_ns: int) -> dict[str, FormationScore]:
+def score(recording: Recording, run: OfflineRun, max_gap_ns: int, horizontal: bool = False
+          ) -> dict[str, FormationScore]:
     """Baselines on every epoch's readings and the errors of all three methods."""
     site = recording.site
     D = site.dim
@@ -86,8 +88,9 @@ def score(recording: Recording, run: OfflineRun, max_gap_ns: int) -> dict[str, F
         truth = _truth(recording, name, t, max_gap_ns)
         scored = np.isfinite(truth).all(axis=1) & np.isfinite(positions["tracker"]).all(axis=1)
         errors = {}
+        axes = slice(0, 2) if horizontal else slice(0, D)
         for method, p in positions.items():
-            e = np.linalg.norm(p - truth, axis=1)
+            e = np.linalg.norm(p[:, axes] - truth[:, axes], axis=1)
             e[~scored] = np.nan
             errors[method] = e
         stats = {m: ErrorStats.of(e[scored]) for m, e in errors.items()}
@@ -217,7 +220,7 @@ def write_plot(path: Path, title: str, scores: dict[str, FormationScore]) -> Non
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=72)
     plt.close(fig)
 
 

@@ -34,16 +34,16 @@ def test_kolakowski_gives_a_calibration_and_a_robot_recording(tmp_path, capsys):
     calibration = load_recording(tmp_path / "calibration")
     robot = load_recording(tmp_path / "robot")
     site = robot.site
-    assert site == calibration.site and site.dim == 2 and not site.has_heights
+    assert site == calibration.site and site.dim == 3 and not site.has_heights
     assert site.rn_names == tuple(f"anchor{i}" for i in range(1, 7))
-    assert site.rn_positions[0].tolist() == [5.48, 2.41]
+    assert site.rn_positions[0].tolist() == [5.48, 2.41, 2.08]
     assert site.outline_vertices.shape == (37, 2)              # layout.csv, closing vertex dropped
     assert "CC BY 4.0" in site.licence and "10.5281/zenodo.5457591" in site.source
     # First row: ts 1.628008099976e+18 -> exact nanoseconds, six readings, the truth.
     assert robot.rss.t_ns[0] == 1_628_008_099_976_000_000
     assert robot.rss.rss_dbm[:2].tolist() == [-72.55489532554688, -53.885873928696405]
-    assert len(robot.rss) == 360 and robot.truth["robot"].values.shape == (60, 2)
-    assert robot.truth["robot"].values[0].tolist() == [0.6006951244305299, 5.820121011030072]
+    assert len(robot.rss) == 360 and robot.truth["robot"].values.shape == (60, 3)
+    assert robot.truth["robot"].values[0].tolist() == [0.6006951244305299, 5.820121011030072, 1.3]
     # Calibration row 3 has two empty cells: missing packets give no row.
     assert len(calibration.rss) == 600 - np.count_nonzero(
         [c == "" for line in (KOLAKOWSKI / "calibration" / "calibration_df.csv").read_text()
@@ -52,13 +52,14 @@ def test_kolakowski_gives_a_calibration_and_a_robot_recording(tmp_path, capsys):
 
 def test_kolakowski_geometries(tmp_path):
     import_kolakowski(KOLAKOWSKI, tmp_path / "h", "2d-heights")
-    import_kolakowski(KOLAKOWSKI, tmp_path / "d", "3d")
+    import_kolakowski(KOLAKOWSKI, tmp_path / "f", "2d-flat")
     heights = load_recording(tmp_path / "h" / "robot").site
-    assert heights.has_heights and heights.rn_heights[0] == 2.08
+    assert heights.dim == 2 and heights.has_heights and heights.rn_heights[0] == 2.08
     assert heights.mn_heights == {"tag": 1.3}
-    three = load_recording(tmp_path / "d" / "robot")
-    assert three.site.dim == 3 and three.site.rn_positions[0].tolist() == [5.48, 2.41, 2.08]
-    assert three.truth["robot"].values[0, 2] == 1.3
+    flat = load_recording(tmp_path / "f" / "robot")
+    assert flat.site.dim == 2 and not flat.site.has_heights
+    assert flat.site.rn_positions[0].tolist() == [5.48, 2.41]
+    assert flat.truth["robot"].values.shape == (60, 2)
 
 
 def test_kolakowski_input_errors_name_file_and_line(tmp_path):

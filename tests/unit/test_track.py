@@ -54,7 +54,7 @@ def test_calibrate_offline_writes_the_wire_model_with_offsets(kolakowski, capsys
 
 def test_track_reports_and_writes_every_output(kolakowski, tmp_path, capsys):
     args = ["track", str(kolakowski / "robot"), "--model", str(kolakowski / "model.json"),
-            "--q", "1", "--out", str(tmp_path / "e.csv"), "--json", str(tmp_path / "r.json"),
+            "--error", "horizontal", "--out", str(tmp_path / "e.csv"), "--json", str(tmp_path / "r.json"),
             "--plot", str(tmp_path / "r.png"), "--rerun-save", str(tmp_path / "r.rrd")]
     assert cli.main(args) == 0
     printed = capsys.readouterr().out
@@ -64,16 +64,17 @@ def test_track_reports_and_writes_every_output(kolakowski, tmp_path, capsys):
     assert JSON_KEYS <= set(report)
     assert report["epochs"] == 60
     assert 0 < report["mean_error_m"] < 10 and report["p50_m"] <= report["p90_m"] <= report["p95_m"]
-    assert report["settings"]["q"] == 1.0 and report["settings"]["robust"] == "huber"
+    assert report["settings"]["q"] == 0.05 and report["settings"]["robust"] == "huber"
+    assert report["settings"]["error"] == "horizontal"
     with (tmp_path / "e.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 60 and {"t_ns", "formation", "x", "y", "z"} <= set(rows[0])
-    assert rows[0]["formation"] == "robot" and rows[0]["z"] == ""
+    assert rows[0]["formation"] == "robot" and rows[0]["z"] != ""
     assert (tmp_path / "r.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     verify = subprocess.run([str(RERUN), "rrd", "verify", str(tmp_path / "r.rrd")],
                             capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
-    assert cli.main(args[:4] + ["--q", "1", "--out", str(tmp_path / "e2.csv")]) == 0
+    assert cli.main(args[:6] + ["--out", str(tmp_path / "e2.csv")]) == 0
     assert (tmp_path / "e2.csv").read_bytes() == (tmp_path / "e.csv").read_bytes()
 
 
@@ -141,14 +142,14 @@ def test_the_whole_kolakowski_run_tracks_in_under_2_s_of_cpu_and_beats_the_basel
                      str(tmp_path / "model.json")]) == 0
     recording = load_recording(tmp_path / "robot")
     model = load_model(tmp_path / "model.json")
-    config = OfflineConfig(FilterSettings(D=2, q=1.0, robust=RobustUpdate("huber")),
+    config = OfflineConfig(FilterSettings(D=3, q=0.05, robust=RobustUpdate("huber")),
                            500_000_000, links=False)
     started = time.process_time()
     run = track_recording(recording, model, (), config)
     assert time.process_time() - started < 2.0
     assert run.cpu_s < 2.0
     assert cli.main(["track", str(tmp_path / "robot"), "--model", str(tmp_path / "model.json"),
-                     "--q", "1", "--json", str(tmp_path / "r.json")]) == 0
+                     "--error", "horizontal", "--json", str(tmp_path / "r.json")]) == 0
     r = json.loads((tmp_path / "r.json").read_text())
     assert r["epochs"] == 719
     assert r["mean_error_m"] < min(r["nls_mean_error_m"], r["centroid_mean_error_m"])
