@@ -162,6 +162,12 @@ class PathLossModelMsg(_Message, kw_only=True):
     answered to late joiners from its cache. `t_ns` is the publication time; `fitted_at_ns` when
     the fit was computed; `n_samples` readings were used with residual standard deviation
     `residual_sigma` dB. Offsets are keyed by node name (RNs receive, MNs transmit), in dB.
+
+    `valid_from_ns` schedules the switch: the model applies to beacon rounds whose time is at or
+    after it, the previous model to earlier ones. The calibration service sets it a lead after
+    the fit, so the model reaches every fuser before it applies and a live fuser and `cofuse
+    track` on a recording of the run switch at the same round. A message without it (from before
+    the field existed) applies from its `t_ns`; see `in_force_from_ns`.
     """
 
     schema: int = 1
@@ -177,6 +183,12 @@ class PathLossModelMsg(_Message, kw_only=True):
     n_samples: int
     residual_sigma: float
     fitted_at_ns: int
+    valid_from_ns: int | None = None
+
+    @property
+    def in_force_from_ns(self) -> int:
+        """The time from which the model applies: `valid_from_ns`, else `t_ns`."""
+        return self.t_ns if self.valid_from_ns is None else self.valid_from_ns
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -190,6 +202,8 @@ class PathLossModelMsg(_Message, kw_only=True):
         _finite("tx_offsets", self.tx_offsets.values())
         _non_negative("n_samples", self.n_samples)
         _non_negative("fitted_at_ns", self.fitted_at_ns)
+        if self.valid_from_ns is not None:
+            _non_negative("valid_from_ns", self.valid_from_ns)
 
 
 class Estimate(_Message, kw_only=True):

@@ -8,7 +8,8 @@ A recording is a folder (docs/recording-format.md is the specification users wri
     attitude.csv         optional: t_ns,node,roll,pitch,yaw
     truth.csv            optional: t_ns,target,x,y[,z]    (target = a formation or a mobile node)
     model.json           optional: the path-loss model (the wire PathLossModelMsg as JSON)
-    model-updates.jsonl  optional: models that took effect during the run, one JSON object a line
+    model-updates.jsonl  optional: models published during the run, one JSON object a line, each
+                         in force from its valid_from_ns (its t_ns without one)
 
 Loading is strict because a tracker fed a silently misread file gives confident wrong answers:
 every problem raises RecordingError naming the file, the line and the column (CSV) or the key
@@ -498,7 +499,8 @@ class Recording:
     """formation or node -> positions (T, dim)."""
     model: ModelFile | None
     model_updates: tuple[ModelFile, ...]
-    """Models that took effect during the run, each at its `t_ns`, in time order."""
+    """Models published during the run, in `t_ns` order, each in force from its
+    `in_force_from_ns` (`valid_from_ns`, else `t_ns`)."""
 
 
 _FLOAT = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
@@ -1013,7 +1015,8 @@ class RecordingWriter:
         (self.path / MODEL_FILE).write_text(format_model(model) + "\n", encoding="utf-8")
 
     def write_model_update(self, model: PathLossModelMsg) -> None:
-        """A model that took effect at `model.t_ns` (a refit published during the run)."""
+        """A model published at `model.t_ns` during the run, in force from its
+        `in_force_from_ns` (a refit)."""
         if model.t_ns < self._last_update_t:
             raise ValueError(f"model update at {model.t_ns} is before the previous one at "
                              f"{self._last_update_t}")

@@ -1,7 +1,9 @@
 """Per-formation tracking shared by the live fuser (`cofuse fuse`) and `cofuse track`: beacon
-rounds into epochs, attitude nearest in time, and one EKF track per formation. No transport code:
-the live fuser feeds it decoded messages in arrival order, `cofuse track` feeds it a recording in
-time order, and both get the same estimates from the same inputs, bit for bit.
+rounds into epochs, attitude nearest in time, the path-loss model in force, and one EKF track per
+formation. No transport code: the live fuser feeds it decoded messages in arrival order, `cofuse
+track` feeds it a recording in time order, and both get the same estimates from the same
+inputs, bit for bit, because every choice here is a function of message time, never of when a
+message happened to arrive (see `EpochAssembler` for attitude, `ModelSchedule` for models).
 
 The loop, in either program:
 
@@ -9,9 +11,13 @@ The loop, in either program:
     tracker = FormationTracker(settings, rn_positions, body_offsets, path_loss, bias)
     for message in messages:                      # in message-time order
         if attitude:  attitude_buffer.add(node, t_ns, roll, pitch, yaw)
-        if model:     tracker.set_path_loss(*model_for_formation(model, rn_names, nodes))
-        if rss batch: for epoch in assembler.add(batch):
-                          estimate = tracker.step(epoch)     # None when dropped
+                      epochs = assembler.release(t_ns)   # the attitude clock
+        if model:     models.add(model, model.in_force_from_ns)
+        if rss batch: epochs = assembler.add(batch)
+        for epoch in epochs:
+            model = models.at(epoch.t_ns)         # None: no model yet, the epoch is dropped
+            tracker.use_model(model, rn_names, nodes)
+            estimate = tracker.step(epoch)        # None when dropped
     for epoch in assembler.flush(): ...
 
 Optional cooperation between formations (beyond the paper): `joint_link_update` fuses an RSS
@@ -21,6 +27,7 @@ reading between mobile nodes of two different formations into both tracks.
 from __future__ import annotations
 
 import bisect
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -57,7 +64,8 @@ gone 3-5 m anywhere, so its old velocity only misleads, and a constant-velocity 
 minutes leaves a covariance so large that the first update is numerically meaningless."""
 
 DEFAULT_ATTITUDE_CAPACITY = 512
-"""Samples kept per node: 5 s of a 100 Hz IMU, far more than the maximum age needs."""
+"""Samples kept per node: 5 s of a 100 Hz IMU, far more than a round waits for its attitude (at
+most the maximum age in message time, see EpochAssembler)."""
 
 
 def seq_newer(a: int, b: int) -> bool:
@@ -123,9 +131,16 @@ class AttitudeBuffer:
     def knows(self, node: str) -> bool:
         return bool(self._times.get(node))
 
+    def has_sample_from(self, node: str, t_ns: int) -> bool:
+        """Whether a sample of `node` at or after t_ns has arrived: then, the node's samples
+        arriving in time order, both samples bracketing t_ns are in the buffer."""
+        times = self._times.get(node)
+        return bool(times) and times[-1] >= t_ns
+
     def nearest(self, node: str, t_ns: int) -> tuple[Array, int] | None:
-        """(roll, pitch, yaw) of the sample nearest to t_ns and its age |t − t_sample|, or None
-        when no sample is within the maximum age. A tie goes to the earlier sample."""
+        """(roll, pitch, yaw) of the sample nearest to t_ns among the two that bracket it (the
+        latest before t_ns and the first at or after it) and its age |t − t_sample|, or None
+        when neither is within the maximum age. A tie goes to the earlier sample."""
         times = self._times.get(node)
         if not times:
             return None
@@ -168,20 +183,35 @@ class AssemblerCounters:
 class EpochAssembler:
     """Groups the per-node RSS batches of one formation's beacon rounds into Epochs.
 
-    A round is the batches with one `beacon_seq`. It is emitted as soon as every node reported,
-    or — incomplete, missing nodes all NaN — when a batch of a newer round arrives, or on
-    `flush()` (the live fuser also flushes after an idle timeout). Everything depends only on
-    the order and content of the batches, never on the wall clock. The epoch's time is the latest
-    batch time of its round (when its last reading was taken). Batches of a round already emitted
-    or older are late and dropped; a second batch of a node within one round is dropped.
+    A round is the batches with one `beacon_seq`. It closes as soon as every node reported, or —
+    incomplete, missing nodes all NaN — when a batch of a newer round arrives, or on `close()`
+    (the live fuser closes an idle round after a timeout) or `flush()`. Batches of a round
+    already closed or older are late and dropped; a second batch of a node within one round is
+    dropped. The epoch's time t is the latest batch time of its round (when its last reading was
+    taken).
 
-    Attitude rule, at emission: each node gets the sample nearest to the epoch time within the
-    buffer's maximum age. The carrier attitude (row 0, which the geometry uses) is the host's,
-    else the first node's in formation order that has one — the carrier is rigid, so every
-    node's IMU sees the same attitude. When no node has a fresh sample the epoch is flagged stale
-    and uses the formation's last carrier attitude, else zeros (level, facing +x); nodes without
-    a fresh sample of their own get the carrier attitude. Without any attitude ever seen for the
-    formation, `attitude` is None (a one-node formation needs none).
+    A closed round waits for its attitude before it is released as an Epoch: until every node
+    of the formation that has an IMU (has ever delivered a sample) has delivered one at or after
+    t. Each node's samples arrive in time order, so the two samples bracketing t are then known,
+    and the choice below is a function of message time only: the same for a live fuser, whose
+    RSS and attitude arrive on separate threads in any interleaving, and for `cofuse track`,
+    which reads them sorted. A round also stops waiting (a node's IMU went quiet) once the
+    attitude clock — `release`'s `clock_ns`, the newest attitude sample time seen from any node
+    — is past t + the buffer's maximum age: a sample of the quiet node arriving later could only
+    be fresh if it was delayed that much behind the other IMUs' samples. And it stops waiting on
+    `release_all()` / `flush()` (the live fuser's bounded wall-clock wait when no IMU reports at
+    all, and the end of a stream). These two are the only paths on which a live fuser can differ
+    from an offline run: a sample still in flight then is missed. Rounds are released in the
+    order they closed.
+
+    Attitude rule, at release: each node gets the sample nearest to the epoch time among the two
+    bracketing it, within the buffer's maximum age. The carrier attitude (row 0, which the
+    geometry uses) is the host's, else the first node's in formation order that has one — the
+    carrier is rigid, so every node's IMU sees the same attitude. When no node has a fresh
+    sample the epoch is flagged stale and uses the formation's last carrier attitude, else zeros
+    (level, facing +x); nodes without a fresh sample of their own get the carrier attitude.
+    Without any attitude ever seen for the formation, `attitude` is None (a one-node formation
+    needs none).
     """
 
     def __init__(self, formation: str, nodes: Sequence[str], rn_names: Sequence[str],
@@ -194,33 +224,40 @@ class EpochAssembler:
         self.attitude = attitude
         self.counters = AssemblerCounters()
         self._seq: int | None = None
-        self._emitted_seq: int | None = None
+        self._closed_seq: int | None = None
         self._t_ns = 0
         self._z = np.full((len(self.nodes), len(self.rn_names)), np.nan)
         self._reported: set[int] = set()
+        self._held: deque[tuple[int, int, Array]] = deque()
+        """Closed rounds waiting for their attitude: (t_ns, beacon_seq, z), oldest first."""
         self._last_carrier: Array | None = None
 
+    @property
+    def held(self) -> int:
+        """Closed rounds waiting for their attitude."""
+        return len(self._held)
+
     def add(self, batch: BeaconBatch) -> list[Epoch]:
+        """Take one batch; the epochs released (rounds it closed whose attitude is known)."""
         node = self._node_index.get(batch.node)
         if node is None or batch.formation != self.formation:
             self.counters.unknown_node += 1
             return []
         seq = int(batch.beacon_seq) % SEQ_MODULUS
-        out: list[Epoch] = []
         if self._seq is None:
-            if self._emitted_seq is not None and not seq_newer(seq, self._emitted_seq):
+            if self._closed_seq is not None and not seq_newer(seq, self._closed_seq):
                 self.counters.late_batch += 1
-                return out
+                return []
             self._seq = seq
         elif seq != self._seq:
             if not seq_newer(seq, self._seq):
                 self.counters.late_batch += 1
-                return out
-            out.append(self._emit())
+                return []
+            self._close()
             self._seq = seq
         if node in self._reported:
             self.counters.duplicate_batch += 1
-            return out
+            return self.release()
         self._reported.add(node)
         self._t_ns = max(self._t_ns, int(batch.t_ns))
         for rn, rss in zip(batch.rn, batch.rss_dbm):
@@ -232,24 +269,57 @@ class EpochAssembler:
             else:
                 self._z[node, j] = rss
         if len(self._reported) == len(self.nodes):
-            out.append(self._emit())
+            self._close()
+        return self.release()
+
+    def release(self, clock_ns: int | None = None) -> list[Epoch]:
+        """The held rounds whose attitude is now known, or — with the attitude clock `clock_ns`
+        (the newest attitude sample time) past their time by more than the maximum attitude age
+        — that waited long enough."""
+        out = []
+        while self._held and self._settled(self._held[0][0], clock_ns):
+            out.append(self._epoch(*self._held.popleft()))
         return out
 
-    def flush(self) -> list[Epoch]:
-        """Emit the open round, if any, however incomplete."""
-        return [self._emit()] if self._seq is not None else []
+    def release_all(self) -> list[Epoch]:
+        """Every held round, with whatever attitude has arrived."""
+        out = [self._epoch(*held) for held in self._held]
+        self._held.clear()
+        return out
 
-    def _emit(self) -> Epoch:
+    def close(self) -> list[Epoch]:
+        """Close the open round, if any, however incomplete; the epochs released."""
+        if self._seq is not None:
+            self._close()
+        return self.release()
+
+    def flush(self) -> list[Epoch]:
+        """Close the open round and release every round (the end of a stream)."""
+        if self._seq is not None:
+            self._close()
+        return self.release_all()
+
+    def _close(self) -> None:
         if len(self._reported) < len(self.nodes):
             self.counters.partial_epochs += 1
-        attitude, stale, age = self._attitude_at(self._t_ns)
-        epoch = Epoch(self.formation, self._t_ns, self._seq, self._z, attitude, stale, age)
-        self._emitted_seq = self._seq
+        self._held.append((self._t_ns, self._seq, self._z))
+        self._closed_seq = self._seq
         self._seq = None
         self._t_ns = 0
         self._z = np.full_like(self._z, np.nan)
         self._reported = set()
-        return epoch
+
+    def _settled(self, t_ns: int, clock_ns: int | None) -> bool:
+        buffer = self.attitude
+        if buffer is None:
+            return True
+        if clock_ns is not None and clock_ns > t_ns + buffer.max_age_ns:
+            return True
+        return all(buffer.has_sample_from(n, t_ns) for n in self.nodes if buffer.knows(n))
+
+    def _epoch(self, t_ns: int, seq: int, z: Array) -> Epoch:
+        attitude, stale, age = self._attitude_at(t_ns)
+        return Epoch(self.formation, t_ns, seq, z, attitude, stale, age)
 
     def _attitude_at(self, t_ns: int) -> tuple[Array | None, bool, int]:
         buffer = self.attitude
@@ -265,6 +335,39 @@ class EpochAssembler:
         rows = np.array([f[0] if f is not None else carrier[0] for f in fresh])
         rows[0] = carrier[0]
         return rows, False, int(carrier[1])
+
+
+class ModelSchedule:
+    """The path-loss models of a run and the time from which each applies.
+
+    `add(model, from_ns)` in the order the models became known (newer fits later); `at(t_ns)` is
+    the model for a beacon round at t_ns: the last added whose start is at or before t_ns, or
+    None before the first one starts. So a refit applies to the rounds from its start on and the
+    previous model to the rounds before, whenever either reached the fuser — the same switch
+    live and offline. A model in force for the whole run starts at 0.
+    """
+
+    def __init__(self) -> None:
+        self._entries: list[tuple[int, PathLossModelMsg]] = []
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def add(self, model: PathLossModelMsg, from_ns: int) -> None:
+        self._entries.append((int(from_ns), model))
+
+    def at(self, t_ns: int) -> PathLossModelMsg | None:
+        for from_ns, model in reversed(self._entries):
+            if from_ns <= t_ns:
+                return model
+        return None
+
+    def forget_before(self, t_ns: int) -> None:
+        """Drop the models that no round at or after t_ns can use (bounds a long run's list)."""
+        for k in range(len(self._entries) - 1, -1, -1):
+            if self._entries[k][0] <= t_ns:
+                del self._entries[:k]
+                return
 
 
 class FloorOutline:
@@ -450,6 +553,8 @@ class FormationTracker:
         self.last_t_ns: int | None = None
         self.offsets_world = np.zeros_like(self.body_offsets)
         self.counters = TrackerCounters()
+        self.model: PathLossModelMsg | None = None
+        """The model message `use_model` last switched to (None: the constructor's path loss)."""
 
     @property
     def M(self) -> int:
@@ -470,6 +575,14 @@ class FormationTracker:
         if self.engine is not None:
             self.engine = BatchedEngine(self.settings, self.measurement, self.engine.x,
                                         self.engine.P)
+
+    def use_model(self, model: PathLossModelMsg, rn_names: Sequence[str],
+                  nodes: Sequence[str]) -> None:
+        """Fuse with `model` (its offsets for these RNs and nodes) from the next update on; a
+        no-op when it is already the one in use."""
+        if model is not self.model:
+            self.set_path_loss(*model_for_formation(model, rn_names, nodes))
+            self.model = model
 
     def advance(self, t_ns: int) -> bool:
         """Predict the track to t_ns; False (and nothing changes) when t_ns is in its past or

@@ -10,9 +10,13 @@ per reference node) and refits after every --refit-every new readings.
 Each model is published on cofuse/{site}/calibration/model and served there to queries (a
 queryable with complete=True), so a fuser that starts long after this service still gets the
 current model at once (Zenoh's storage plugin does not run in a Python router). Any Zenoh client
-can read it: `get cofuse/{site}/calibration/model`. The model is also written atomically to
---state FILE (the model JSON that `cofuse fuse --model` and `cofuse track --model` read); a
-restart publishes that model at once and keeps serving it until enough new readings arrive.
+can read it: `get cofuse/{site}/calibration/model`. A model is scheduled: its `valid_from_ns` is
+the fit time plus --lead (1 s), and fusers apply it to the beacon rounds from then on, keeping
+the previous model until then — so it has reached every fuser before it applies, and `cofuse
+track` on a recording of the run switches at the same round as the live fuser did. The model is
+also written atomically to --state FILE (the model JSON that `cofuse fuse --model` and `cofuse
+track --model` read); a restart publishes that model at once and keeps serving it until enough
+new readings arrive.
 
 examples:
   cofuse calibrate --site-config configs/site.toml
@@ -65,6 +69,9 @@ DEFAULT_REFIT_EVERY = 500
 # 500 readings per link: the newest ~50 s of a 10 Hz buddy link, ~8 min of one RN-to-RN link
 # reported once a second in turn by 10 RNs. Bounds memory to (nodes² × 500) readings.
 DEFAULT_PER_LINK = 500
+# A model applies to the rounds from 1 s after its fit on: far longer than it takes to reach the
+# fusers on a building's network (milliseconds), short enough that a refit is soon in use.
+DEFAULT_LEAD_S = 1.0
 
 COUNTERS = ("calibration_reports", "rss_batches", "samples", "fits", "fit_failed",
             "models_published", "queries", "malformed")
@@ -82,6 +89,7 @@ class CalibrateConfig(msgspec.Struct, frozen=True):
     per_link: int = DEFAULT_PER_LINK
     max_range: float | None = None
     offsets: str = "rx"
+    lead_ns: int = round(DEFAULT_LEAD_S * 1e9)
     instance: str = "main"
     health_period: float = 2.0
 
@@ -103,6 +111,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--offsets", choices=("rx", "none"), default="rx",
                         help="rx: fit a receive offset per reference node (radios differ); "
                              "none: one A for every link (default: %(default)s)")
+    parser.add_argument("--lead", metavar="S", type=float, default=DEFAULT_LEAD_S,
+                        help="a new model applies to the beacon rounds from S seconds after its "
+                             "fit on (its valid_from_ns), so that it has reached every fuser "
+                             "before it applies; must exceed the time a model takes to reach "
+                             "them (default: %(default)s)")
     add_service_arguments(parser, instance="calibration service")
 
 
@@ -114,11 +127,14 @@ def build_config(args: argparse.Namespace) -> CalibrateConfig:
             raise ConfigError(f"{flag} must be >= 1, got {value}")
     if args.max_range is not None and not (math.isfinite(args.max_range) and args.max_range > 0):
         raise ConfigError(f"--max-range must be a number of metres > 0, got {args.max_range}")
+    if not (math.isfinite(args.lead) and args.lead >= 0):
+        raise ConfigError(f"--lead must be a number of seconds >= 0, got {args.lead}")
     return CalibrateConfig(
         zenoh=zenoh_settings(args), site=site,
         state=args.state if args.state is not None else default_state_path(site.site),
         min_samples=args.min_samples, refit_every=args.refit_every, per_link=args.per_link,
-        max_range=args.max_range, offsets=args.offsets, instance=args.instance,
+        max_range=args.max_range, offsets=args.offsets, lead_ns=round(args.lead * 1e9),
+        instance=args.instance,
         health_period=args.health_period)
 
 
@@ -199,7 +215,8 @@ def main(config: CalibrateConfig, model: PathLossModelMsg | None) -> int:
             if held >= config.min_samples and store.added_since_fit >= due:
                 t_ns = now_ns() if model is None else max(now_ns(), model.fitted_at_ns + 1)
                 try:
-                    fitted = store.fit(fit_settings, t_ns)
+                    fitted = msgspec.structs.replace(store.fit(fit_settings, t_ns),
+                                                     valid_from_ns=t_ns + config.lead_ns)
                 except FitError as exc:
                     counters.drop("fit_failed", f"{exc}; retrying with more readings")
                 else:

@@ -4,12 +4,24 @@ Subscribes to the RSS batches of its formations (cofuse/{site}/rss/{formation}/*
 attitude (cofuse/{site}/attitude/{formation}/*) and the calibration model
 (cofuse/{site}/calibration/model, queried at start so that a fuser started long after
 `cofuse calibrate` has the current model at once). It groups each formation's batches into beacon
-rounds, takes each node's attitude nearest in time (within --max-attitude-age, else the estimate
-is flagged `attitude_stale`), advances the track by the time between rounds' timestamps, fuses
-the round with the batched EKF and publishes one Estimate on cofuse/{site}/estimate/{formation}
-per round. Batches of a round already fused, or older than the formation's last update, are
-dropped and counted; so are malformed payloads, which never reach the filter. Until a model is
-known (from `cofuse calibrate`, or --model FILE) batches are counted as `no_model_yet` and dropped.
+rounds, holds each round until every IMU of the formation has reported a sample at or after the
+round's time, takes each node's attitude nearest in time among the two samples bracketing it
+(within --max-attitude-age, else the estimate is flagged `attitude_stale`), advances the track by
+the time between rounds' timestamps, fuses the round with the batched EKF and publishes one
+Estimate on cofuse/{site}/estimate/{formation} per round. A round waits for its attitude until
+the newest attitude sample of any node is --max-attitude-age past it (that node's IMU went
+quiet), or for as long in wall time when no IMU reports at all. A model applies to the rounds
+from its `valid_from_ns` on (the calibration service schedules each refit a second ahead), so
+the estimates depend on message times only, and `cofuse track` on a recording of the same
+traffic reproduces them (docs/record-replay.md).
+
+Batches of a round already fused, or older than the formation's last update, are dropped and
+counted; so are malformed payloads, which never reach the filter. Until a model is known (from
+`cofuse calibrate`, or --model FILE) the newest 10 000 batches and attitude samples are kept
+(`waiting_for_model`; older ones are dropped, batches counted as `no_model_yet`); the rounds
+before the first model's `valid_from_ns` are dropped as `rounds_before_model`. On SIGTERM or
+Ctrl-C it fuses what it has received and the rounds still open or waiting, publishes their
+estimates, and exits.
 
 Filter settings come from --service-config FILE (TOML: q, robust, huber_k, gate_probability,
 max_attitude_age, epoch_timeout; unknown keys are an error), each overridden by its flag.
@@ -27,6 +39,7 @@ import argparse
 import logging
 import queue
 import time
+from collections import deque
 from pathlib import Path
 
 import msgspec
@@ -59,12 +72,13 @@ SERVICE = "fuse"
 INBOX_CAPACITY = 10_000  # 10 s of 10 Hz beacons from 50 two-node formations
 POLL_S = 0.02  # the longest the loop sleeps: bounds the idle-flush and shutdown latency
 DRAIN_MAX = 1000
+BACKLOG = INBOX_CAPACITY  # messages kept while no model is known (see phase 1)
 MODEL_QUERY_TIMEOUT_S = 2.0
 MODEL_RETRY_S = 1.0  # while no model is known, ask again this often (a calibration service
 # started later publishes on its own, but a put racing the fuser's subscription can be missed)
 
 COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "attitude_stale",
-            "dropped_late", "malformed", "no_model_yet")
+            "dropped_late", "malformed", "no_model_yet", "rounds_before_model", "models_late")
 
 # Inbox item kinds.
 RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
@@ -101,7 +115,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "readings) or gate (χ² NIS gate drops them); default huber")
     parser.add_argument("--max-attitude-age", type=float, default=None, metavar="S",
                         help="an attitude sample further than S seconds from a round is stale: "
-                             "the last known one is used and the estimate flagged (default 0.5)")
+                             "the last known one is used and the estimate flagged; a round "
+                             "waits for its IMUs' next samples until another IMU's sample is S "
+                             "seconds past it, or S seconds of wall time when no IMU reports "
+                             "(default 0.5)")
     parser.add_argument("--epoch-timeout", type=float, default=None, metavar="S",
                         help="fuse an incomplete round after S seconds without a batch of its "
                              "formation (default 0.25)")
@@ -206,6 +223,10 @@ def main(config: FuseConfig) -> int:
         # Phase 1: join the network and take the current model. The filter's modules (scipy,
         # filterpy) take over a second to import on a 2-core gateway PC, so they are loaded only
         # once the model is known: a fuser started late still has the model within a second.
+        # What arrives before the model is kept (the newest BACKLOG items) and fused once the
+        # model is known: the model decides from its valid_from_ns which rounds it applies to,
+        # whichever subscription's thread delivered first.
+        backlog: deque[tuple[str, object]] = deque()
         next_query = 0.0
         while current.model is None and not runtime.stopping:
             if time.monotonic() >= next_query:
@@ -215,12 +236,18 @@ def main(config: FuseConfig) -> int:
             for kind, value in _drain(inbox, limit=1):
                 if kind in (MODEL, MODEL_REPLY):
                     take_model(kind, value)
-                elif kind == RSS:
-                    counters.add("batches")
-                    counters.drop("no_model_yet", "no path-loss model yet: start `cofuse "
-                                                  "calibrate` or give --model FILE")
-                else:
-                    counters.add("attitude_samples")
+                    continue
+                if not backlog:
+                    log.warning("no path-loss model yet: start `cofuse calibrate` or give "
+                                "--model FILE; the newest %d messages are kept for it", BACKLOG)
+                backlog.append((kind, value))
+                if len(backlog) > BACKLOG:
+                    if backlog.popleft()[0] == RSS:
+                        counters.add("batches")
+                        counters.drop("no_model_yet", "no path-loss model came in time")
+                    else:
+                        counters.add("attitude_samples")
+                counters.set("waiting_for_model", len(backlog))
             runtime.tick()
         if runtime.stopping:
             return 0
@@ -229,7 +256,8 @@ def main(config: FuseConfig) -> int:
 
         from cofuse.services.fuse.fusion import Fuser  # the numerical stack, see phase 1
 
-        fuser = Fuser(site, formations, config.settings, current.model, counters)
+        fuser = Fuser(site, formations, config.settings, current.model, counters,
+                      from_start=current.pinned)
         log.info("fusing %s", ", ".join(config.formations))
 
         def publish(estimates) -> None:
@@ -237,19 +265,28 @@ def main(config: FuseConfig) -> int:
                 publishers[estimate.formation].put(encode(estimate))
                 counters.add("estimates")
 
-        # Phase 2: fuse.
-        while not runtime.stopping:
-            items = _drain(inbox)
-            now = time.monotonic()
+        def take(items: list[tuple[str, object]], now: float) -> None:
             for kind, value in items:
                 if kind == RSS:
                     publish(fuser.rss(value.payload, now))
                 elif kind == ATTITUDE:
-                    fuser.attitude_sample(value.payload)
+                    publish(fuser.attitude_sample(value.payload, now))
                 else:
                     model = take_model(kind, value)
                     if model is not None:
-                        fuser.set_model(model)
-            publish(fuser.flush_idle(now))
+                        fuser.add_model(model)
+
+        # Phase 2: fuse, first what came before the model.
+        take(list(backlog), time.monotonic())
+        counters.set("waiting_for_model", 0)
+        while not runtime.stopping:
+            items = _drain(inbox)
+            now = time.monotonic()
+            take(items, now)
+            publish(fuser.release_due(now))
             runtime.tick()
+        # Stopping: what has arrived is fused, and the rounds still open or waiting for their
+        # attitude are published, as `cofuse track` ends a recording.
+        take([inbox.get_nowait() for _ in range(inbox.qsize())], time.monotonic())
+        publish(fuser.flush())
     return 0

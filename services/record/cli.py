@@ -12,8 +12,9 @@ Subscribes, for the site of --site-config, to
 and writes them with the recording writer: floats exact, every table in time order (rows may
 arrive up to --reorder-window out of order, e.g. from several gateways). The current model is
 asked for at start (as a fuser does), so a recorder started after `cofuse calibrate` has it;
-the model known before the first RSS batch is the recording's model.json, later refits go to
-model-updates.jsonl at the time they were published. The site file itself becomes the
+a model in force before the first RSS batch is the recording's model.json, later refits (and a
+first fit scheduled for a later round) go to model-updates.jsonl at the time they were
+published, with the `valid_from_ns` from which they apply. The site file itself becomes the
 recording's site.toml. `cofuse track REC` then runs the live fuser's code over the recording, and
 `cofuse replay REC` publishes it into a pipeline again.
 

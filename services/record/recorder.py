@@ -9,8 +9,9 @@ check it against the site, and write it into the recording through shared/record
 | CalibrationSamples | rss.csv: a row per RN-to-RN reading, with its beacon_seq            |
 | AttitudeSample     | attitude.csv                                                        |
 | GroundTruth        | truth.csv: the formation (its host) and each other node             |
-| PathLossModelMsg   | model.json while no RSS batch has been written (the model in force  |
-|                    | from the start), afterwards model-updates.jsonl at its t_ns         |
+| PathLossModelMsg   | model.json if it is already in force when no RSS batch has been     |
+|                    | written yet (the model for the whole run), else model-updates.jsonl |
+|                    | at its t_ns with its valid_from_ns                                  |
 | Estimate           | estimates.csv (optional): what the live fuser published             |
 
 A message that is malformed, names a node or formation the site does not have, or holds a value
@@ -184,8 +185,12 @@ class Recorder:
             self.counters.add("models_not_newer")
             return None
         model = self._storable(model)
-        if not self._rss_started:
-            self.writer.write_model(model)  # in force from the start: no reading came before
+        if not self._rss_started and self._last_update_t < 0 \
+                and model.in_force_from_ns <= model.t_ns:
+            # In force from the start: no reading came before it. A fresh fit, valid from a
+            # round still to come, is an update, so that `cofuse track` starts where the live
+            # fuser did.
+            self.writer.write_model(model)
         else:
             # Updates must be in time order in the file; a newer fit whose publication was
             # overtaken by an older one's (a query answer) takes effect when it arrived.

@@ -8,8 +8,10 @@ transport-free half of `cofuse replay`.
 | rss.csv, RN <-> RN rows        | CalibrationSamples per report (cofuse/{site}/calibration/samples/{gateway}) |
 | attitude.csv                   | AttitudeSample (cofuse/{site}/attitude/{formation}/{node}) |
 | truth.csv                      | GroundTruth per formation (cofuse/{site}/truth/{formation}) |
-| model.json                     | the initial PathLossModelMsg (cofuse/{site}/calibration/model) |
-| model-updates.jsonl            | a PathLossModelMsg at each update's t_ns                   |
+| model.json                     | the initial PathLossModelMsg (cofuse/{site}/calibration/model), |
+|                                | valid from the first message on (in force for the whole run) |
+| model-updates.jsonl            | a PathLossModelMsg at each update's t_ns, with its recorded |
+|                                | valid_from_ns (the round from which it applies)            |
 
 Messages keep the recorded t_ns. At equal times, attitude comes before models, models before
 readings (the order `cofuse track` fuses them in, so a fuser fed the replay and `cofuse track` see
@@ -118,6 +120,8 @@ def build_stream(recording: Recording, site: str, gateway: str, *, models: bool 
         initial = wire_model(recording.model) if recording.model is not None else None
         events += [Event(m.t_ns, MODEL, model_key, wire_model(m)) for m in recording.model_updates]
     events.sort(key=lambda e: (e.t_ns, RANK[e.kind]))  # stable: file order within a kind
+    if initial is not None:  # model.json applies to every round, as `cofuse track` applies it
+        initial = msgspec.structs.replace(initial, valid_from_ns=events[0].t_ns if events else 0)
     skipped = {"links_between_formations": len(inter_formation_links(recording)),
                "node_truth_not_carried": skipped_truth}
     return ReplayStream(site, model_key, initial, tuple(events),
@@ -236,6 +240,7 @@ class LoopPlan:
     newer than the last lap's."""
 
     lap_ns: int
+    """Added to every message time, models' valid_from_ns included."""
     seq_step: dict[str, int]
     """Per formation; the calibration reports' under the key ''."""
     fitted_step_ns: int
@@ -270,5 +275,7 @@ class LoopPlan:
             changes["beacon_seq"] = (message.beacon_seq + lap * step) % SEQ_MODULUS
         elif kind == MODEL:
             changes["fitted_at_ns"] = message.fitted_at_ns + lap * self.fitted_step_ns
+            if message.valid_from_ns is not None:
+                changes["valid_from_ns"] = message.valid_from_ns + lap * self.lap_ns
         return msgspec.structs.replace(message, **changes)
 

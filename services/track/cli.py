@@ -3,8 +3,10 @@ allows, and report the accuracy against its ground truth next to two per-epoch b
 (non-linear least-squares multilateration and a weighted centroid) on the same readings.
 
 The path-loss model is --model FILE (as written by `cofuse calibrate-offline` or published by
-`cofuse calibrate`), else the recording's model.json and model-updates.jsonl. Exit code 2 for a
-malformed recording or model (the message names file, line and column).
+`cofuse calibrate`), else the recording's model.json (for the whole run) and model-updates.jsonl
+(each from its `valid_from_ns` on, as the live fuser switches; without model.json, tracking
+starts when the first update comes into force). Exit code 2 for a malformed recording or model
+(the message names file, line and column).
 
 examples (docs/real-data.md):
   cofuse track rec/kolakowski/robot --model model.json --error horizontal --plot cdf.png \
@@ -69,8 +71,9 @@ def _positive(text: str) -> float:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", type=Path, help="recording folder (docs/recording-format.md)")
     parser.add_argument("--model", type=Path,
-                        help="path-loss model JSON (default: the recording's model.json and "
-                             "model-updates.jsonl)")
+                        help="path-loss model JSON for the whole recording (default: the "
+                             "recording's model.json and model-updates.jsonl, each update from "
+                             "its valid_from_ns on)")
     parser.add_argument("--robust", choices=("none", "huber", "gate"), default=DEFAULT_ROBUST,
                         help="EKF update: none, huber (IRLS re-weighting of outlying readings) "
                              f"or gate (χ² NIS gate); default {DEFAULT_ROBUST}")
@@ -113,16 +116,19 @@ def main(config: TrackConfig) -> int:
             model, updates = load_model(config.model), ()
             source = str(config.model)
         elif recording.model is not None or recording.model_updates:
-            model = recording.model or recording.model_updates[0]
-            updates = recording.model_updates
-            source = f"{config.recording}/model.json"
+            # Like the live fuser: model.json for the whole run; without it, nothing is tracked
+            # before the first update comes into force (its valid_from_ns).
+            model, updates = recording.model, recording.model_updates
+            source = f"{config.recording}/" + ("model.json" if model is not None
+                                               else "model-updates.jsonl")
         else:
             raise TrackingError(f"{config.recording} has no model.json: give --model FILE (fit "
                                 "one with `cofuse calibrate-offline`)")
+        first = model or updates[0]
         settings = FilterSettings(D=recording.site.dim, q=config.q, robust=config.robust)
         offline = OfflineConfig(settings, int(config.attitude_max_age_s * 1e9), config.links)
         run = track_recording(recording, model, updates, offline,
-                              getattr(model, "mn_link", None))
+                              getattr(first, "mn_link", None))
     except RecordingError as exc:
         print(f"cofuse track: {exc}", file=sys.stderr)
         return EXIT_INPUT
@@ -133,9 +139,13 @@ def main(config: TrackConfig) -> int:
     scores = score(recording, run, int(config.truth_max_gap_s * 1e9), config.horizontal)
     epochs = sum(len(f.epochs) for f in run.formations.values())
     print(f"{config.recording}: {len(run.formations)} formation(s), {epochs} epochs tracked in "
-          f"{run.cpu_s:.3f} s CPU; model {source} ({model.kind}, A={model.A:.2f} dBm, "
-          f"n={model.n:.3f}, sigma={model.sigma:.2f} dB); q={config.q:g} m²/s³, robust "
+          f"{run.cpu_s:.3f} s CPU; model {source} ({first.kind}, A={first.A:.2f} dBm, "
+          f"n={first.n:.3f}, sigma={first.sigma:.2f} dB); q={config.q:g} m²/s³, robust "
           f"{config.robust.kind}{', links fused' if config.links else ''}")
+    before_model = sum(f.before_model for f in run.formations.values())
+    if before_model:
+        print(f"  {before_model} epochs before the first model came into force were not tracked "
+              "(the live fuser drops them too)")
     if config.links:
         print(f"  phone-to-phone links: {run.links_fused} fused, {run.links_rejected} rejected "
               "or unusable")

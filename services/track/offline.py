@@ -1,8 +1,12 @@
 """Run the per-formation trackers of shared/tracker.py over a recording, in message-time order,
 exactly as the live fuser would have received the same messages.
 
-Events are merged by time; at equal times attitude and model updates come before the readings
-they should apply to, and file order breaks the remaining ties, so a run is deterministic.
+Events are merged by time; at equal times attitude comes before the readings, and file order
+breaks the remaining ties, so a run is deterministic. A round waits for its attitude exactly as
+shared/tracker.EpochAssembler says, the attitude clock being the latest attitude sample's time.
+Models follow a ModelSchedule as in the live fuser: model.json (or --model) for every round,
+each update from its `valid_from_ns` on (its `t_ns` when it has none); rounds before the first
+model comes into force are not tracked, as the live fuser drops them.
 """
 
 from __future__ import annotations
@@ -27,12 +31,13 @@ from cofuse.shared.tracker import (
     EpochAssembler,
     FloorOutline,
     FormationTracker,
+    ModelSchedule,
     TrackEstimate,
     joint_link_update,
     model_for_formation,
 )
 
-_ATTITUDE, _MODEL, _RSS, _LINK = range(4)
+_ATTITUDE, _RSS, _LINK = range(3)
 
 
 class TrackingError(Exception):
@@ -59,6 +64,8 @@ class FormationRun:
     """The measurement model (path loss, bias, heights) in force at each epoch."""
     tracker: FormationTracker | None = None
     assembler: EpochAssembler | None = None
+    before_model: int = 0
+    """Epochs earlier than the first model's start, not tracked (the live fuser drops them)."""
 
 
 @dataclass(frozen=True)
@@ -85,12 +92,26 @@ def floor_outline(recording: Recording) -> FloorOutline | None:
     return None if vertices is None else FloorOutline(vertices)
 
 
-def track_recording(recording: Recording, model: PathLossModelMsg,
+def model_schedule(model: PathLossModelMsg | None,
+                   model_updates: tuple[PathLossModelMsg, ...]) -> ModelSchedule:
+    """`model` in force for every round, each update from its `in_force_from_ns` on."""
+    schedule = ModelSchedule()
+    if model is not None:
+        schedule.add(model, 0)
+    for update in model_updates:
+        schedule.add(update, update.in_force_from_ns)
+    return schedule
+
+
+def track_recording(recording: Recording, model: PathLossModelMsg | None,
                     model_updates: tuple[PathLossModelMsg, ...], config: OfflineConfig,
                     link_model: LinkModel | None = None) -> OfflineRun:
-    """Track every formation of `recording`, starting with `model` and switching to each of
-    `model_updates` at its t_ns."""
+    """Track every formation of `recording` with `model` (None: none) in force from the start
+    and each of `model_updates` from its `valid_from_ns` on."""
     site = recording.site
+    if model is None and not model_updates:
+        raise TrackingError(f"{recording.path} has no model: give --model FILE (fit one with "
+                            "`cofuse calibrate-offline`)")
     if config.links and link_model is None:
         raise TrackingError("fusing links between formations needs a model with `mn_link` "
                             "(fit one with `cofuse calibrate-offline` on a recording whose "
@@ -98,10 +119,12 @@ def track_recording(recording: Recording, model: PathLossModelMsg,
     started = time.process_time()
     buffer = AttitudeBuffer(config.attitude_max_age_ns)
     outline = floor_outline(recording)
+    models = model_schedule(model, model_updates)
+    first = model if model is not None else model_updates[0]
     runs: dict[str, FormationRun] = {}
     for formation in site.formations:
         run = FormationRun(formation.name, tuple(formation.nodes))
-        path_loss, bias = model_for_formation(model, site.rn_names, formation.nodes)
+        path_loss, bias = model_for_formation(first, site.rn_names, formation.nodes)
         run.tracker = FormationTracker(config.settings, site.rn_positions,
                                        site.body_offsets(formation.name), path_loss, bias,
                                        height_delta=height_delta(recording, formation.name),
@@ -113,7 +136,6 @@ def track_recording(recording: Recording, model: PathLossModelMsg,
     for node, track in recording.attitude.items():
         events += [(int(t), _ATTITUDE, i, (node, track.values[i]))
                    for i, t in enumerate(track.t_ns)]
-    events += [(m.t_ns, _MODEL, i, m) for i, m in enumerate(model_updates)]
     events += [(b.t_ns, _RSS, i, b) for i, b in enumerate(rss_batches(recording))]
     if config.links:
         events += [(link.t_ns, _LINK, i, link)
@@ -122,10 +144,16 @@ def track_recording(recording: Recording, model: PathLossModelMsg,
 
     link_loss = link_path_loss(link_model) if config.links else None
     formation_of = site.formation_of_node
+    rn_names = site.rn_names
     fused = rejected = 0
 
     def fuse(run: FormationRun, epochs: list[Epoch]) -> None:
         for epoch in epochs:
+            in_force = models.at(epoch.t_ns)
+            if in_force is None:
+                run.before_model += 1
+                continue
+            run.tracker.use_model(in_force, rn_names, run.nodes)
             run.epochs.append(epoch)
             run.measurements.append(run.tracker.measurement)
             run.estimates.append(run.tracker.step(epoch))
@@ -134,15 +162,19 @@ def track_recording(recording: Recording, model: PathLossModelMsg,
         if kind == _ATTITUDE:
             node, (roll, pitch, yaw) = payload
             buffer.add(node, t_ns, roll, pitch, yaw)
-        elif kind == _MODEL:
             for run in runs.values():
-                run.tracker.set_path_loss(*model_for_formation(payload, site.rn_names, run.nodes))
+                if run.assembler.held:
+                    fuse(run, run.assembler.release(t_ns))
         elif kind == _RSS:
             run = runs[payload.formation]
             fuse(run, run.assembler.add(payload))
         else:
             a = runs[formation_of[payload.node_a].name]
             b = runs[formation_of[payload.node_b].name]
+            # A link moves both tracks to its time: their earlier rounds go first, with the
+            # attitude that has arrived (links are an offline extension; the live fuser has none).
+            fuse(a, a.assembler.release_all())
+            fuse(b, b.assembler.release_all())
             delta = 0.0
             if site.has_heights:
                 delta = site.mn_heights[payload.node_a] - site.mn_heights[payload.node_b]

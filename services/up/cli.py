@@ -10,6 +10,8 @@ Starts, on 127.0.0.1 only:
   cofuse calibrate                   fits the path-loss model from the live readings
   cofuse fuse                        the cooperative EKF, one estimate per formation per beacon
   cofuse viz                         the Rerun logger (with --rerun-save, or a native viewer)
+  cofuse record                      with --record REC: the whole run, live estimates included,
+                                     into the recording folder REC (for `cofuse replay`/`track`)
 
 With --formations K, K formations walk the scenario's path, each its own k/K of a back-and-forth
 cycle ahead, so they are spread through the space. The site file of the run is generated from the
@@ -28,6 +30,7 @@ service if one dies, fails to start or does not stop cleanly; 2 for a bad option
 examples:
   cofuse up --scenario paper-2d --formations 2 --duration 30 --rerun-save out/demo.rrd
   cofuse up --scenario paper-3d --duration 60 --summary-json out/summary.json
+  cofuse up --scenario paper-2d --formations 2 --duration 30 --record runs/demo --no-viewer
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, report_config_error
 from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
 from cofuse.shared.live_sim import site_scenario
+from cofuse.shared.recording import RSS_FILE, SITE_FILE
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
 from cofuse.shared.service import (
     Counters,
@@ -81,6 +85,7 @@ class UpConfig(msgspec.Struct, frozen=True):
     viz_args: tuple[str, ...] | None
     site_config: Path | None = None
     summary_json: Path | None = None
+    record: Path | None = None
     run_dir: Path | None = None
     router_port: int = 0
     seed: int = 0
@@ -113,6 +118,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--summary-json", metavar="FILE", type=Path, default=None,
                         help="also write the final summary (per formation: estimates, rate, mean "
                              "error; per service: exit code) as JSON to FILE")
+    parser.add_argument("--record", metavar="REC", type=Path, default=None,
+                        help="also run `cofuse record --out REC`, started with the consumers "
+                             "before the simulators and stopped after the fuser, so the "
+                             "recording holds the whole run and the live estimates "
+                             "(estimates.csv); REC must not hold a recording yet")
     parser.add_argument("--run-dir", metavar="DIR", type=Path, default=None,
                         help="where the ptys, the site file, the calibration state and each "
                              "process's log go (default: a temporary directory, removed after a "
@@ -147,6 +157,11 @@ def build_config(args: argparse.Namespace) -> UpConfig:
             raise ConfigError(f"--{name.replace('_', '-')} must be a positive number, not {value}")
     if not 0 <= args.router_port <= 65535:
         raise ConfigError(f"--router-port must be a TCP port, not {args.router_port}")
+    record = None if args.record is None else args.record.resolve()
+    if record is not None and (record.exists() and not record.is_dir()
+                               or any((record / name).exists() for name in (SITE_FILE, RSS_FILE))):
+        raise ConfigError(f"--record {args.record}: already holds a recording (or is not a "
+                          "folder); give another folder")
     if args.rerun_save is not None:
         viz_args: tuple[str, ...] | None = ("--save", str(args.rerun_save.resolve()))
     elif args.rerun_connect is not None:
@@ -161,7 +176,8 @@ def build_config(args: argparse.Namespace) -> UpConfig:
     return UpConfig(scenario=args.scenario, formations=args.formations,
                     duration_s=args.duration, viz_args=viz_args,
                     site_config=args.site_config, summary_json=args.summary_json,
-                    run_dir=args.run_dir, router_port=args.router_port, seed=args.seed,
+                    record=record, run_dir=args.run_dir, router_port=args.router_port,
+                    seed=args.seed,
                     imu_rate_hz=args.imu_rate, start_timeout_s=args.start_timeout,
                     stop_timeout_s=args.stop_timeout, status_period_s=args.status_period)
 
@@ -261,7 +277,7 @@ def main(config: UpConfig) -> int:
     options = RunOptions(scenario=config.scenario, formations=config.formations, run_dir=run_dir,
                          site_file=site_file, router_port=port, epoch_s=time.time(),
                          seed=config.seed, imu_rate_hz=config.imu_rate_hz,
-                         viz_args=config.viz_args)
+                         viz_args=config.viz_args, record=config.record)
     specs = plan_processes(site, options)
     formations = [f.name for f in site.formations[: config.formations]]
     monitor = Monitor(formations, [spec.name for spec in specs])
@@ -281,6 +297,7 @@ def main(config: UpConfig) -> int:
                               "stop_seconds": None if c.stop_seconds is None
                               else round(c.stop_seconds, 3)} for c in supervisor.children},
         "viz": None if config.viz_args is None else list(config.viz_args),
+        "record": None if config.record is None else str(config.record),
         "failure": failure, "run_dir": str(run_dir),
     }
     _print_summary(summary)
@@ -403,4 +420,6 @@ def _print_summary(summary: dict) -> None:
             return "-" if value is None else format(value, fmt)
         print(f"{name:<12} {figures['estimates']:>9} {show(figures['duration_s'], '.1f'):>8} "
               f"{show(figures['rate_hz'], '.2f'):>8} {show(figures['mean_error_m'], '.3f'):>25}")
+    if summary["record"] is not None:
+        print(f"recorded into {summary['record']} (`cofuse track` / `cofuse replay` it)")
     sys.stdout.flush()

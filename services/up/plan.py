@@ -54,6 +54,8 @@ class RunOptions:
     health_period_s: float = 1.0
     viz_args: tuple[str, ...] | None = None
     """The sink arguments of `cofuse viz` (e.g. ("--save", "out.rrd")); None: no viewer."""
+    record: Path | None = None
+    """Where `cofuse record` writes the run (the recording folder); None: no recorder."""
 
 
 def generated_site(scenario: Scenario, formations: int) -> SiteConfig:
@@ -112,7 +114,8 @@ def write_site(site: SiteConfig, path: Path) -> None:
 
 def plan_processes(site: SiteConfig, options: RunOptions) -> list[ProcessSpec]:
     """Every process of the run, in start order: the router, the consumers (so they are
-    listening when the first data flows), the simulators, then the serial readers."""
+    listening when the first data flows; the recorder among them, stopped after the fuser so it
+    keeps the last estimates), the simulators, then the serial readers."""
     endpoint = f"tcp/127.0.0.1:{options.router_port}"
     common = ("--site-config", str(options.site_file), "--health-period",
               f"{options.health_period_s:g}")
@@ -135,10 +138,13 @@ def plan_processes(site: SiteConfig, options: RunOptions) -> list[ProcessSpec]:
                                   *client), STAGE_PROCESSING),
         ProcessSpec("fuse/main", ("fuse", *[a for f in formations for a in ("--formation", f.name)],
                              *client), STAGE_PROCESSING),
-        ProcessSpec(f"sim-coordinator/{gateway}",
-                    ("sim-coordinator", *walk, "--gateway", gateway,
-                     "--port", f"pty:{coordinator_link}", *client), STAGE_SIMULATORS),
     ]
+    if options.record is not None:
+        specs.append(ProcessSpec("record/main", ("record", "--out", str(options.record), *client),
+                                 STAGE_VIEWER))
+    specs.append(ProcessSpec(f"sim-coordinator/{gateway}",
+                             ("sim-coordinator", *walk, "--gateway", gateway,
+                              "--port", f"pty:{coordinator_link}", *client), STAGE_SIMULATORS))
     specs += [ProcessSpec(f"sim-imu/{node}",
                           ("sim-imu", "--node", node, *walk, "--rate", f"{options.imu_rate_hz:g}",
                            "--port", f"pty:{imu_link(node)}", *client), STAGE_SIMULATORS)

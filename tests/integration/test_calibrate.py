@@ -62,8 +62,8 @@ def feed_until_fitted(session, models: Collector, timeout: float = 15.0) -> Path
 
 def same_fit(a: PathLossModelMsg, b: PathLossModelMsg) -> bool:
     """Equal but for the publication time."""
-    return (a.fitted_at_ns, a.A, a.n, a.sigma, a.rx_offsets, a.n_samples) == \
-        (b.fitted_at_ns, b.A, b.n, b.sigma, b.rx_offsets, b.n_samples)
+    return (a.fitted_at_ns, a.valid_from_ns, a.A, a.n, a.sigma, a.rx_offsets, a.n_samples) == \
+        (b.fitted_at_ns, b.valid_from_ns, b.A, b.n, b.sigma, b.rx_offsets, b.n_samples)
 
 
 def test_a_fuser_started_10_s_after_calibration_has_the_model_within_1_s(
@@ -111,6 +111,7 @@ def test_a_restarted_calibration_service_publishes_the_model_it_had(
     had = feed_until_fitted(session, models)
     assert had.A == pytest.approx(PAPER_LOG.A, abs=2.0)
     assert had.n == pytest.approx(PAPER_LOG.n, abs=0.3)
+    assert had.valid_from_ns == had.fitted_at_ns + 1_000_000_000  # applies after the --lead
     code, seconds = first.stop()
     assert code == 0 and seconds < 2.0, (code, seconds, first.output())
     # The newest fit is the one on disk, in the model-file format.

@@ -164,7 +164,8 @@ def test_fuser_tracks_a_simulated_formation_and_shrugs_off_malformed_payloads(
     assert code == 0 and seconds < 2.0, (code, seconds, fuser.output())
 
 
-def test_fuser_without_a_model_counts_batches_and_stops_on_sigterm(launch, router, session):
+def test_fuser_without_a_model_keeps_the_batches_for_it_and_stops_on_sigterm(launch, router,
+                                                                            session):
     fuser = launch("fuse", "--connect", router.endpoint, "--site-config", SITE_FILE,
                    "--health-period", "0.2")
     assert wait_alive(session, keys.alive(SITE.site, "fuse", "main")), fuser.output()
@@ -175,7 +176,8 @@ def test_fuser_without_a_model_counts_batches_and_stops_on_sigterm(launch, route
         for key, payload in feed.messages(0):
             publisher.put(key, payload)
         return wait_health(session, SITE.site, "fuse", "main",
-                           lambda c: c.get("no_model_yet", 0) >= 2, timeout=0.5) is not None
+                           lambda c: c.get("waiting_for_model", 0) >= 2,
+                           timeout=0.5) is not None
 
     assert poll(fed_and_counted, timeout=10), fuser.output()
     code, seconds = fuser.stop()

@@ -1,25 +1,21 @@
 """Record and replay end to end, every part a real process on real ptys and a real router:
 
-1. a live pipeline — simulated coordinator and IMUs on ptys, ingest, attitude, a calibration
-   service serving its saved model, the fuser — is recorded with `cofuse record` (which also
-   keeps the live estimates);
+1. `cofuse up` runs the whole simulated pipeline with its defaults — noisy IMUs, a calibration
+   service that fits its first model during the run and refits it — and records it with
+   `--record` (the recorder also keeps the live estimates, estimates.csv);
 2. the recording is replayed with `cofuse replay` into a fresh router with a fresh fuser (whose
-   only model is the one the replay serves) and a second recorder;
+   only models are the ones the replay publishes) and a second recorder;
 3. `cofuse track` runs over the recording.
 
 The replayed fuser and `cofuse track` must give the live estimates: the same (formation, t_ns)
-and positions within 1e-9 m; and recording the replay must give back the recording.
-
-Why the IMUs are noise-free: the fuser takes each node's attitude sample nearest in time among
-those that have *arrived* when a beacon round completes, and a sample stamped a millisecond
-before the round may still be in flight from the attitude process (see docs/record-replay.md,
-"What reproduces exactly"). On the paper-2d corridor the carts walk straight, so a noise-free IMU
-reports one attitude per lap and that race cannot change a position.
+and positions within 1e-9 m (issue 5's acceptance); and recording the replay must give back the
+recording. It holds because the fuser decides in message time only (docs/record-replay.md).
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import math
 import time
 from pathlib import Path
@@ -30,9 +26,7 @@ import zenoh
 from cofuse.shared import keys
 from cofuse.shared.config import load_site_config
 from cofuse.services.replay.stream import LOOP_GAP_NS
-from cofuse.shared.messages import AttitudeSample, Estimate, PathLossModelMsg, RssBatch, decode
-from cofuse.shared.pathloss import PAPER_LOG
-from cofuse.shared.recording import format_model
+from cofuse.shared.messages import Estimate, PathLossModelMsg, RssBatch, decode
 from cofuse.shared.tracker import seq_newer
 
 from .conftest import (
@@ -50,18 +44,10 @@ pytestmark = pytest.mark.integration
 
 SITE = load_site_config(SITE_FILE)
 NAME = SITE.site
-FORMATIONS = ("cart1", "cart2")
-HOSTS = ("mn1a", "mn2a")
-ROUNDS = 100  # 10 s of 10 Hz beacon rounds per formation
 TOLERANCE_M = 1e-9
-
-
-def _write_calibration_state(path: Path) -> None:
-    """The model a calibration service restarted from its state file serves at once."""
-    now = time.time_ns()
-    path.write_text(format_model(PathLossModelMsg(
-        t_ns=now, kind="log", A=PAPER_LOG.A, n=PAPER_LOG.n, sigma=PAPER_LOG.sigma,
-        n_samples=2000, residual_sigma=PAPER_LOG.sigma, fitted_at_ns=now)) + "\n")
+# Long enough for the calibration service's first refit (every 500 readings, ~10 s after the
+# first fit) to come into force a second before the end.
+UP_DURATION_S = 15
 
 
 def _csv_positions(path: Path) -> dict[tuple[str, int], tuple[float, ...]]:
@@ -72,29 +58,9 @@ def _csv_positions(path: Path) -> dict[tuple[str, int], tuple[float, ...]]:
                 for row in csv.DictReader(f)}
 
 
-def _positions(estimates: list[Estimate]) -> dict[tuple[str, int], tuple[float, ...]]:
-    return {(e.formation, e.t_ns): tuple(e.position) for e in estimates}
-
-
 def _max_deviation(a: dict, b: dict) -> float:
     assert a.keys() == b.keys(), (sorted(set(a) - set(b))[:5], sorted(set(b) - set(a))[:5])
     return max(math.dist(a[k], b[k]) for k in a)
-
-
-def _settled(collector: Collector, quiet_s: float, timeout: float) -> list:
-    """The collector's messages once none has arrived for `quiet_s` seconds."""
-    state = {"n": -1, "since": time.monotonic()}
-
-    def quiet() -> list | None:
-        got = collector.snapshot()
-        if len(got) != state["n"]:
-            state["n"], state["since"] = len(got), time.monotonic()
-            return None
-        return got if time.monotonic() - state["since"] >= quiet_s else None
-
-    settled = poll(quiet, timeout, interval=0.05)
-    assert settled is not None, f"{len(collector.snapshot())} messages, still arriving"
-    return settled
 
 
 def _stop(process, name: str) -> None:
@@ -104,86 +70,66 @@ def _stop(process, name: str) -> None:
 
 
 @pytest.mark.timeout(240)
-def test_a_recorded_run_replays_and_tracks_to_the_live_estimates(router, session, launch,
-                                                                 tmp_path):
-    common = ["--site-config", SITE_FILE, "--connect", router.endpoint, "--health-period", "0.5"]
-    state = tmp_path / "calibration.json"
-    _write_calibration_state(state)
+def test_a_cofuse_up_run_replays_and_tracks_to_its_live_estimates(launch, tmp_path):
     live_rec = tmp_path / "live"
-
-    # The consumers first, each holding the model before any reading flows.
-    launch("calibrate", "--state", state, "--min-samples", "1000000000", *common)
-    fuse = launch("fuse", *common)
-    recorder = launch("record", "--out", live_rec, *common)
-    live = Collector(session, keys.estimate(NAME), Estimate)
-    for service in ("fuse", "record"):
-        assert wait_health(session, NAME, service, "main", lambda c: c.get("models", 0) >= 1,
-                           timeout=40), f"{service} has no model"
-
-    # The IMUs before the coordinator: every beacon round then has its carrier's attitude.
-    simulation = ["--scenario", "paper-2d", "--formations", "2", "--epoch", str(time.time())]
-    attitude = Collector(session, keys.attitude(NAME), AttitudeSample)
-    for node in HOSTS:
-        link = tmp_path / f"imu-{node}"
-        launch("sim-imu", "--node", node, "--port", f"pty:{link}", "--noise-deg", "0",
-               *simulation, *common)
-        assert poll(link.exists, 30), f"no pty for {node}"
-        launch("attitude", "--node", node, "--port", link, *common)
-    assert attitude.wait_for(lambda got: {s.node for s in got} == set(HOSTS), 30)
-    coordinator_link = tmp_path / "gw0"
-    coordinator = launch("sim-coordinator", "--port", f"pty:{coordinator_link}", *simulation,
-                         *common)
-    assert poll(coordinator_link.exists, 30), coordinator.output()
-    ingest = launch("ingest", "--gateway", "gw0", "--port", coordinator_link, *common)
-
-    def enough(got: list[Estimate]) -> bool:
-        return all(sum(e.formation == f for e in got) >= ROUNDS for f in FORMATIONS)
-
-    assert live.wait_for(enough, 60), f"{len(live.snapshot())} live estimates\n{fuse.output()}"
-    _stop(coordinator, "sim-coordinator")
-    _stop(ingest, "ingest")
-    live_estimates = _settled(live, quiet_s=1.0, timeout=10)  # the last round's idle flush too
-    _stop(recorder, "record")
-    _stop(fuse, "fuse")
-    live_positions = _positions(live_estimates)
-    assert _csv_positions(live_rec / "estimates.csv") == live_positions  # recorded exactly
+    run_dir = tmp_path / "run"
+    up = launch("up", "--scenario", "paper-2d", "--formations", "2", "--duration",
+                str(UP_DURATION_S), "--record", live_rec, "--no-viewer", "--run-dir", run_dir,
+                "--status-period", "5")
+    assert up.wait(UP_DURATION_S + 120) == 0, up.output()
+    live = _csv_positions(live_rec / "estimates.csv")
+    # What the run exercised: noisy attitude, a first model fitted during the run (no
+    # model.json: the rounds before it are not tracked) and a refit in force before the end.
+    assert not (live_rec / "model.json").exists()
+    models = [json.loads(line) for line in (live_rec / "model-updates.jsonl").read_text().split()]
+    assert len(models) >= 2 and all(m["valid_from_ns"] > m["t_ns"] for m in models), models
+    assert max(t for _, t in live) >= models[1]["valid_from_ns"], "the refit never applied"
+    assert min(t for _, t in live) >= models[0]["valid_from_ns"]
+    with (live_rec / "attitude.csv").open() as f:
+        yaws = {row["yaw"] for row in csv.DictReader(f) if row["node"] == "mn1a"}
+    # 0.1° of noise on every sample, in the WT901's steps of 0.0055°: dozens of headings on a
+    # straight corridor walk (a noise-free IMU reports one per lap).
+    assert len(yaws) > 20
 
     # A fresh pipeline: its own router, a fuser that knows no model, a second recorder.
+    site_file = run_dir / "site.toml"
     port = free_port()
-    second = launch("router", "--listen", f"tcp/127.0.0.1:{port}", "--site-config", SITE_FILE)
-    assert poll(lambda: accepts(port), 20), second.output()
-    fresh = ["--site-config", SITE_FILE, "--connect", f"tcp/127.0.0.1:{port}"]
+    router = launch("router", "--listen", f"tcp/127.0.0.1:{port}", "--site-config", site_file)
+    assert poll(lambda: accepts(port), 20), router.output()
+    fresh = ["--site-config", site_file, "--connect", f"tcp/127.0.0.1:{port}"]
     replay_rec = tmp_path / "replayed"
-    with zenoh.open(client_config(f"tcp/127.0.0.1:{port}")) as fresh_session:
-        replayed = Collector(fresh_session, keys.estimate(NAME), Estimate)
-        fuse2 = launch("fuse", *fresh)
-        recorder2 = launch("record", "--out", replay_rec, *fresh)
+    site = load_site_config(site_file).site
+    with zenoh.open(client_config(f"tcp/127.0.0.1:{port}")) as session:
+        fuse = launch("fuse", *fresh, "--health-period", "0.5")
+        recorder = launch("record", "--out", replay_rec, *fresh, "--health-period", "0.5")
         for service in ("fuse", "record"):  # a Health comes once its subscriptions are made
-            assert wait_health(fresh_session, NAME, service, "main", lambda c: True, 40)
+            assert wait_health(session, site, service, "main", lambda c: True, 40)
         player = launch("replay", live_rec, *fresh)
         assert player.wait(60) == 0, player.output()
-        replay_estimates = _settled(replayed, quiet_s=1.0, timeout=20)
-        _stop(recorder2, "record (replay)")
-        _stop(fuse2, "fuse (replay)")
+        _stop(fuse, "fuse (replay)")  # fuses and publishes what it still holds
+        assert poll(lambda: wait_health(session, site, "record", "main",
+                                        lambda c: c.get("estimates", 0) >= len(live), 1), 10), \
+            f"{len(live)} live estimates; the replay's: {fuse.output()}"
+        _stop(recorder, "record (replay)")
+        _stop(router, "router (replay)")
 
     tracker = launch("track", live_rec, "--out", tmp_path / "tracked.csv")
     assert tracker.wait(60) == 0, tracker.output()
 
-    replay_deviation = _max_deviation(live_positions, _positions(replay_estimates))
-    track_deviation = _max_deviation(live_positions, _csv_positions(tmp_path / "tracked.csv"))
-    print(f"{len(live_positions)} live estimates; replay max deviation {replay_deviation!r} m; "
-          f"cofuse track max deviation {track_deviation!r} m")
-    assert len(live_positions) >= 2 * ROUNDS
+    replay_deviation = _max_deviation(live, _csv_positions(replay_rec / "estimates.csv"))
+    track_deviation = _max_deviation(live, _csv_positions(tmp_path / "tracked.csv"))
+    print(f"\n{len(live)} live estimates of a cofuse up run ({len(models)} models); replay max "
+          f"deviation {replay_deviation!r} m; cofuse track max deviation {track_deviation!r} m")
+    assert len(live) >= 2 * 10 * (UP_DURATION_S - 5)
     assert replay_deviation <= TOLERANCE_M
     assert track_deviation <= TOLERANCE_M
 
     # Recording the replay gives the recording back.
-    for name in ("site.toml", "model.json", "attitude.csv", "truth.csv"):
+    for name in ("site.toml", "model-updates.jsonl", "attitude.csv", "truth.csv"):
         assert (replay_rec / name).read_bytes() == (live_rec / name).read_bytes(), name
     # RN-to-RN and beacon rows of one instant come from two subscriptions: their order may differ.
     assert sorted((replay_rec / "rss.csv").read_text().splitlines()) == \
         sorted((live_rec / "rss.csv").read_text().splitlines())
-    assert _csv_positions(replay_rec / "estimates.csv") == _positions(replay_estimates)
 
 
 def _small_recording(folder: Path, rounds: int = 20) -> PathLossModelMsg:

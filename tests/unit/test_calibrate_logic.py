@@ -187,6 +187,7 @@ def args(*argv: str) -> argparse.Namespace:
     (("--min-samples", "0"), "--min-samples"),
     (("--refit-every", "-5"), "--refit-every"),
     (("--max-range", "nan"), "--max-range"),
+    (("--lead", "-1"), "--lead"),
 ])
 def test_bad_options_are_config_errors(argv, message):
     with pytest.raises(ConfigError, match=message):

@@ -90,18 +90,123 @@ def test_without_attitude_the_estimate_is_flagged_stale_and_counted():
 
 def test_fresh_attitude_is_used_and_an_old_one_is_stale():
     fuser, counters = make_fuser(FuseSettings(max_attitude_age=0.2))
-    fuser.attitude_sample(attitude("mn1a", T0 - 50_000_000, np.pi / 2))
-    [estimate] = round_of(fuser, 0, [4.0, 3.0], yaw=np.pi / 2)
-    assert not estimate.attitude_stale and estimate.attitude_age_ns == 50_000_000
+    assert fuser.attitude_sample(attitude("mn1a", T0 - 50_000_000, np.pi / 2), 0.0) == []
+    assert round_of(fuser, 0, [4.0, 3.0], yaw=np.pi / 2) == []  # waits for mn1a's next sample
+    [estimate] = fuser.attitude_sample(attitude("mn1a", T0 + 80_000_000, np.pi / 2), 0.0)
+    assert not estimate.attitude_stale and estimate.attitude_age_ns == 50_000_000  # the nearer
     # Yaw +90° turns mn1b's body offset (0, -0.5) into (0.5, 0) in the site frame.
     np.testing.assert_allclose(np.subtract(estimate.node_position[1], estimate.position),
                                [0.5, 0.0], atol=1e-9)
-    # 0.35 s after the only sample: beyond the 0.2 s limit; the last one is reused, flagged.
-    [late] = round_of(fuser, 3, [4.0, 3.0], yaw=np.pi / 2)
+    # 0.22 s after the last sample: beyond the 0.2 s limit. The IMU has gone quiet, so the
+    # round waits until the message clock or, here, the wall clock says no sample can come.
+    assert round_of(fuser, 3, [4.0, 3.0], yaw=np.pi / 2) == []
+    assert fuser.release_due(0.1) == []
+    [late] = fuser.release_due(0.2)
     assert late.attitude_stale
     np.testing.assert_allclose(np.subtract(late.node_position[1], late.position), [0.5, 0.0],
                                atol=1e-9)
-    assert counters["attitude_stale"] == 1 and counters["attitude_samples"] == 1
+    assert counters["attitude_stale"] == 1 and counters["attitude_samples"] == 2
+
+
+def test_a_round_stops_waiting_once_the_attitude_clock_is_past_the_maximum_age():
+    fuser, _ = make_fuser(FuseSettings(max_attitude_age=0.2))
+    fuser.attitude_sample(attitude("mn1a", T0 - 10_000_000, 0.0), 0.0)
+    assert round_of(fuser, 0, [4.0, 3.0]) == []
+    assert round_of(fuser, 3, [4.0, 3.0]) == []     # RSS moves no clock: round 0 still waits
+    assert fuser.release_due(0.0) == []
+    # mn1b's IMU reports past T0 + 0.2 s: a sample of mn1a stamped within 0.2 s of T0 would
+    # have come before it.
+    [first] = fuser.attitude_sample(attitude("mn1b", T0 + 200_000_001, 0.0), 0.0)
+    assert first.t_ns == T0 and not first.attitude_stale and first.attitude_age_ns == 10_000_000
+    assert fuser.release_due(0.0) == []             # round 3, at T0 + 0.3 s, still waits
+
+
+def _traffic(rounds: int = 30, seed: int = 2) -> list[tuple[str, bytes, int]]:
+    """(kind, payload, t_ns) of cart1 turning on the spot at 4, 3: two IMUs at 20 Hz with 0.1°
+    noise, phases apart, and the beacon rounds at 10 Hz, in time order."""
+    rng = np.random.default_rng(seed)
+    items = []
+    for k in range(2 * rounds + 4):
+        for i, node in enumerate(CART.nodes):
+            t = T0 - PERIOD + k * PERIOD // 2 + (7 + 13 * i) * 1_000_000
+            yaw = 0.02 * (t - T0) / PERIOD + rng.normal(0, np.radians(0.1))
+            items.append(("attitude", attitude(node, t, yaw), t))
+    for seq in range(rounds):
+        for i, node in enumerate(CART.nodes):
+            t = T0 + seq * PERIOD + i * 3_000_000
+            items.append(("rss", beacon(node, seq, np.array([4.0, 3.0]), 0.02 * seq, t), t))
+    return sorted(items, key=lambda item: item[2])
+
+
+def _fuse_in_order(arrivals, fuser: Fuser, models=()) -> list:
+    models = dict(models)  # arrival index -> model added before that item
+    estimates = []
+    for k, (kind, payload, _) in enumerate(arrivals):
+        if k in models:
+            fuser.add_model(models[k])
+        estimates += (fuser.rss if kind == "rss" else fuser.attitude_sample)(payload, 0.0)
+    return estimates + fuser.flush()
+
+
+def _key(estimates) -> list:
+    return [(e.t_ns, e.position, e.covariance, e.attitude_age_ns) for e in estimates]
+
+
+def test_arrival_order_of_rss_and_attitude_does_not_change_the_estimates():
+    """Each stream in its own order but the streams interleaved at random (each message up to
+    30 ms late), as zenoh-python's per-subscription threads fill the fuser's inbox."""
+    traffic = _traffic()
+    in_order = _key(_fuse_in_order(traffic, make_fuser()[0]))
+    assert len(in_order) == 30
+    for seed in range(5):
+        delays = np.random.default_rng(seed)
+        arrived = {"rss": 0, "attitude": 0}
+        timed = []
+        for kind, payload, t in traffic:
+            arrived[kind] = max(arrived[kind], t + int(delays.uniform(0, 30e6)))
+            timed.append((arrived[kind], kind, payload, t))
+        shuffled = [(kind, payload, t) for _, kind, payload, t in sorted(timed, key=lambda x: x[0])]
+        assert shuffled != traffic
+        assert _key(_fuse_in_order(shuffled, make_fuser()[0])) == in_order
+
+
+def test_a_refit_applies_from_its_valid_from_whenever_it_arrives():
+    traffic = _traffic()
+    switch = T0 + 12 * PERIOD
+    refit = model(A=PAPER_LOG.A - 4.0, fitted_at_ns=2, valid_from_ns=switch)
+    rss_index = [k for k, item in enumerate(traffic) if item[0] == "rss"]
+    early, just_before = rss_index[2], rss_index[2 * 12 - 1]  # with round 1; before round 12
+    a = _fuse_in_order(traffic, make_fuser()[0], {early: refit})
+    b, counters = make_fuser()
+    b = _fuse_in_order(traffic, b, {just_before: refit})
+    assert _key(a) == _key(b) and counters["models_late"] == 0
+    never = _key(_fuse_in_order(traffic, make_fuser()[0]))
+    assert _key(a)[:12] == never[:12] and _key(a)[12:] != never[12:]
+    # Arriving after round 12 was fused, it applies from its arrival on, counted.
+    late, counters = make_fuser()
+    late = _fuse_in_order(traffic, late, {rss_index[2 * 14]: refit})
+    assert counters["models_late"] == 1
+    assert _key(late)[:14] == never[:14] and _key(late)[14:] != _key(a)[14:]
+
+
+def test_rounds_before_the_first_model_comes_into_force_are_dropped():
+    counters = Counters(cli.COUNTERS)
+    first = model(fitted_at_ns=1, valid_from_ns=T0 + 5 * PERIOD)
+    fuser = Fuser(SITE, [CART], FuseSettings(), first, counters)
+    estimates = _fuse_in_order(_traffic(rounds=8), fuser)
+    assert [e.t_ns for e in estimates] == [T0 + seq * PERIOD + 3_000_000 for seq in (5, 6, 7)]
+    assert counters["rounds_before_model"] == 5
+    pinned = Fuser(SITE, [CART], FuseSettings(), first, Counters(), from_start=True)
+    assert len(_fuse_in_order(_traffic(rounds=8), pinned)) == 8
+
+
+def test_stopping_fuses_the_rounds_still_open_or_waiting():
+    fuser, _ = make_fuser()
+    fuser.attitude_sample(attitude("mn1a", T0 - 10, 0.0), 0.0)
+    assert round_of(fuser, 0, [4.0, 3.0]) == []                      # waits for its attitude
+    assert fuser.rss(beacon("mn1a", 1, np.array([4.0, 3.0])), 0.0) == []   # open
+    assert [e.t_ns for e in fuser.flush()] == [T0, T0 + PERIOD]
+    assert fuser.flush() == []
 
 
 def test_a_one_node_formation_is_never_stale():
@@ -136,11 +241,11 @@ def test_a_newer_round_stamped_before_the_last_update_is_dropped():
 def test_an_incomplete_round_is_fused_after_the_idle_timeout():
     fuser, counters = make_fuser(FuseSettings(epoch_timeout=0.25))
     assert fuser.rss(beacon("mn1a", 0, np.array([4.0, 3.0])), now=10.0) == []
-    assert fuser.flush_idle(10.2) == []
-    [estimate] = fuser.flush_idle(10.3)
+    assert fuser.release_due(10.2) == []
+    [estimate] = fuser.release_due(10.3)
     assert estimate.readings_used == len(RN)
     assert counters["partial_epochs"] == 1
-    assert fuser.flush_idle(11.0) == []
+    assert fuser.release_due(11.0) == []
 
 
 def test_malformed_payloads_are_counted_and_never_reach_the_filter():
@@ -151,7 +256,7 @@ def test_malformed_payloads_are_counted_and_never_reach_the_filter():
     for payload in (b"\xc1garbage", b"", msgspec.msgpack.encode(nan),
                     msgspec.msgpack.encode(ragged), msgspec.msgpack.encode({"t_ns": 1})):
         assert fuser.rss(payload, 0.0) == []
-    fuser.attitude_sample(b"\x93\x01")
+    fuser.attitude_sample(b"\x93\x01", 0.0)
     assert counters["malformed"] == 6 and counters["epochs"] == 0
     assert len(round_of(fuser, 1, [4.0, 3.0])) == 1
 
@@ -162,7 +267,7 @@ def test_batches_of_formations_it_does_not_run_are_dropped():
                                                            type=RssBatch), formation="cart2")
     assert fuser.rss(encode(other), 0.0) == []
     fuser.attitude_sample(encode(AttitudeSample(t_ns=T0, formation="cart2", node="mn2a",
-                                                roll=0.0, pitch=0.0, yaw=0.0)))
+                                                roll=0.0, pitch=0.0, yaw=0.0)), 0.0)
     assert counters["unknown_formation"] == 2
 
 
@@ -192,7 +297,7 @@ def test_a_model_switch_changes_the_measurement_from_the_next_update():
     host = np.array([12.0, 2.5])
     stale, _ = make_fuser()
     switched, _ = make_fuser()
-    switched.set_model(model(A=weaker.A, fitted_at_ns=2))
+    switched.add_model(model(A=weaker.A, fitted_at_ns=2))
 
     def track(fuser):
         for seq in range(40):
@@ -212,7 +317,7 @@ def test_model_offsets_apply_per_rn():
 
     def track(rx_offsets):
         fuser, _ = make_fuser()
-        fuser.set_model(model(fitted_at_ns=2, rx_offsets=rx_offsets))
+        fuser.add_model(model(fitted_at_ns=2, rx_offsets=rx_offsets))
         for seq in range(100):
             estimates = []
             for node in CART.nodes:

@@ -186,6 +186,16 @@ def test_a_model_not_newer_than_the_current_one_is_not_written_again(tmp_path):
     assert counters["models_not_newer"] == 2
 
 
+def test_a_fit_valid_from_a_later_round_is_an_update_even_before_the_first_reading(tmp_path):
+    fresh = model(T0 - 5, T0 - 5)
+    fresh = msgspec.structs.replace(fresh, valid_from_ns=T0 + 3 * PERIOD)
+    record(tmp_path / "rec", readings(rounds=5), initial_model=fresh)
+    rec = load_recording(tmp_path / "rec")
+    assert rec.model is None
+    assert [m.valid_from_ns for m in rec.model_updates] == [T0 + 3 * PERIOD]
+    assert '"valid_from_ns":' in (tmp_path / "rec" / "model-updates.jsonl").read_text()
+
+
 def test_receive_offsets_of_mobile_nodes_are_not_recorded(tmp_path):
     fitted = model(T0, T0, rx_offsets={"rn01": 1.5, "mn1b": -0.5}, tx_offsets={"mn1a": 0.25})
     counters = record(tmp_path / "rec", readings(rounds=1), initial_model=fitted)
@@ -392,6 +402,9 @@ def test_each_lap_of_a_loop_is_news_to_a_fuser(recorded):
     models = [stream.initial_model] + [e.message for e in stream.events if e.kind == replay.MODEL]
     lap_1 = plan.shift_message(stream.initial_model, replay.MODEL, 1)
     assert lap_1.fitted_at_ns > max(m.fitted_at_ns for m in models)
+    # model.json applies from the first message of each lap on.
+    assert stream.initial_model.valid_from_ns == stream.t_first
+    assert lap_1.valid_from_ns == stream.t_first + plan.lap_ns
 
 
 def test_speed_option():
@@ -415,10 +428,10 @@ def test_fuser_fed_the_replay_matches_offline_tracking_bit_for_bit(recorded):
         if event.kind == replay.RSS:
             live += fuser.rss(encode(event.message), now=0.0)
         elif event.kind == replay.ATTITUDE:
-            fuser.attitude_sample(encode(event.message))
+            live += fuser.attitude_sample(encode(event.message), now=0.0)
         elif event.kind == replay.MODEL:
-            fuser.set_model(event.message)
-    live += fuser.flush_idle(now=math.inf)
+            fuser.add_model(event.message)
+    live += fuser.flush()
 
     settings = FilterSettings(D=2, q=FuseSettings().q, robust=RobustUpdate(kind="huber"))
     offline = track_recording(rec, rec.model, rec.model_updates,
@@ -427,6 +440,76 @@ def test_fuser_fed_the_replay_matches_offline_tracking_bit_for_bit(recorded):
                for run in offline.formations.values() for e in run.estimates if e is not None]
     assert len(tracked) == len(live) > 70
     assert sorted(tracked) == sorted((e.formation, e.t_ns, e.position) for e in live)
+
+
+def _schedule_traffic() -> list[tuple[str, msgspec.Struct]]:
+    """live_traffic of a run whose calibration service fits its first model during the run:
+    fitted at round 10, valid from round 15; a refit at round 25, valid from round 30."""
+    traffic = readings(rounds=40)
+    first = msgspec.structs.replace(model(T0 + 10 * PERIOD, T0 + 10 * PERIOD, A=-41.0),
+                                    valid_from_ns=T0 + 15 * PERIOD)
+    refit = msgspec.structs.replace(model(T0 + 25 * PERIOD, T0 + 25 * PERIOD, A=-38.0),
+                                    valid_from_ns=T0 + 30 * PERIOD)
+    for fit in (first, refit):
+        at = next(k for k, (kind, m) in enumerate(traffic) if kind == RSS and m.t_ns > fit.t_ns)
+        traffic.insert(at, (MODEL, fit))
+    return traffic
+
+
+def _live_fuser(traffic, delay_models_by: int = 0) -> list[Estimate]:
+    """What a fuser started with the pipeline publishes: batches before its first model are
+    dropped, then everything is fused in arrival order; each model reaches it
+    `delay_models_by` messages late."""
+    fuser = None
+    pending: list[tuple[int, PathLossModelMsg]] = []
+    out = []
+    for k, (kind, message) in enumerate(traffic):
+        if kind == MODEL:
+            pending.append((k + delay_models_by, message))
+        for due, fit in [p for p in pending if p[0] <= k]:
+            pending.remove((due, fit))
+            if fuser is None:
+                fuser = Fuser(LIVE, [LIVE.formation_by_name[n] for n in CARTS], FuseSettings(),
+                              fit, Counters())
+            else:
+                fuser.add_model(fit)
+        if fuser is None:
+            continue
+        if kind == RSS:
+            out += fuser.rss(encode(message), now=0.0)
+        elif kind == ATTITUDE:
+            out += fuser.attitude_sample(encode(message), now=0.0)
+    return out + fuser.flush()
+
+
+def test_without_model_json_track_starts_where_the_live_fuser_did_and_switches_with_it(tmp_path):
+    traffic = _schedule_traffic()
+    record(tmp_path / "rec", traffic)
+    rec = load_recording(tmp_path / "rec")
+    assert rec.model is None and len(rec.model_updates) == 2
+    settings = FilterSettings(D=2, q=FuseSettings().q, robust=RobustUpdate(kind="huber"))
+    offline = track_recording(rec, None, rec.model_updates,
+                              OfflineConfig(settings, FuseSettings().max_attitude_age_ns, False))
+    tracked = sorted((e.formation, e.t_ns, e.position.tolist())
+                     for run in offline.formations.values() for e in run.estimates if e)
+    assert min(t for _, t, _ in tracked) >= T0 + 15 * PERIOD
+    assert sum(run.before_model for run in offline.formations.values()) == 2 * 15
+    live = _live_fuser(traffic)
+    assert sorted((e.formation, e.t_ns, e.position) for e in live) == tracked
+    # The models reaching the fuser later (but before they apply) change nothing.
+    assert sorted((e.formation, e.t_ns, e.position) for e in _live_fuser(traffic, 25)) == tracked
+
+
+def test_track_cli_reports_the_rounds_before_the_first_model(tmp_path, capsys):
+    from cofuse.services import cli
+
+    record(tmp_path / "rec", _schedule_traffic())
+    assert cli.main(["track", str(tmp_path / "rec"), "--out", str(tmp_path / "e.csv")]) == 0
+    printed = capsys.readouterr().out
+    assert "model-updates.jsonl" in printed
+    assert "30 epochs before the first model came into force were not tracked" in printed
+    with (tmp_path / "e.csv").open() as f:
+        assert min(int(row["t_ns"]) for row in csv.DictReader(f)) >= T0 + 15 * PERIOD
 
 
 # ---------------------------------------------------------------------------------------------

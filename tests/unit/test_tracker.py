@@ -17,6 +17,7 @@ from cofuse.shared.tracker import (
     EpochAssembler,
     FloorOutline,
     FormationTracker,
+    ModelSchedule,
     SlantRangeMeasurementModel,
     joint_link_update,
     model_for_formation,
@@ -112,17 +113,24 @@ def test_attitude_nearest_in_time_within_the_maximum_age():
 def test_the_carrier_attitude_rule():
     buffer = AttitudeBuffer(max_age_ns=50)
     assembler = EpochAssembler("f", ["a", "b"], RN_NAMES, buffer)
-    buffer.add("b", 100, 0.1, 0.2, 0.3)                 # only b has an IMU sample
+    buffer.add("b", 100, 0.1, 0.2, 0.3)                 # b's IMU is near the first round
     buffer.add("a", 1000, 0.0, 0.0, 1.5)
-    (e1,) = assembler.add(batch("a", 1, 110, {"r0": -50.0})) + \
-        assembler.add(batch("b", 1, 120, {"r0": -50.0}))
+    assert assembler.add(batch("a", 1, 110, {"r0": -50.0})) + \
+        assembler.add(batch("b", 1, 120, {"r0": -50.0})) == []
+    assert assembler.held == 1                          # b has reported nothing since 120
+    assert assembler.release(clock_ns=170) == []        # a sample of b at 170 would be fresh
+    (e1,) = assembler.release(clock_ns=171)
     np.testing.assert_array_equal(e1.attitude, [[0.1, 0.2, 0.3]] * 2)   # b stands in for a
     assert not e1.attitude_stale and e1.attitude_age_ns == 20
     assembler.add(batch("a", 2, 500, {"r0": -50.0}))
-    (e2,) = assembler.add(batch("b", 2, 500, {"r0": -50.0}))
+    assert assembler.add(batch("b", 2, 500, {"r0": -50.0})) == []
+    (e2,) = assembler.release(clock_ns=551)
     assert e2.attitude_stale and e2.carrier_attitude.tolist() == [0.1, 0.2, 0.3]  # last known
     assembler.add(batch("a", 3, 1010, {"r0": -50.0}))
-    (e3,) = assembler.add(batch("b", 3, 1010, {"r0": -50.0}))
+    assert assembler.add(batch("b", 3, 1010, {"r0": -50.0})) == []
+    buffer.add("a", 1100, 0.0, 0.0, 2.5)                # both not fresh, but now every
+    buffer.add("b", 1100, 0.4, 0.5, 0.6)                # node's bracket is known
+    (e3,) = assembler.release()
     np.testing.assert_array_equal(e3.attitude, [[0.0, 0.0, 1.5]] * 2)  # the host's own sample
     never = EpochAssembler("g", ["c", "d"], RN_NAMES, AttitudeBuffer())
     fresh = EpochAssembler("h", ["e"], RN_NAMES, buffer)
@@ -130,6 +138,90 @@ def test_the_carrier_attitude_rule():
     (e4,) = never.flush()
     assert e4.attitude is None and e4.carrier_attitude.tolist() == [0.0, 0.0, 0.0]
     assert fresh.flush() == []
+
+
+def test_a_round_takes_the_nearer_of_the_samples_bracketing_it_whatever_the_arrival_order():
+    """Two IMUs (a sample every 20 ns, phases apart) and the RSS batches, each stream arriving in
+    its own order but delayed by up to 30 ns at random — as separate subscriptions interleave in
+    a live fuser — give the epochs of the merged time order that `cofuse track` reads."""
+    rng = np.random.default_rng(5)
+    nodes = ("a", "b")
+    samples = [("att", n, t, float(rng.normal(0, 0.2)))
+               for k, n in enumerate(nodes) for t in range(3 + 11 * k, 2000, 20)]
+    batches = [("rss", batch(n, seq, 100 * seq + 30 + 5 * i, {"r0": -50.0 - seq}))
+               for seq in range(1, 18) for i, n in enumerate(nodes)]
+
+    def t_of(item) -> int:
+        return item[2] if item[0] == "att" else item[1].t_ns
+
+    def fuse(arrivals) -> list[tuple]:
+        buffer = AttitudeBuffer(max_age_ns=100)
+        assembler = EpochAssembler("f", nodes, RN_NAMES, buffer)
+        out, clock = [], 0
+        for item in arrivals:
+            clock = max(clock, t_of(item))
+            if item[0] == "att":
+                buffer.add(item[1], item[2], 0.0, 0.0, item[3])
+                out += assembler.release(clock)
+            else:
+                out += assembler.add(item[1])
+        out += assembler.flush()
+        return [(e.t_ns, e.attitude.tobytes(), e.attitude_stale, e.attitude_age_ns) for e in out]
+
+    in_time_order = sorted(samples + batches, key=lambda item: (t_of(item), item[0] == "rss"))
+    offline = fuse(in_time_order)
+    assert len(offline) == 17 and not any(stale for _, _, stale, _ in offline)
+    # Round 1 closes at t = 135: a's samples at 123 and 143 bracket it, b's at 134 and 154.
+    assert offline[0][0] == 135 and offline[0][3] == 143 - 135   # the host's, the nearer one
+    for seed in range(20):
+        delays = np.random.default_rng(seed)
+        arrivals = []
+        for stream in ([s for s in samples if s[1] == "a"], [s for s in samples if s[1] == "b"],
+                       batches):
+            arrived = 0.0
+            for item in stream:  # one subscription keeps its own order
+                arrived = max(arrived, t_of(item) + delays.uniform(0, 30))
+                arrivals.append((arrived, item))
+        arrivals.sort(key=lambda pair: pair[0])
+        assert fuse([item for _, item in arrivals]) == offline
+
+
+# ---------------------------------------------------------------------------------- models
+
+
+def test_the_model_schedule_switches_at_each_start_and_forgets_what_no_round_can_use():
+    def fit(A: float, t: int, valid_from: int | None) -> PathLossModelMsg:
+        return PathLossModelMsg(t_ns=t, kind="log", A=A, n=2.0, sigma=3.0, n_samples=1,
+                                residual_sigma=3.0, fitted_at_ns=t, valid_from_ns=valid_from)
+
+    old, first, refit = fit(-40.0, 5, None), fit(-41.0, 100, 1100), fit(-42.0, 2000, 3000)
+    assert old.in_force_from_ns == 5 and first.in_force_from_ns == 1100
+    schedule = ModelSchedule()
+    assert schedule.at(10**18) is None
+    for model in (first, refit):
+        schedule.add(model, model.in_force_from_ns)
+    assert schedule.at(1099) is None and schedule.at(1100) is first
+    assert schedule.at(2999) is first and schedule.at(3000) is refit
+    schedule.forget_before(2500)
+    assert len(schedule) == 2
+    schedule.forget_before(3000)
+    assert len(schedule) == 1 and schedule.at(3000) is refit
+    # Added later, a model scheduled to start earlier wins from its start on.
+    schedule.add(old, 0)
+    assert schedule.at(3000) is old
+
+
+def test_use_model_switches_the_tracker_only_for_another_model():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    message = PathLossModelMsg(t_ns=0, kind="log", A=-30.0, n=2.0, sigma=2.0, n_samples=1,
+                               residual_sigma=2.0, fitted_at_ns=0, rx_offsets={"r1": 2.0})
+    tracker.use_model(message, RN_NAMES, ["a"])
+    measurement = tracker.measurement
+    assert tracker.model is message and measurement.path_loss.A == -30.0
+    np.testing.assert_array_equal(measurement.bias, [[0.0, 2.0, 0.0, 0.0]])
+    tracker.use_model(message, RN_NAMES, ["a"])
+    assert tracker.measurement is measurement
 
 
 # ---------------------------------------------------------------------------------- tracker

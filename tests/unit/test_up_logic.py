@@ -4,6 +4,7 @@ error against the truth, and the status it shows."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 from pathlib import Path
 
@@ -104,6 +105,29 @@ def test_no_viewer_means_no_viz_process(tmp_path):
     site = generated_site(load_scenario("paper-2d"), 1)
     names = [s.name for s in plan_processes(site, options(tmp_path, 1, viz_args=None))]
     assert "viz/main" not in names
+
+
+def test_record_runs_a_recorder_started_before_the_simulators_and_stopped_after_the_fuser(
+        tmp_path):
+    site = generated_site(load_scenario("paper-2d"), 1)
+    plain = [s.name for s in plan_processes(site, options(tmp_path, 1))]
+    assert "record/main" not in plain
+    with_record = dataclasses.replace(options(tmp_path, 1), record=tmp_path / "rec")
+    specs = {s.name: s for s in plan_processes(site, with_record)}
+    order = list(specs)
+    assert order.index("fuse/main") < order.index("record/main") \
+        < order.index("sim-coordinator/gw0")
+    assert specs["record/main"].stage > specs["fuse/main"].stage
+    assert parsed(specs["record/main"].args).out == tmp_path / "rec"
+
+
+def test_record_refuses_a_folder_that_holds_a_recording(tmp_path):
+    (tmp_path / "rec").mkdir()
+    config = build_config(up_args("--scenario", "paper-2d", "--record", str(tmp_path / "rec")))
+    assert config.record == (tmp_path / "rec").resolve()
+    (tmp_path / "rec" / "site.toml").write_text("")
+    with pytest.raises(ConfigError, match="--record"):
+        build_config(up_args("--scenario", "paper-2d", "--record", str(tmp_path / "rec")))
 
 
 def up_args(*argv: str) -> argparse.Namespace:
