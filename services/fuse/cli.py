@@ -52,7 +52,6 @@ from cofuse.shared.config import (
     Formation,
     SiteConfig,
     load_site_config,
-    report_config_error,
 )
 from cofuse.shared.messages import PathLossModelMsg, encode
 from cofuse.shared.recording import RecordingError, load_model
@@ -62,7 +61,7 @@ from cofuse.shared.service import (
     ZenohSettings,
     add_service_arguments,
     offer,
-    setup_logging,
+    run_service,
     zenoh_settings,
 )
 
@@ -150,12 +149,7 @@ def build_config(args: argparse.Namespace) -> FuseConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args.log_level)
-    try:
-        config = build_config(args)
-    except ConfigError as error:
-        return report_config_error(f"cofuse {SERVICE}", error)
-    return main(config)
+    return run_service(args, SERVICE, build_config, main)
 
 
 def _describe(model: PathLossModelMsg) -> str:

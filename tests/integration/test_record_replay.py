@@ -26,7 +26,7 @@ import zenoh
 from cofuse.shared import keys
 from cofuse.shared.config import load_site_config
 from cofuse.services.replay.stream import LOOP_GAP_NS
-from cofuse.shared.messages import Estimate, PathLossModelMsg, RssBatch, decode
+from cofuse.shared.messages import PathLossModelMsg, RssBatch, decode
 from cofuse.shared.tracker import seq_newer
 
 from .conftest import (

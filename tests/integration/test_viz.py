@@ -10,7 +10,6 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
-import zenoh
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
