@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import sys
 import tomllib
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from functools import cached_property
 from pathlib import Path
 from typing import Annotated, Literal, TypeVar
@@ -100,7 +100,7 @@ class SiteConfig(_Strict, dict=True):
     def __post_init__(self) -> None:
         # Raised messages name the offending key in msgspec's path notation.
         for i, rn in enumerate(self.reference_nodes):
-            _check_point(f"$.reference_nodes[{i}].position", rn.position, self.dim)
+            check_point(f"$.reference_nodes[{i}].position", rn.position, self.dim)
         _unique("name", [("reference_nodes", i, rn.name) for i, rn in enumerate(self.reference_nodes)]
                 + [("mobile_nodes", i, mn.name) for i, mn in enumerate(self.mobile_nodes)])
         _unique("address", [("reference_nodes", i, rn.address)
@@ -110,29 +110,7 @@ class SiteConfig(_Strict, dict=True):
         _unique("name", [("formations", i, f.name) for i, f in enumerate(self.formations)])
         _unique("name", [("gateways", i, g.name) for i, g in enumerate(self.gateways)])
 
-        mobile = {mn.name for mn in self.mobile_nodes}
-        member_of: dict[str, str] = {}
-        for i, formation in enumerate(self.formations):
-            where = f"$.formations[{i}]"
-            for k, node in enumerate(formation.nodes):
-                if node not in mobile:
-                    raise ValueError(f"`{where}.nodes[{k}]` names {node!r}, which is not one of "
-                                     "`mobile_nodes`")
-                if node in member_of:
-                    raise ValueError(f"`{where}.nodes[{k}]`: {node!r} is already in formation "
-                                     f"{member_of[node]!r}; a node belongs to one formation")
-                member_of[node] = formation.name
-            if len(formation.body_offsets) != len(formation.nodes):
-                raise ValueError(f"`{where}.body_offsets` has {len(formation.body_offsets)} "
-                                 f"offsets for {len(formation.nodes)} nodes")
-            for k, offset in enumerate(formation.body_offsets):
-                _check_point(f"{where}.body_offsets[{k}]", offset, self.dim)
-            if any(c != 0.0 for c in formation.body_offsets[0]):
-                raise ValueError(f"`{where}.body_offsets[0]` is the host's offset from itself "
-                                 "and must be all zeros")
-        for i, mn in enumerate(self.mobile_nodes):
-            if mn.name not in member_of:
-                raise ValueError(f"`$.mobile_nodes[{i}]` ({mn.name!r}) belongs to no formation")
+        check_formations(self.formations, self.mobile_nodes, self.dim)
 
     # Lookups for the services (built once per SiteConfig).
 
@@ -165,12 +143,42 @@ class SiteConfig(_Strict, dict=True):
         raise KeyError(f"gateway {name!r} is not in the site file (known: {known})")
 
 
-def _check_point(where: str, point: list[float], dim: int) -> None:
+def check_point(where: str, point: list[float], dim: int) -> None:
     if len(point) != dim:
         raise ValueError(f"`{where}` has {len(point)} coordinates but `dim` is {dim}")
     for c, value in enumerate(point):
         if not math.isfinite(value):
             raise ValueError(f"`{where}[{c}]` is {value}, not a finite number")
+
+
+def check_formations(formations: Sequence, mobile_nodes: Sequence, dim: int) -> None:
+    """The formation rules that a live site file and a recording's site share: every node is a
+    known mobile node in exactly one formation, one body offset per node, the host's all zeros.
+    Errors name the key (`$.formations[i]...`); `formations` and `mobile_nodes` need only `name`,
+    `nodes` and `body_offsets`."""
+    mobile = {mn.name for mn in mobile_nodes}
+    member_of: dict[str, str] = {}
+    for i, formation in enumerate(formations):
+        where = f"$.formations[{i}]"
+        for k, node in enumerate(formation.nodes):
+            if node not in mobile:
+                raise ValueError(f"`{where}.nodes[{k}]` names {node!r}, which is not one of "
+                                 "`mobile_nodes`")
+            if node in member_of:
+                raise ValueError(f"`{where}.nodes[{k}]`: {node!r} is already in formation "
+                                 f"{member_of[node]!r}; a node belongs to one formation")
+            member_of[node] = formation.name
+        if len(formation.body_offsets) != len(formation.nodes):
+            raise ValueError(f"`{where}.body_offsets` has {len(formation.body_offsets)} "
+                             f"offsets for {len(formation.nodes)} nodes")
+        for k, offset in enumerate(formation.body_offsets):
+            check_point(f"{where}.body_offsets[{k}]", offset, dim)
+        if any(c != 0.0 for c in formation.body_offsets[0]):
+            raise ValueError(f"`{where}.body_offsets[0]` is the host's offset from itself "
+                             "and must be all zeros")
+    for i, mn in enumerate(mobile_nodes):
+        if mn.name not in member_of:
+            raise ValueError(f"`$.mobile_nodes[{i}]` ({mn.name!r}) belongs to no formation")
 
 
 def _unique(field: str, entries: Iterable[tuple[str, int, object]], show=repr) -> None:

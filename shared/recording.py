@@ -35,6 +35,7 @@ from typing import Annotated, Literal
 import msgspec
 import numpy as np
 
+from cofuse.shared.config import check_formations, check_point
 from cofuse.shared.messages import PathLossModelMsg, RssBatch
 
 FORMAT_VERSION = 1
@@ -152,13 +153,13 @@ class Site(_Strict, dict=True):
                                      f"`{names[entry.name]}`")
                 names[entry.name] = where
         for i, rn in enumerate(self.reference_nodes):
-            _check_point(f"$.reference_nodes[{i}].position", rn.position, self.dim)
+            check_point(f"$.reference_nodes[{i}].position", rn.position, self.dim)
         if self.outline is not None:
             if len(self.outline) < 3:
                 raise ValueError(f"`$.outline` has {len(self.outline)} vertices; a polygon "
                                  "needs at least 3")
             for i, vertex in enumerate(self.outline):
-                _check_point(f"$.outline[{i}]", vertex, 2)
+                check_point(f"$.outline[{i}]", vertex, 2)
         heights = [("reference_nodes", i, rn.height) for i, rn in enumerate(self.reference_nodes)]
         heights += [("mobile_nodes", i, mn.height) for i, mn in enumerate(self.mobile_nodes)]
         given = [h is not None for _, _, h in heights]
@@ -174,36 +175,15 @@ class Site(_Strict, dict=True):
             for table, i, h in heights:
                 if not math.isfinite(h):
                     raise ValueError(f"`$.{table}[{i}].height` is {h}, not a finite number")
-        mobile = {mn.name for mn in self.mobile_nodes}
-        member_of: dict[str, str] = {}
         formation_names: set[str] = set()
         for i, formation in enumerate(self.formations):
-            where = f"$.formations[{i}]"
             if formation.name in formation_names:
-                raise ValueError(f"`{where}.name` {formation.name!r} is used twice")
+                raise ValueError(f"`$.formations[{i}].name` {formation.name!r} is used twice")
             formation_names.add(formation.name)
-            for k, node in enumerate(formation.nodes):
-                if node not in mobile:
-                    raise ValueError(f"`{where}.nodes[{k}]` names {node!r}, which is not one of "
-                                     "`mobile_nodes`")
-                if node in member_of:
-                    raise ValueError(f"`{where}.nodes[{k}]`: {node!r} is already in formation "
-                                     f"{member_of[node]!r}")
-                member_of[node] = formation.name
-            if len(formation.body_offsets) != len(formation.nodes):
-                raise ValueError(f"`{where}.body_offsets` has {len(formation.body_offsets)} "
-                                 f"offsets for {len(formation.nodes)} nodes")
-            for k, offset in enumerate(formation.body_offsets):
-                _check_point(f"{where}.body_offsets[{k}]", offset, self.dim)
-            if any(c != 0.0 for c in formation.body_offsets[0]):
-                raise ValueError(f"`{where}.body_offsets[0]` is the host's offset from itself "
-                                 "and must be all zeros")
+        check_formations(self.formations, self.mobile_nodes, self.dim)
         for name in formation_names & set(names):
             raise ValueError(f"formation name {name!r} is also a node name; truth.csv could not "
                              "tell them apart")
-        for i, mn in enumerate(self.mobile_nodes):
-            if mn.name not in member_of:
-                raise ValueError(f"`$.mobile_nodes[{i}]` ({mn.name!r}) belongs to no formation")
 
     # Lookups, built once.
 
@@ -278,14 +258,6 @@ class Site(_Strict, dict=True):
         if self.has_heights:
             squared = squared + (self.mn_heights[mn_name] - self.rn_heights[rn]) ** 2
         return np.sqrt(squared)
-
-
-def _check_point(where: str, point: list[float], dim: int) -> None:
-    if len(point) != dim:
-        raise ValueError(f"`{where}` has {len(point)} coordinates but `dim` is {dim}")
-    for c, value in enumerate(point):
-        if not math.isfinite(value):
-            raise ValueError(f"`{where}[{c}]` is {value}, not a finite number")
 
 
 def parse_site(text: str, file: Path | str = SITE_FILE) -> Site:
