@@ -32,16 +32,14 @@ not need one).
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
-from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Literal
 
+from cofuse.services.importers.source_csv import column, decimal, read_table
 from cofuse.shared.recording import (
     Formation,
     MobileNode,
-    RecordingError,
     RecordingWriter,
     ReferenceNode,
     Site,
@@ -69,48 +67,22 @@ class ImportSummary:
     missing: int
 
 
-def _rows(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
-    try:
-        with path.open(encoding="utf-8", newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader)
-            return header, [(reader.line_num, row) for row in reader if row]
-    except OSError as exc:
-        raise RecordingError(path, f"cannot read: {exc.strerror or exc}") from exc
-    except StopIteration:
-        raise RecordingError(path, "empty file", line=1) from None
 
 
-def _column(path: Path, header: list[str], name: str) -> int:
-    try:
-        return header.index(name)
-    except ValueError:
-        raise RecordingError(path, f"missing column `{name}` (header: {','.join(header)})",
-                             line=1) from None
 
 
-def _decimal(path: Path, line: int, column: int, text: str) -> Decimal:
-    try:
-        value = Decimal(text)
-    except InvalidOperation:
-        raise RecordingError(path, f"{text!r} is not a number", line=line,
-                             column=column + 1) from None
-    if not value.is_finite():
-        raise RecordingError(path, f"{text!r} is not a finite number", line=line,
-                             column=column + 1)
-    return value
 
 
 def build_site(dataset: Path, geometry: Geometry) -> Site:
     """The site of both recordings: 2D with the nodes' heights (slant ranges), 3D (the tag's
     height is then a state), or 2D ignoring heights."""
     path = dataset / "anchors.csv"
-    header, rows = _rows(path)
-    cols = [_column(path, header, c) for c in ("id", "x", "y", "z")]
+    header, rows = read_table(path)
+    cols = [column(path, header, c) for c in ("id", "x", "y", "z")]
     anchors = []
     for line, row in rows:
         ident = row[cols[0]].strip()
-        x, y, z = (float(_decimal(path, line, c, row[c])) for c in cols[1:])
+        x, y, z = (float(decimal(path, line, c, row[c])) for c in cols[1:])
         if geometry == "3d":
             anchors.append(ReferenceNode(name=f"anchor{ident}", position=[x, y, z]))
         elif geometry == "2d-heights":
@@ -128,9 +100,9 @@ def build_site(dataset: Path, geometry: Geometry) -> Site:
 
 def _outline(path: Path) -> list[list[float]]:
     """The flat's walls (layout.csv, a closed polyline of x, y vertices) as the floor outline."""
-    header, rows = _rows(path)
-    x, y = _column(path, header, "x"), _column(path, header, "y")
-    vertices = [[float(_decimal(path, line, x, row[x])), float(_decimal(path, line, y, row[y]))]
+    header, rows = read_table(path)
+    x, y = column(path, header, "x"), column(path, header, "y")
+    vertices = [[float(decimal(path, line, x, row[x])), float(decimal(path, line, y, row[y]))]
                 for line, row in rows]
     if len(vertices) > 1 and vertices[0] == vertices[-1]:
         vertices.pop()
@@ -138,22 +110,22 @@ def _outline(path: Path) -> list[list[float]]:
 
 
 def _convert(source: Path, out: Path, site: Site) -> ImportSummary:
-    header, rows = _rows(source)
-    ts, x, y = (_column(source, header, c) for c in ("ts", "x", "y"))
+    header, rows = read_table(source)
+    ts, x, y = (column(source, header, c) for c in ("ts", "x", "y"))
     anchors = [rn.name for rn in site.reference_nodes]
-    rssi = [_column(source, header, f"rssi_{name.removeprefix('anchor')}") for name in anchors]
+    rssi = [column(source, header, f"rssi_{name.removeprefix('anchor')}") for name in anchors]
     readings = missing = 0
     with RecordingWriter(out, site) as rec:
         for line, row in rows:
-            t_ns = int(_decimal(source, line, ts, row[ts]))
+            t_ns = int(decimal(source, line, ts, row[ts]))
             for anchor, c in zip(anchors, rssi):
                 text = row[c].strip()
                 if not text:
                     missing += 1
                     continue
-                rec.write_rss(t_ns, anchor, TAG, float(_decimal(source, line, c, text)))
+                rec.write_rss(t_ns, anchor, TAG, float(decimal(source, line, c, text)))
                 readings += 1
-            position = [float(_decimal(source, line, c, row[c])) for c in (x, y)]
+            position = [float(decimal(source, line, c, row[c])) for c in (x, y)]
             if site.dim == 3:
                 position.append(TAG_HEIGHT_M)
             rec.write_truth(t_ns, FORMATION, position)

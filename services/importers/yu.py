@@ -29,13 +29,12 @@ Conversions, each a choice documented in docs/real-data.md:
 
 from __future__ import annotations
 
-import csv
 import math
 import re
 from dataclasses import dataclass
-from decimal import Decimal, InvalidOperation
 from pathlib import Path
 
+from cofuse.services.importers.source_csv import column, decimal, read_table
 from cofuse.shared.recording import (
     Formation,
     MobileNode,
@@ -61,39 +60,14 @@ class ImportSummary:
     """readings absent in the source (no measurement), per source."""
 
 
-def _read(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
-    try:
-        with path.open(encoding="utf-8-sig", newline="") as f:
-            reader = csv.reader(f)
-            header = [h.strip() for h in next(reader)]
-            return header, [(reader.line_num, row) for row in reader if row]
-    except OSError as exc:
-        raise RecordingError(path, f"cannot read: {exc.strerror or exc}") from exc
-    except StopIteration:
-        raise RecordingError(path, "empty file", line=1) from None
 
 
-def _column(path: Path, header: list[str], name: str) -> int:
-    try:
-        return header.index(name)
-    except ValueError:
-        raise RecordingError(path, f"missing column `{name}`", line=1) from None
 
 
-def _number(path: Path, line: int, column: int, text: str) -> Decimal:
-    try:
-        value = Decimal(text.strip())
-    except InvalidOperation:
-        raise RecordingError(path, f"{text!r} is not a number", line=line,
-                             column=column + 1) from None
-    if not value.is_finite():
-        raise RecordingError(path, f"{text!r} is not a finite number", line=line,
-                             column=column + 1)
-    return value
 
 
-def _ms_to_ns(path: Path, line: int, column: int, text: str) -> int:
-    return int((_number(path, line, column, text) * 1_000_000).to_integral_value())
+def _ms_to_ns(path: Path, line: int, column_index: int, text: str) -> int:
+    return int((decimal(path, line, column_index, text) * 1_000_000).to_integral_value())
 
 
 def find_scenario(dataset: Path) -> Path:
@@ -110,10 +84,10 @@ def find_scenario(dataset: Path) -> Path:
 
 def build_site(scenario: Path) -> Site:
     (ap_file,) = scenario.glob("AP_idx_*.csv")
-    header, rows = _read(ap_file)
-    x, y = _column(ap_file, header, "x"), _column(ap_file, header, "y")
-    anchors = [ReferenceNode(name=row[0].strip(), position=[float(_number(ap_file, line, x, row[x])),
-                                                           float(_number(ap_file, line, y, row[y]))])
+    header, rows = read_table(ap_file)
+    x, y = column(ap_file, header, "x"), column(ap_file, header, "y")
+    anchors = [ReferenceNode(name=row[0].strip(), position=[float(decimal(ap_file, line, x, row[x])),
+                                                           float(decimal(ap_file, line, y, row[y]))])
                for line, row in rows]
     nodes = [MobileNode(name=node) for node, _ in PHONES.values()]
     formations = [Formation(name=formation, nodes=[node], body_offsets=[[0.0, 0.0]])
@@ -124,45 +98,45 @@ def build_site(scenario: Path) -> Site:
 
 def _phone_rows(path: Path, site: Site) -> tuple[str, list, int]:
     """(phone key, [(t_ns, kind, payload)], skipped readings) of one phone log."""
-    header, rows = _read(path)
+    header, rows = read_table(path)
     phone = header[0].split()[0]
     if phone not in PHONES or header[0] != f"{phone} Time Stamp (ms)":
         raise RecordingError(path, f"first column `{header[0]}` is not `M1 Time Stamp (ms)` or "
                              "`M2 Time Stamp (ms)`", line=1, column=1)
     node, formation = PHONES[phone]
     aps = [rn.name for rn in site.reference_nodes]
-    groups = [[_column(path, header, f"{ap} {field}") for field in
+    groups = [[column(path, header, f"{ap} {field}") for field in
                ("True Distance (m)", "RTT Distance (m)", "RTT std (m)", "RSS (dBm)")] for ap in aps]
-    azimuth = _column(path, header, "Azimuth")
-    truth = _column(path, header, f"{phone} Ground Truth")
+    azimuth = column(path, header, "Azimuth")
+    truth = column(path, header, f"{phone} Ground Truth")
     events, skipped = [], 0
     for line, row in rows:
         t_ns = _ms_to_ns(path, line, 0, row[0])
         for ap, columns in zip(aps, groups):
-            values = [_number(path, line, c, row[c]) for c in columns]
+            values = [decimal(path, line, c, row[c]) for c in columns]
             rss = float(values[3])
             if all(v == 0 for v in values) or rss == 0.0:
                 skipped += 1
                 continue
             events.append((t_ns, "rss", (node, ap, rss)))
-        yaw = math.pi / 2 - float(_number(path, line, azimuth, row[azimuth]))
+        yaw = math.pi / 2 - float(decimal(path, line, azimuth, row[azimuth]))
         yaw = math.atan2(math.sin(yaw), math.cos(yaw))
         events.append((t_ns, "attitude", (node, yaw)))
         match = _GROUND_TRUTH.match(row[truth])
         if not match:
             raise RecordingError(path, f"ground truth {row[truth]!r} is not \"[x, y]\"",
                                  line=line, column=truth + 1)
-        position = [float(_number(path, line, truth, match[k])) for k in (1, 2)]
+        position = [float(decimal(path, line, truth, match[k])) for k in (1, 2)]
         events.append((t_ns, "truth", (formation, position)))
     return node, events, skipped
 
 
 def _link_rows(path: Path) -> tuple[list, int]:
-    header, rows = _read(path)
-    t, rss_column = _column(path, header, "Time Stamp (ms)"), _column(path, header, "RSS (dBm)")
+    header, rows = read_table(path)
+    t, rss_column = column(path, header, "Time Stamp (ms)"), column(path, header, "RSS (dBm)")
     events, skipped = [], 0
     for line, row in rows:
-        rss = float(_number(path, line, rss_column, row[rss_column]))
+        rss = float(decimal(path, line, rss_column, row[rss_column]))
         if rss == 0.0:
             skipped += 1
             continue
