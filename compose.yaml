@@ -10,8 +10,9 @@
 #
 # Inside the compose network every service reaches the router as tcp/zenoh:7447; the router is
 # published on the host's loopback only (127.0.0.1:7447), where `cofuse viz`, a fuser on the host
-# or examples/consumer.py can join it. Services on other PCs of the building connect to this
-# router's address with --connect (e.g. an ingest container beside each coordinator).
+# or examples/consumer.py can join it. For services on other PCs of the building (an ingest
+# beside each coordinator), publish the port on the LAN address instead ("7447:7447", behind the
+# router's TLS and access control, docs/wire.md) and give them --connect tcp/ROUTER:7447.
 
 x-cofuse: &cofuse
   build: .

@@ -6,6 +6,8 @@ Needs only a Zenoh client and a msgpack decoder, no cofuse:
 
 import argparse
 import json
+import queue
+import sys
 import time
 
 import msgspec  # any msgpack decoder does: msgpack.unpackb(payload) gives the same dict
@@ -22,15 +24,22 @@ config.insert_json5("mode", '"client"')
 config.insert_json5("connect/endpoints", json.dumps([args.connect]))
 config.insert_json5("scouting/multicast/enabled", "false")
 with zenoh.open(config) as session:
-    estimates = session.declare_subscriber(f"cofuse/{args.site}/estimate/*")  # a FIFO channel
+    inbox: queue.Queue = queue.Queue()  # the callback only hands samples over; work is below
+    session.declare_subscriber(f"cofuse/{args.site}/estimate/*", inbox.put)
     stop = None if args.duration is None else time.monotonic() + args.duration
-    while stop is None or time.monotonic() < stop:
-        sample = estimates.try_recv()
-        if sample is None:
-            time.sleep(0.02)
-            continue
-        estimate = msgspec.msgpack.decode(sample.payload.to_bytes())  # a plain dict
-        nodes = " ".join(f"{name}=({', '.join(f'{c:.2f}' for c in xyz)})"
-                         for name, xyz in zip(estimate["node"], estimate["node_position"]))
-        print(f"{estimate['t_ns']} {estimate['formation']} "
-              f"host=({', '.join(f'{c:.2f}' for c in estimate['position'])}) {nodes}", flush=True)
+    try:
+        while stop is None or time.monotonic() < stop:
+            try:
+                sample = inbox.get(timeout=None if stop is None else max(0.0, stop - time.monotonic()))
+                estimate = msgspec.msgpack.decode(sample.payload.to_bytes())  # a plain dict
+                nodes = " ".join(f"{name}=({', '.join(f'{c:.2f}' for c in xyz)})"
+                                 for name, xyz in zip(estimate["node"], estimate["node_position"]))
+                host = ", ".join(f"{c:.2f}" for c in estimate["position"])
+            except queue.Empty:
+                break
+            except (msgspec.DecodeError, KeyError, TypeError, ValueError) as exc:
+                print(f"skipped a malformed estimate: {exc!r}", file=sys.stderr)
+                continue
+            print(f"{estimate['t_ns']} {estimate['formation']} host=({host}) {nodes}", flush=True)
+    except KeyboardInterrupt:
+        pass

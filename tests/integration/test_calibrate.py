@@ -74,7 +74,8 @@ def test_a_fuser_started_10_s_after_calibration_has_the_model_within_1_s(
     assert wait_alive(session, keys.alive(SITE.site, "calibrate", "main")), calibration.output()
     published = feed_until_fitted(session, models)
     fitted_after = time.monotonic() - calibration_started
-    assert poll(lambda: time.monotonic() >= calibration_started + LATE_JOIN_S, LATE_JOIN_S + 1)
+    # The scenario itself: the fuser joins LATE_JOIN_S after the calibration service started.
+    time.sleep(max(0.0, calibration_started + LATE_JOIN_S - time.monotonic()))
 
     health = Collector(session, keys.health(SITE.site, "fuse", "main"), Health)
     fuser_started = time.monotonic()

@@ -103,7 +103,7 @@ class Publisher:
         """Return `seconds` after the previous call (keeps a feed at a steady rate)."""
         self._next = max(self._next + seconds, time.monotonic())
         while time.monotonic() < self._next:
-            time.sleep(self._next - time.monotonic())
+            time.sleep(max(0.0, self._next - time.monotonic()))
 
     def put(self, key: str, payload: bytes) -> None:
         if key not in self._publishers:

@@ -131,10 +131,6 @@ def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scena
     assert shape in entities["/world/cart1/covariance"]["columns"]
 
 
-def _all_alive(run: Up) -> bool:
-    return "services alive 14/14" in run.stdout.read_text(errors="replace")
-
-
 def test_up_names_the_service_that_died_and_stops_the_others(up):
     run = up("--scenario", "paper-2d", "--formations", "2", "--duration", "120", "--no-viewer")
     assert poll(lambda: "services alive 13/13" in run.stdout.read_text(errors="replace")
