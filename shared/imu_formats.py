@@ -23,7 +23,10 @@ raw mode behind a microcontroller), one ASCII line per sample:
 `t_ms` the sensor's clock in milliseconds (only differences are used), accelerometer in g,
 gyroscope in °/s, magnetometer in any unit (µT typically; only its direction matters), all in the
 body frame (x forward, y left, z up). Fields are separated by commas or whitespace; empty lines
-and lines starting with `#` are ignored. Without a magnetometer, yaw is the integrated gyro
+and lines starting with `#` are ignored. A line with a value no such sensor can report (beyond
+±16 g, ±2000 °/s, or a magnetometer axis beyond ±100 000, which fits µT, mG, nT and raw 16-bit
+counts alike) is rejected like a malformed one: one such line would otherwise drive the AHRS to
+NaN for good. Without a magnetometer, yaw is the integrated gyro
 (it drifts). `RawImuFusion` fuses them with imufusion's AHRS (x-io's Fusion) in its NWU
 convention: yaw 0 means body x pointing to magnetic north, yaw growing counter-clockwise seen from
 above. `cofuse attitude --yaw-offset` (the site-frame angle of magnetic north, counter-clockwise
@@ -52,6 +55,10 @@ _WT901_VALUES = struct.Struct("<4h")
 _ANGLE_SCALE = math.pi / 32768.0  # 180° full scale, in radians
 _ACCELERATION_SCALE = 16.0 / 32768.0  # g
 _ANGULAR_RATE_SCALE = 2000.0 / 32768.0  # °/s
+
+RAW_ACCELEROMETER_RANGE = 16.0  # g per axis: the widest range of MEMS IMUs (MPU-9250, ICM-20948)
+RAW_GYROSCOPE_RANGE = 2000.0  # °/s per axis, likewise
+RAW_MAGNETOMETER_RANGE = 100_000.0  # any unit per axis: Earth ~50 µT = 500 mG = 50 000 nT
 
 
 class ImuFormatError(ValueError):
@@ -108,7 +115,8 @@ def encode_wt901_angular_rate(rate_dps: tuple[float, float, float]) -> bytes:
 
 
 def wt901_attitude(packet: Wt901Packet) -> Attitude:
-    """The angles of a 0x53 packet, in radians."""
+    """The angles of a 0x53 packet, in radians; an int16 × 180°/32768 is within ±180° by
+    construction, so no angle can be out of range (the checksum guards against corruption)."""
     if packet.kind != WT901_ANGLE:
         raise ImuFormatError(f"WT901 packet 0x{packet.kind:02X} is not an angle packet (0x53)")
     roll, pitch, yaw, _version = packet.values
@@ -227,8 +235,18 @@ def parse_raw_imu_line(line: str) -> RawImuSample | None:
         raise ImuFormatError(f"raw IMU line has a non-number: {exc}") from None
     if not all(math.isfinite(v) for v in values):
         raise ImuFormatError("raw IMU line has a NaN or infinite value")
+    _check_range("accelerometer", values[1:4], RAW_ACCELEROMETER_RANGE, "g")
+    _check_range("gyroscope", values[4:7], RAW_GYROSCOPE_RANGE, "°/s")
+    _check_range("magnetometer", values[7:10], RAW_MAGNETOMETER_RANGE, "")
     mag = tuple(values[7:10]) if len(values) == 10 else None
     return RawImuSample(values[0], tuple(values[1:4]), tuple(values[4:7]), mag)
+
+
+def _check_range(sensor: str, values: list[float], limit: float, unit: str) -> None:
+    for axis, value in zip("xyz", values):
+        if abs(value) > limit:
+            raise ImuFormatError(f"raw IMU line has {sensor} {axis} = {value:g}, beyond "
+                                 f"±{limit:g}{' ' + unit if unit else ''}")
 
 
 def format_raw_imu_line(sample: RawImuSample) -> str:
@@ -272,6 +290,11 @@ class RawImuFusion:
             self._ahrs.update(gyroscope, accelerometer, np.array(sample.magnetometer, dtype=float))
         roll, pitch, yaw = np.radians(imufusion.quaternion_to_euler(self._ahrs.get_quaternion()))
         return Attitude(float(roll), float(pitch), float(yaw))
+
+    def reset(self) -> None:
+        """Start the AHRS over (with its start-up), e.g. after it produced an unusable attitude."""
+        self._ahrs.restart()
+        self._last_t_ms = None
 
     @property
     def converged(self) -> bool:

@@ -12,8 +12,9 @@ without the process restarting. Because it reopens the *name*, a stable symlink 
 
 - `pty:LINK` — create a pseudo-terminal (raw mode) and a symlink LINK to its tty, which the
   reader opens as if it were the device; the symlink is replaced atomically and removed on close;
-- `socket://HOST:PORT` — listen there and stream to every client that connects, so the reader's
-  pyserial `socket://HOST:PORT` URL connects to it;
+- `socket://[HOST]:PORT` — listen there (HOST defaults to 127.0.0.1, never every interface) and
+  stream to every client that connects, so the reader's pyserial `socket://HOST:PORT` URL
+  connects to it;
 - anything else — a pyserial URL opened for writing (a real serial port, e.g. a null-modem cable
   into a gateway under test).
 """
@@ -31,7 +32,10 @@ from typing import Protocol
 
 import serial
 
+from cofuse.shared.config import ConfigError
 from cofuse.shared.service import Counters
+
+DEFAULT_LISTEN_HOST = "127.0.0.1"
 
 log = logging.getLogger(__name__)
 
@@ -64,10 +68,6 @@ class ReconnectingSerial:
         self._next_attempt = 0.0
         self._port: serial.SerialBase | None = None
         self._unavailable_logged = False
-
-    @property
-    def is_open(self) -> bool:
-        return self._port is not None
 
     def read(self) -> bytes:
         if self._port is None and not self._try_open():
@@ -255,6 +255,33 @@ def open_simulated_port(spec: str, baudrate: int = 115200) -> SimulatedPort:
     if spec.startswith("pty:"):
         return PtyPort(spec[len("pty:"):])
     if spec.startswith("socket://"):
-        host, _, port = spec[len("socket://"):].partition(":")
-        return TcpServerPort(host, int(port))
+        return TcpServerPort(*tcp_listen_address(spec))
     return SerialUrlPort(spec, baudrate)
+
+
+class PortSpecError(ConfigError, ValueError):
+    """A simulated port spec that cannot be used (a ConfigError: the option is wrong)."""
+
+
+def tcp_listen_address(spec: str) -> tuple[str, int]:
+    """(host, port) of `socket://[HOST]:PORT`; HOST defaults to 127.0.0.1 because an empty host
+    would listen on every interface of the machine."""
+    host, colon, port = spec[len("socket://"):].rpartition(":")
+    host = host.removeprefix("[").removesuffix("]") or DEFAULT_LISTEN_HOST
+    if not colon or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise PortSpecError(f"{spec!r} is not socket://HOST:PORT with PORT a number 0-65535")
+    if any(c.isspace() or c in "/?#@[]" for c in host):
+        raise PortSpecError(f"{spec!r} has no usable host {host!r}; expected e.g. "
+                            f"socket://{DEFAULT_LISTEN_HOST}:{port}")
+    return host, int(port)
+
+
+def check_simulated_port(spec: str, option: str = "--port") -> str:
+    """`spec` if `open_simulated_port` can read it; PortSpecError (a ConfigError naming
+    `option`) else, so a simulator's build_config rejects it with exit code 2."""
+    if spec.startswith("socket://"):
+        try:
+            tcp_listen_address(spec)
+        except PortSpecError as exc:
+            raise PortSpecError(f"{option}: {exc}") from None
+    return spec

@@ -120,10 +120,6 @@ def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
                          config_file=args.config)
 
 
-def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
-    return zenoh_settings(args).to_config()
-
-
 def instance_name(value: str) -> str:
     """The argparse type of `--instance`: a name that can stand as one key-expression chunk."""
     try:

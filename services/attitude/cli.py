@@ -36,7 +36,7 @@ from cofuse.shared.imu_formats import (
     parse_raw_imu_line,
     wt901_attitude,
 )
-from cofuse.shared.messages import AttitudeSample, encode
+from cofuse.shared.messages import AttitudeSample, MessageError, encode
 from cofuse.shared.serial_io import ReconnectingSerial
 from cofuse.shared.service import (
     Counters,
@@ -79,6 +79,9 @@ class Wt901Decoder:
         self._counters.merge(self._framer.counters, counts=("packets",))
         return [wt901_attitude(p) for p in packets if p.kind == WT901_ANGLE]
 
+    def reset(self) -> None:
+        """Nothing to start over: the WT901 fuses on the sensor, each packet stands alone."""
+
 
 class RawImuDecoder:
     """Raw IMU text lines → attitudes fused by the AHRS (none until it has converged)."""
@@ -106,6 +109,10 @@ class RawImuDecoder:
         self._counters.merge(self._lines.counters, counts=("lines",))
         return attitudes
 
+    def reset(self) -> None:
+        """Start the AHRS over, after it produced an attitude that is not a valid sample."""
+        self._fusion.reset()
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--node", required=True, metavar="NAME",
@@ -128,7 +135,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
 
 
+def _positive(option: str, value: float) -> float:
+    if not (math.isfinite(value) and value > 0.0):
+        raise ConfigError(f"{option} must be a positive number, not {value}")
+    return value
+
+
 def build_config(args: argparse.Namespace) -> AttitudeConfig:
+    _positive("--raw-rate", args.raw_rate)
+    _positive("--health-period", args.health_period)
+    if not math.isfinite(args.yaw_offset):
+        raise ConfigError(f"--yaw-offset must be a finite number of degrees, not {args.yaw_offset}")
+    if args.baudrate is not None and args.baudrate <= 0:
+        raise ConfigError(f"--baudrate must be positive, not {args.baudrate}")
     site: SiteConfig = load_site_config(args.site_config)
     formation = site.formation_of_node.get(args.node)
     if formation is None:
@@ -150,6 +169,25 @@ def _wrap(angle: float) -> float:
     return math.remainder(angle, 2.0 * math.pi)
 
 
+def encoded_samples(config: AttitudeConfig, decoder: Wt901Decoder | RawImuDecoder, data: bytes,
+                    t_ns: int, counters: Counters) -> list[bytes]:
+    """The AttitudeSample payloads of the bytes `data` read at `t_ns`. An attitude that is not a
+    valid sample (NaN from a diverged AHRS) is dropped, counted and logged once, and the decoder
+    starts over, so one bad sample never ends the service."""
+    payloads = []
+    for attitude in decoder.feed(data):
+        try:
+            payloads.append(encode(AttitudeSample(
+                t_ns=t_ns, formation=config.formation, node=config.node,
+                roll=attitude.roll, pitch=attitude.pitch,
+                yaw=_wrap(attitude.yaw + config.yaw_offset))))
+        except MessageError as exc:
+            counters.drop("invalid_attitude", str(exc))
+            decoder.reset()
+            break  # the rest of this read came from the same diverged fusion
+    return payloads
+
+
 def main(config: AttitudeConfig) -> int:
     counters = Counters(["published"])
     decoder = (Wt901Decoder(counters) if config.format == "wt901"
@@ -166,12 +204,8 @@ def main(config: AttitudeConfig) -> int:
             while not runtime.stopping:
                 data = port.read()
                 if data:
-                    t_ns = now_ns()
-                    for attitude in decoder.feed(data):
-                        publisher.put(encode(AttitudeSample(
-                            t_ns=t_ns, formation=config.formation, node=config.node,
-                            roll=attitude.roll, pitch=attitude.pitch,
-                            yaw=_wrap(attitude.yaw + config.yaw_offset))))
+                    for payload in encoded_samples(config, decoder, data, now_ns(), counters):
+                        publisher.put(payload)
                         counters.add("published")
                 runtime.tick()
         finally:

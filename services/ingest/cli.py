@@ -72,15 +72,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def build_config(args: argparse.Namespace) -> IngestConfig:
     site = load_site_config(args.site_config)
-    names = [g.name for g in site.gateways]
-    if args.gateway not in names:
-        raise ConfigError(f"{args.site_config}: gateway {args.gateway!r} (--gateway) is not in "
-                          f"`$.gateways` (known: {', '.join(names) or 'none'})")
-    gateway = site.gateways[names.index(args.gateway)]
+    try:
+        gateway = site.gateway(args.gateway)
+    except KeyError as exc:
+        raise ConfigError(f"{args.site_config}: `$.gateways`: {exc.args[0]} (--gateway)") from None
     port = args.port or gateway.port
     if not port:
-        raise ConfigError(f"{args.site_config}: `$.gateways[{names.index(args.gateway)}].port` "
-                          "is not set and no --port was given")
+        raise ConfigError(f"{args.site_config}: the port of gateway {gateway.name!r} in "
+                          "`$.gateways` is not set and no --port was given")
     return IngestConfig(zenoh=zenoh_settings(args), site=site, gateway=gateway.name, port=port,
                         baudrate=args.baudrate, health_period=args.health_period)
 

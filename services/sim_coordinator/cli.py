@@ -43,7 +43,7 @@ from cofuse.shared.live_sim import (
 from cofuse.shared.messages import GroundTruth, encode
 from cofuse.shared.pathloss import PathLossModel
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
-from cofuse.shared.serial_io import SimulatedPort, open_simulated_port
+from cofuse.shared.serial_io import SimulatedPort, check_simulated_port, open_simulated_port
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
@@ -146,7 +146,8 @@ def build_config(args: argparse.Namespace) -> SimCoordinatorConfig:
     if not (0.0 <= args.loss < 1.0 and 0.0 <= args.nlos <= 1.0):
         raise ConfigError("--loss must lie in [0, 1) and --nlos in [0, 1]")
     return SimCoordinatorConfig(
-        zenoh=zenoh_settings(args), site=site, scenario=args.scenario, port=args.port,
+        zenoh=zenoh_settings(args), site=site, scenario=args.scenario,
+        port=check_simulated_port(args.port),
         gateway=gateway, formations=count, period=args.period, epoch=args.epoch, seed=args.seed,
         truth=args.truth, loss=args.loss, nlos=args.nlos, sensitivity=args.sensitivity,
         calibration_period=args.calibration_period, af_layout=args.af_layout,

@@ -39,7 +39,7 @@ from cofuse.shared.imu_formats import (
 )
 from cofuse.shared.live_sim import DEFAULT_PERIOD_S, NS, AttitudeWalk, FormationWalk, site_scenario
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
-from cofuse.shared.serial_io import SimulatedPort, open_simulated_port
+from cofuse.shared.serial_io import SimulatedPort, check_simulated_port, open_simulated_port
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
@@ -117,7 +117,7 @@ def build(args: argparse.Namespace) -> tuple[SimImuConfig, AttitudeWalk]:
     except ScenarioError as error:
         raise ConfigError(f"scenario {args.scenario!r} with this site file: {error}") from None
     config = SimImuConfig(zenoh=zenoh_settings(args), site=site.site, node=args.node,
-                          port=args.port, format=args.format, rate=args.rate,
+                          port=check_simulated_port(args.port), format=args.format, rate=args.rate,
                           noise_deg=args.noise_deg, seed=args.seed,
                           health_period=args.health_period)
     return config, AttitudeWalk(walk, args.rate)

@@ -60,6 +60,26 @@ def test_raw_line_parsing():
             imu.parse_raw_imu_line(bad)
 
 
+def test_raw_line_values_beyond_any_sensor_range_are_rejected():
+    assert imu.parse_raw_imu_line("1,16,-16,0,2000,-2000,0,1e5,-1e5,0") is not None
+    for bad, sensor in [("4000,1e300,1e300,1e300,1e300,0,0", "accelerometer x"),
+                        ("1,0,0,16.5,0,0,0", "accelerometer z"),
+                        ("1,0,0,1,0,-2001,0", "gyroscope y"),
+                        ("1,0,0,1,0,0,0,0,0,2e5", "magnetometer z")]:
+        with pytest.raises(imu.ImuFormatError, match=sensor):
+            imu.parse_raw_imu_line(bad)
+
+
+def test_raw_imu_fusion_reset_restarts_the_startup():
+    fusion = imu.RawImuFusion(sample_rate=100.0)
+    level = imu.RawImuSample(0.0, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), None)
+    for k in range(400):
+        fusion.update(level._replace(t_ms=10.0 * k))
+    assert fusion.converged
+    fusion.reset()
+    assert not fusion.converged
+
+
 def test_line_framer_bounds_long_lines():
     framer = imu.LineFramer(max_line=10)
     assert framer.feed(b"abc\nde") == ["abc"]

@@ -4,7 +4,15 @@ import socket
 import threading
 import time
 
-from cofuse.shared.serial_io import ReconnectingSerial, open_simulated_port
+import pytest
+
+from cofuse.shared.config import ConfigError
+from cofuse.shared.serial_io import (
+    ReconnectingSerial,
+    check_simulated_port,
+    open_simulated_port,
+    tcp_listen_address,
+)
 from cofuse.shared.service import Counters
 
 
@@ -57,3 +65,25 @@ def test_pty_port_drops_whole_writes_when_nobody_reads(tmp_path):
         assert not all(results) and port.pending <= 64 * 1024
     finally:
         port.close()
+
+
+def test_tcp_listen_address_defaults_to_loopback_and_rejects_bad_forms():
+    assert tcp_listen_address("socket://:5000") == ("127.0.0.1", 5000)
+    assert tcp_listen_address("socket://127.0.0.1:0") == ("127.0.0.1", 0)
+    for bad in ["socket://127.0.0.1", "socket://127.0.0.1:http", "socket://:70000",
+                "socket://127.0.0.1:-1", "socket://a b:5000"]:
+        with pytest.raises(ConfigError):
+            tcp_listen_address(bad)
+    with pytest.raises(ConfigError, match="--port"):
+        check_simulated_port("socket://:x")
+    with pytest.raises(ValueError):  # what the simulators' main catches
+        open_simulated_port("socket://:x")
+    assert check_simulated_port("pty:/tmp/x") == "pty:/tmp/x"
+
+
+def test_tcp_server_without_host_listens_on_loopback_only():
+    server = open_simulated_port("socket://:0")
+    try:
+        assert server.description.startswith("TCP server on 127.0.0.1:")
+    finally:
+        server.close()
