@@ -66,12 +66,24 @@ def _non_negative(name: str, value: int) -> None:
         raise MessageError(f"`{name}` is {value}; expected >= 0")
 
 
+def _within(name: str, value: float, low: float, high: float) -> None:
+    if not low <= value <= high:
+        raise MessageError(f"`{name}` is {value}; expected {low:g} <= {name} <= {high:g}")
+
+
 class _Message(msgspec.Struct, kw_only=True):
-    """Fields every message shares. `schema` defaults to the class's current version."""
+    """Fields every message shares. `schema` defaults to the class's current version, the
+    layout this code knows: a message with a greater `schema` (a future, incompatible layout)
+    is rejected with MessageError rather than misread; an equal or older one is accepted (an
+    older layout is a subset that decodes with the defaults)."""
 
     t_ns: int
 
     def __post_init__(self) -> None:
+        known = _known_schema(type(self))
+        if self.schema > known:
+            raise MessageError(f"`schema` is {self.schema}; this cofuse knows "
+                               f"{type(self).__name__} up to schema {known} (upgrade it)")
         _non_negative("t_ns", self.t_ns)
 
 
@@ -152,6 +164,16 @@ class CalibrationSamples(_Message, kw_only=True):
                 raise MessageError(f"`distance_m[{i}]` is {d}; a distance must be > 0")
 
 
+MAX_PATH_LOSS_EXPONENT = 10.0
+"""Indoor exponents are 1.5-6; 10 leaves room for a bad but physical fit."""
+MIN_SIGMA_DB = 0.1
+MAX_SIGMA_DB = 30.0
+"""RSS is quantised to 1 dB and its indoor spread is 2-10 dB: a sigma below 0.1 dB makes the EKF
+trust one reading absolutely (its gain overflows), one above 30 dB says the model knows nothing."""
+MAX_OFFSET_DB = 40.0
+"""Per-node antenna/transmit-power offsets are a few dB; 40 dB is beyond any real radio."""
+
+
 class PathLossModelMsg(_Message, kw_only=True):
     """The current path-loss model (SPEC §1): `RSS_ij = A + rx_offsets[j] + tx_offsets[i]
     − 10·n·log10(d / d0) + e`, e ~ N(0, sigma²), for kind "log"; for kind "ieee" the two-slope
@@ -162,6 +184,10 @@ class PathLossModelMsg(_Message, kw_only=True):
     answered to late joiners from its cache. `t_ns` is the publication time; `fitted_at_ns` when
     the fit was computed; `n_samples` readings were used with residual standard deviation
     `residual_sigma` dB. Offsets are keyed by node name (RNs receive, MNs transmit), in dB.
+
+    Values are bounded to what a radio can produce (a model outside them would wreck every
+    fuser's filter, e.g. a sigma of 1e-200 dB turns its state into NaN): 0 < n <= 10,
+    0.1 <= sigma <= 30 dB, d0 > 0, max_range > 0, |offset| <= 40 dB.
 
     `valid_from_ns` schedules the switch: the model applies to beacon rounds whose time is at or
     after it, the previous model to earlier ones. The calibration service sets it a lead after
@@ -194,12 +220,20 @@ class PathLossModelMsg(_Message, kw_only=True):
         super().__post_init__()
         _finite("A, n, sigma, d0, pt_dbm, residual_sigma",
                 (self.A, self.n, self.sigma, self.d0, self.pt_dbm, self.residual_sigma))
-        if self.sigma <= 0 or self.d0 <= 0:
-            raise MessageError(f"`sigma` ({self.sigma}) and `d0` ({self.d0}) must be > 0")
+        if not 0 < self.n <= MAX_PATH_LOSS_EXPONENT:
+            raise MessageError(f"`n` is {self.n}; a path-loss exponent is in "
+                               f"(0, {MAX_PATH_LOSS_EXPONENT:g}]")
+        _within("sigma", self.sigma, MIN_SIGMA_DB, MAX_SIGMA_DB)
+        if self.d0 <= 0:
+            raise MessageError(f"`d0` is {self.d0}; a reference distance must be > 0")
         if self.max_range is not None:
             _finite_scalar("max_range", self.max_range)
-        _finite("rx_offsets", self.rx_offsets.values())
-        _finite("tx_offsets", self.tx_offsets.values())
+            if self.max_range <= 0:
+                raise MessageError(f"`max_range` is {self.max_range}; it must be > 0")
+        for name, offsets in (("rx_offsets", self.rx_offsets), ("tx_offsets", self.tx_offsets)):
+            for node, offset in offsets.items():
+                _finite_scalar(f"{name}[{node!r}]", offset)
+                _within(f"{name}[{node!r}]", offset, -MAX_OFFSET_DB, MAX_OFFSET_DB)
         _non_negative("n_samples", self.n_samples)
         _non_negative("fitted_at_ns", self.fitted_at_ns)
         if self.valid_from_ns is not None:
@@ -307,6 +341,17 @@ class Health(_Message, kw_only=True):
 MESSAGE_TYPES: tuple[type[_Message], ...] = (
     RssBatch, AttitudeSample, CalibrationSamples, PathLossModelMsg, Estimate, GroundTruth, Health,
 )
+
+_KNOWN_SCHEMA: dict[type, int] = {}
+"""The `schema` version of each message type (and subclass) this code writes and reads."""
+
+
+def _known_schema(message_type: type) -> int:
+    known = _KNOWN_SCHEMA.get(message_type)
+    if known is None:
+        known = _KNOWN_SCHEMA[message_type] = next(
+            f.default for f in msgspec.structs.fields(message_type) if f.name == "schema")
+    return known
 
 M = TypeVar("M", bound=_Message)
 

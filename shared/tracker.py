@@ -63,6 +63,12 @@ DEFAULT_RESTART_AFTER_NS = 5_000_000_000
 gone 3-5 m anywhere, so its old velocity only misleads, and a constant-velocity prediction over
 minutes leaves a covariance so large that the first update is numerically meaningless."""
 
+MAX_FORWARD_STEP_NS = 60_000_000_000
+"""A round more than 60 s after the formation's last update is a clock outlier (a gateway stamping
+one frame far in the future) until the next round confirms the new time base: fusing it would
+move the track's time there and drop every genuine round after it as older. Longer than any
+restart gap worth bridging, far shorter than a clock error that would freeze a track."""
+
 DEFAULT_ATTITUDE_CAPACITY = 512
 """Samples kept per node: 5 s of a 100 Hz IMU, far more than a round waits for its attitude (at
 most the maximum age in message time, see EpochAssembler)."""
@@ -513,6 +519,10 @@ class TrackerCounters:
     """Epochs without a single usable reading (nothing to fuse)."""
     restarts: int = 0
     """Tracks started afresh after a silence longer than `restart_after_ns`."""
+    future_timestamp: int = 0
+    """Epochs more than `max_forward_step_ns` after the last update, not fused (see `step`)."""
+    diverged: int = 0
+    """Updates whose state or covariance came out non-finite: not reported, track restarted."""
     projected: int = 0
     """Updates whose estimate left the floor outline and was moved back onto it."""
     link_updates: int = 0
@@ -528,16 +538,28 @@ class FormationTracker:
 
     `height_delta` (M, N): node heights minus RN heights, for a 2D site with heights (slant
     ranges). After a silence longer than `restart_after_ns` the track starts afresh from the
-    epoch's readings. With an `outline`, the host estimate is kept on the floor (FloorOutline). The engine is a one-formation BatchedEngine (K = 1): formations report at their own
+    epoch's readings. With an `outline`, the host estimate is kept on the floor (FloorOutline).
+    The engine is a one-formation BatchedEngine (K = 1): formations report at their own
     times and with their own per-node offsets, which one shared measurement model cannot hold.
+
+    Two guards keep one bad input from ending a track. An epoch more than `max_forward_step_ns`
+    after the last update is not fused but held as a candidate time base: if the next epoch is
+    within that bound of it, the clock really moved (a long outage) and that epoch is fused,
+    restarting the track; otherwise the candidate was an outlier. Either way the candidate is
+    counted in `future_timestamp`. An update whose state or covariance is not finite is counted
+    in `diverged`, not reported, and the next epoch starts a fresh track.
     """
 
     def __init__(self, settings: FilterSettings, rn_positions: ArrayLike, body_offsets: ArrayLike,
                  path_loss: PathLossModel, bias: ArrayLike | None = None, *,
                  height_delta: ArrayLike | None = None, formation: str = "",
                  restart_after_ns: int = DEFAULT_RESTART_AFTER_NS,
+                 max_forward_step_ns: int = MAX_FORWARD_STEP_NS,
                  outline: FloorOutline | None = None) -> None:
         self.settings = settings
+        self.max_forward_step_ns = int(max_forward_step_ns)
+        self._candidate_t_ns: int | None = None
+        """The time of the last epoch held back as too far ahead, until the next epoch."""
         self.outline = outline
         self.restart_after_ns = int(restart_after_ns)
         self.formation = formation
@@ -594,9 +616,18 @@ class FormationTracker:
         return True
 
     def step(self, epoch: Epoch) -> TrackEstimate | None:
-        """Fuse one epoch; None when it is older than the last update or has no reading."""
+        """Fuse one epoch; None when it is older than the last update, too far ahead of it
+        (unless confirming a candidate time base), has no reading, or diverged."""
         if self.last_t_ns is not None and epoch.t_ns < self.last_t_ns:
             self.counters.dropped_old += 1
+            return None
+        candidate, self._candidate_t_ns = self._candidate_t_ns, None
+        if (self.last_t_ns is not None
+                and epoch.t_ns - self.last_t_ns > self.max_forward_step_ns
+                and (candidate is None
+                     or abs(epoch.t_ns - candidate) > self.max_forward_step_ns)):
+            self.counters.future_timestamp += 1
+            self._candidate_t_ns = epoch.t_ns
             return None
         z = np.asarray(epoch.z, dtype=np.float64).reshape(1, self.M * self.N)
         if not np.isfinite(z).any():
@@ -613,7 +644,12 @@ class FormationTracker:
             self.last_t_ns = epoch.t_ns
         else:
             self.advance(epoch.t_ns)
-        report = self.engine.update(z, offsets)
+        with np.errstate(all="ignore"):  # a diverging update is caught just below
+            report = self.engine.update(z, offsets)
+        if not (np.isfinite(self.engine.x).all() and np.isfinite(self.engine.P).all()):
+            self.counters.diverged += 1
+            self.engine = None
+            return None
         self.keep_on_floor()
         self.counters.epochs += 1
         return self.estimate(epoch, int(report.used[0]), int(report.rejected[0]),

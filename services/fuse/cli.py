@@ -77,7 +77,8 @@ MODEL_RETRY_S = 1.0  # while no model is known, ask again this often (a calibrat
 # started later publishes on its own, but a put racing the fuser's subscription can be missed)
 
 COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "attitude_stale",
-            "dropped_late", "malformed", "no_model_yet", "rounds_before_model", "models_late")
+            "dropped_late", "future_timestamp", "diverged", "malformed", "no_model_yet",
+            "rounds_before_model", "models_late")
 
 # Inbox item kinds.
 RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"

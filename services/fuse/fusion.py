@@ -19,6 +19,10 @@ reason):
 - `unknown_formation`— a batch or attitude of a formation this fuser does not run;
 - `dropped_late`     — a batch of a beacon round already closed, or a round older than the
                        formation's last update (a filter only moves forward in time);
+- `future_timestamp` — a round more than a minute after the formation's last update and not
+                       confirmed by the next round (a clock outlier, see FormationTracker);
+- `diverged`         — an update whose state came out non-finite: not published, the
+                       formation's track restarts from its next round;
 - `rounds_before_model` — a round earlier than the first model's `valid_from_ns`;
 - `duplicate_batch`, `unknown_node`, `unknown_rn`, `bad_reading` — see EpochAssembler;
 - `silent_epochs`    — a round without a single usable reading.
@@ -65,8 +69,8 @@ class FormationFusion:
     the model the schedule has in force at each round's time."""
 
     # Counters of the assembler and tracker that this class reports as drops (logged once).
-    _DROPS = ("dropped_late", "duplicate_batch", "unknown_node", "unknown_rn", "bad_reading",
-              "silent_epochs")
+    _DROPS = ("dropped_late", "future_timestamp", "diverged", "duplicate_batch", "unknown_node",
+              "unknown_rn", "bad_reading", "silent_epochs")
 
     def __init__(self, site: SiteConfig, formation: Formation, attitude: AttitudeBuffer,
                  settings: FilterSettings, models: ModelSchedule, first_model: PathLossModelMsg,
@@ -133,7 +137,9 @@ class FormationFusion:
 
     def _report(self) -> None:
         a, t = self.assembler.counters, self.tracker.counters
-        totals = {"dropped_late": a.late_batch + t.dropped_old, "duplicate_batch": a.duplicate_batch,
+        totals = {"dropped_late": a.late_batch + t.dropped_old,
+                  "future_timestamp": t.future_timestamp, "diverged": t.diverged,
+                  "duplicate_batch": a.duplicate_batch,
                   "unknown_node": a.unknown_node, "unknown_rn": a.unknown_rn,
                   "bad_reading": a.bad_reading, "silent_epochs": t.silent,
                   "partial_epochs": a.partial_epochs}

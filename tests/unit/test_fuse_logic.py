@@ -238,6 +238,28 @@ def test_a_newer_round_stamped_before_the_last_update_is_dropped():
     assert counters["dropped_late"] == 1 and counters["epochs"] == 2
 
 
+def test_a_diverged_track_is_counted_not_published_and_restarts():
+    fuser, counters = make_fuser()
+    assert round_of(fuser, 0, [4.0, 3.0])
+    # No validated model can drive the EKF to NaN any more; poison its state directly.
+    fuser.formations["cart1"].tracker.engine.x[0, 0] = np.nan
+    assert round_of(fuser, 1, [4.0, 3.0]) == []
+    assert counters["diverged"] == 1 and counters["estimates"] == 0
+    [estimate] = round_of(fuser, 2, [4.0, 3.0])
+    assert np.linalg.norm(np.array(estimate.position) - [4.0, 3.0]) < 0.5
+    assert counters["diverged"] == 1
+
+
+def test_one_round_stamped_far_in_the_future_does_not_freeze_the_formation():
+    fuser, counters = make_fuser()
+    round_of(fuser, 0, [4.0, 3.0])
+    for node in CART.nodes:
+        assert fuser.rss(beacon(node, 1, np.array([4.0, 3.0]), t_ns=T0 + 10**15), 0.0) == []
+    later = [round_of(fuser, seq, [4.0, 3.0]) for seq in range(2, 6)]
+    assert all(len(estimates) == 1 for estimates in later)
+    assert counters["future_timestamp"] == 1 and counters["dropped_late"] == 0
+
+
 def test_an_incomplete_round_is_fused_after_the_idle_timeout():
     fuser, counters = make_fuser(FuseSettings(epoch_timeout=0.25))
     assert fuser.rss(beacon("mn1a", 0, np.array([4.0, 3.0])), now=10.0) == []

@@ -114,6 +114,40 @@ def test_calibration_distance_must_be_positive():
         m.decode(m.CalibrationSamples, _raw(examples()[2], distance_m=[0.0]))
 
 
+@pytest.mark.parametrize("changes, fragment", [
+    ({"sigma": 1e-200}, "sigma"),
+    ({"sigma": 0.05}, "sigma"),
+    ({"sigma": 31.0}, "sigma"),
+    ({"n": 0.0}, "`n`"),
+    ({"n": -2.0}, "`n`"),
+    ({"n": 10.5}, "`n`"),
+    ({"d0": 0.0}, "d0"),
+    ({"max_range": 0.0}, "max_range"),
+    ({"max_range": math.inf}, "max_range"),
+    ({"rx_offsets": {"rn01": 41.0}}, "rx_offsets['rn01']"),
+    ({"tx_offsets": {"mn1a": -40.5}}, "tx_offsets['mn1a']"),
+    ({"tx_offsets": {"mn1a": math.nan}}, "tx_offsets['mn1a']"),
+])
+def test_an_unphysical_model_is_rejected(changes, fragment):
+    with pytest.raises(m.MessageError, match="malformed PathLossModelMsg") as info:
+        m.decode(m.PathLossModelMsg, _raw(examples()[3], **changes))
+    assert fragment in str(info.value)
+
+
+def test_model_bounds_are_inclusive():
+    edge = msgspec.structs.replace(examples()[3], n=10.0, sigma=0.1, rx_offsets={"rn01": 40.0})
+    assert m.decode(m.PathLossModelMsg, m.encode(edge)) == edge
+    widest = msgspec.structs.replace(edge, sigma=30.0, n=1e-3)
+    assert m.decode(m.PathLossModelMsg, m.encode(widest)) == widest
+
+
+@pytest.mark.parametrize("message", examples(), ids=lambda msg: type(msg).__name__)
+def test_a_future_schema_is_rejected_and_the_current_one_accepted(message):
+    with pytest.raises(m.MessageError, match="schema"):
+        m.decode(type(message), _raw(message, schema=message.schema + 1))
+    assert m.decode(type(message), _raw(message, schema=message.schema)) == message
+
+
 def test_model_kind_is_checked():
     with pytest.raises(m.MessageError, match="kind"):
         m.decode(m.PathLossModelMsg, _raw(examples()[3], kind="cubic"))

@@ -12,6 +12,7 @@ from cofuse.shared import ekf, pathloss
 from cofuse.shared.ekf import FilterSettings, RobustUpdate, RssMeasurementModel
 from cofuse.shared.messages import Estimate, PathLossModelMsg, RssBatch, decode, encode
 from cofuse.shared.tracker import (
+    MAX_FORWARD_STEP_NS,
     AttitudeBuffer,
     Epoch,
     EpochAssembler,
@@ -307,6 +308,66 @@ def test_a_long_silence_restarts_the_track():
     est = tracker.step(epoch(20_000, readings(np.array([6.0, 5.0]), offsets)))
     assert tracker.counters.restarts == 1
     assert np.linalg.norm(est.position - [6.0, 5.0]) < 2.0 and abs(est.velocity).max() < 1.0
+
+
+def test_one_epoch_stamped_far_ahead_does_not_freeze_the_track():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    z = readings(np.array([4.0, 3.0]), offsets)
+    tracker.step(epoch(0, z))
+    assert tracker.step(epoch(10**18, z)) is None          # a gateway clock outlier
+    later = [tracker.step(epoch(k * 100_000_000, z)) for k in range(1, 6)]
+    assert all(e is not None for e in later) and tracker.last_t_ns == 500_000_000
+    assert (tracker.counters.future_timestamp, tracker.counters.dropped_old,
+            tracker.counters.restarts, tracker.counters.epochs) == (1, 0, 0, 6)
+
+
+def test_two_outliers_in_a_row_far_apart_are_both_dropped():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    z = readings(np.array([4.0, 3.0]), offsets)
+    tracker.step(epoch(0, z))
+    assert tracker.step(epoch(10**18, z)) is None
+    assert tracker.step(epoch(2 * 10**18, z)) is None       # not within the bound of the first
+    assert tracker.step(epoch(100_000_000, z)) is not None
+    assert tracker.counters.future_timestamp == 2 and tracker.last_t_ns == 100_000_000
+
+
+def test_a_real_jump_after_a_long_outage_is_confirmed_by_the_next_epoch_and_restarts():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    tracker.step(epoch(0, readings(np.array([1.0, 1.0]), offsets)))
+    back = MAX_FORWARD_STEP_NS + 3_600_000_000_000           # an hour later
+    z = readings(np.array([6.0, 5.0]), offsets)
+    assert tracker.step(epoch(back, z)) is None              # held as a candidate time base
+    est = tracker.step(epoch(back + 100_000_000, z))
+    assert est is not None and est.t_ns == back + 100_000_000
+    assert np.linalg.norm(est.position - [6.0, 5.0]) < 2.0
+    assert (tracker.counters.future_timestamp, tracker.counters.restarts) == (1, 1)
+    assert tracker.step(epoch(back + 200_000_000, z)) is not None
+
+
+def test_a_jump_within_the_bound_is_fused_at_once():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    z = readings(np.array([4.0, 3.0]), offsets)
+    tracker.step(epoch(0, z))
+    assert tracker.step(epoch(MAX_FORWARD_STEP_NS, z)) is not None
+    assert (tracker.counters.future_timestamp, tracker.counters.restarts) == (0, 1)
+
+
+def test_a_diverging_update_is_not_reported_and_the_track_restarts():
+    offsets = np.zeros((1, 2))
+    z = readings(np.array([4.0, 3.0]), offsets)
+    # Unvalidated on purpose: a PathLossModelMsg can no longer carry such a sigma.
+    tracker = FormationTracker(settings(), RN, offsets,
+                               pathloss.LogDistance(A=-40.0, n=2.0, sigma=1e-200))
+    assert tracker.step(epoch(0, z)) is None
+    assert tracker.counters.diverged == 1 and not tracker.started
+    tracker.set_path_loss(MODEL)
+    est = tracker.step(epoch(100_000_000, z))
+    assert est is not None and np.linalg.norm(est.position - [4.0, 3.0]) < 0.5
+    assert np.isfinite(est.covariance).all() and tracker.counters.epochs == 1
 
 
 def test_a_new_model_applies_from_the_next_update_and_keeps_the_track():
