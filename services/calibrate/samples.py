@@ -41,7 +41,7 @@ from typing import Literal
 import numpy as np
 
 from cofuse.shared.config import SiteConfig
-from cofuse.shared.messages import CalibrationSamples, PathLossModelMsg, RssBatch
+from cofuse.shared.messages import CalibrationSamples, MessageError, PathLossModelMsg, RssBatch
 from cofuse.shared.pathloss import fit_log_distance
 from cofuse.shared.service import Counters
 
@@ -162,10 +162,13 @@ class SampleStore:
                            "fall with distance in these readings")
         rx_offsets = ({self.names[j]: float(offsets[j]) for j in receivers}
                       if settings.offsets == "rx" else {})
-        return PathLossModelMsg(
-            t_ns=t_ns, kind="log", A=model.A, n=model.n, sigma=model.sigma, d0=model.d0,
-            max_range=settings.max_range, rx_offsets=rx_offsets, n_samples=result.n_samples,
-            residual_sigma=result.residual_sigma, fitted_at_ns=t_ns)
+        try:
+            return PathLossModelMsg(
+                t_ns=t_ns, kind="log", A=model.A, n=model.n, sigma=model.sigma, d0=model.d0,
+                max_range=settings.max_range, rx_offsets=rx_offsets, n_samples=result.n_samples,
+                residual_sigma=result.residual_sigma, fitted_at_ns=t_ns)
+        except MessageError as exc:  # a fit no fuser would accept (e.g. σ below 0.1 dB)
+            raise FitError(f"the fit is not a usable model: {exc}") from None
 
     def _readings(self, max_range: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(distance, rss, receiver index) of every reading held, up to max_range metres."""

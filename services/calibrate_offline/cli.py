@@ -163,15 +163,20 @@ def main(config: CalibrateConfig) -> int:
                   f"(these span {span:.2f}) and an exponent within {LINK_EXPONENT}")
 
     stamp = int(max(s.t_ns.max(), samples.links.t_ns.max(initial=0)))
-    model = ModelFile(
-        t_ns=stamp, kind="log", A=m.A, n=m.n, sigma=m.sigma, d0=m.d0,
-        max_range=config.max_range,
-        rx_offsets=({} if fit.rx_offsets is None else
-                    {name: float(v) for name, v in zip(site.rn_names, fit.rx_offsets)}),
-        tx_offsets=({} if fit.tx_offsets is None else
-                    {name: float(v) for name, v in zip(site.mn_names, fit.tx_offsets)}),
-        n_samples=fit.n_samples, residual_sigma=fit.residual_sigma, fitted_at_ns=stamp,
-        mn_link=link)
+    try:
+        model = ModelFile(
+            t_ns=stamp, kind="log", A=m.A, n=m.n, sigma=m.sigma, d0=m.d0,
+            max_range=config.max_range,
+            rx_offsets=({} if fit.rx_offsets is None else
+                        {name: float(v) for name, v in zip(site.rn_names, fit.rx_offsets)}),
+            tx_offsets=({} if fit.tx_offsets is None else
+                        {name: float(v) for name, v in zip(site.mn_names, fit.tx_offsets)}),
+            n_samples=fit.n_samples, residual_sigma=fit.residual_sigma, fitted_at_ns=stamp,
+            mn_link=link)
+    except ValueError as exc:  # a fit that no fuser would accept (e.g. n <= 0)
+        print(f"cofuse calibrate-offline: {config.recording}: the fit is not a usable model: "
+              f"{exc}", file=sys.stderr)
+        return EXIT_INPUT
     config.out.parent.mkdir(parents=True, exist_ok=True)
     config.out.write_text(format_model(model) + "\n", encoding="utf-8")
     print(f"wrote {config.out}")

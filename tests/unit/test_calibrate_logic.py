@@ -132,6 +132,17 @@ def test_rss_rising_with_distance_is_not_a_model():
         samples.fit(FitSettings(), t_ns=1)
 
 
+def test_a_fit_no_fuser_would_accept_is_a_fit_error_not_a_crash():
+    # Noise-free readings give σ ≈ 0, below the model message's 0.1 dB floor: the service must
+    # keep its previous model rather than die on the message's validation.
+    samples, _ = store()
+    exact = LogDistance(A=-40.0, n=2.0, sigma=1e-9)
+    for report in reports(np.random.default_rng(6), 5, truth=exact, gains={}):
+        samples.add_calibration(report)
+    with pytest.raises(FitError, match="not a usable model"):
+        samples.fit(FitSettings(offsets="none"), t_ns=1)
+
+
 def model(**fields) -> PathLossModelMsg:
     values = dict(t_ns=5, kind="log", A=-41.5, n=2.1, sigma=2.5, n_samples=700,
                   residual_sigma=2.5, fitted_at_ns=4, rx_offsets={"rn01": 0.25})

@@ -19,14 +19,6 @@ KOLAKOWSKI = FIXTURES / "kolakowski2021"
 YU = FIXTURES / "yu2022"
 
 
-def _data_copy(name: str) -> Path | None:
-    """The full data set beside the checkout (../shared/data), when present."""
-    for root in (Path(__file__).resolve().parents[3] / "shared" / "data",
-                 Path("/work/shared/data")):
-        if (root / name).is_dir():
-            return root / name
-    return None
-
 
 def test_kolakowski_gives_a_calibration_and_a_robot_recording(tmp_path, capsys):
     assert cli.main(["import", "kolakowski", str(KOLAKOWSKI), str(tmp_path)]) == 0
@@ -114,11 +106,9 @@ def test_yu_refuses_an_unknown_layout(tmp_path):
         import_yu(tmp_path, tmp_path / "out")
 
 
-def test_whole_data_sets_import_with_the_documented_counts(tmp_path):
-    kolakowski = _data_copy("kolakowski2021_ble_robot_CCBY4")
-    yu = _data_copy("yu2022_wifi_rtt_rss_imu_2phones_MIT")
-    if kolakowski is None or yu is None:
-        pytest.skip("the full data sets are not beside this checkout")
+def test_whole_data_sets_import_with_the_documented_counts(tmp_path, full_dataset):
+    kolakowski = full_dataset("kolakowski2021_ble_robot_CCBY4")
+    yu = full_dataset("yu2022_wifi_rtt_rss_imu_2phones_MIT")
     calibration, robot = import_kolakowski(kolakowski, tmp_path / "k")
     assert (calibration.epochs, calibration.readings, calibration.missing) == (4104, 22277, 2347)
     assert (robot.epochs, robot.readings, robot.missing) == (719, 4314, 0)

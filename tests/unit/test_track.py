@@ -125,18 +125,10 @@ def test_yu_phones_track_with_and_without_their_link(tmp_path, capsys):
     assert "phone-to-phone links" in capsys.readouterr().out
 
 
-def _data_copy(name: str) -> Path | None:
-    for root in (Path(__file__).resolve().parents[3] / "shared" / "data",
-                 Path("/work/shared/data")):
-        if (root / name).is_dir():
-            return root / name
-    return None
 
-
-def test_the_whole_kolakowski_run_tracks_in_under_2_s_of_cpu_and_beats_the_baselines(tmp_path):
-    data = _data_copy("kolakowski2021_ble_robot_CCBY4")
-    if data is None:
-        pytest.skip("the full Kolakowski data set is not beside this checkout")
+def test_the_whole_kolakowski_run_tracks_in_under_2_s_of_cpu_and_beats_the_baselines(
+        tmp_path, full_dataset):
+    data = full_dataset("kolakowski2021_ble_robot_CCBY4")
     import_kolakowski(data, tmp_path)
     assert cli.main(["calibrate-offline", str(tmp_path / "calibration"), "--out",
                      str(tmp_path / "model.json")]) == 0

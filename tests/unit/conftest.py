@@ -1,0 +1,31 @@
+"""Fixtures shared by the unit tests."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+# The team's copy of the public data sets sits beside the checkout (../shared/data), on every
+# developer machine and in CI; a checkout elsewhere has only the small fixtures.
+DATA_ROOT = Path(__file__).resolve().parents[3] / "shared" / "data"
+
+
+@pytest.fixture
+def full_dataset() -> Callable[[str], Path]:
+    """The path of a whole data set by folder name. Without it the test is skipped, except in
+    CI (CI=true), where the data is always laid beside the clone: there its absence fails, so the
+    real-data acceptance checks can never be skipped unnoticed."""
+
+    def find(name: str) -> Path:
+        path = DATA_ROOT / name
+        if not path.is_dir():
+            message = f"the full data set {name} is not at {path}"
+            if os.environ.get("CI"):
+                pytest.fail(message)
+            pytest.skip(message)
+        return path
+
+    return find
