@@ -88,32 +88,52 @@ class _Message(msgspec.Struct, kw_only=True):
 
 
 class RssBatch(_Message, kw_only=True):
-    """One beacon of one mobile node, as heard by the reference nodes (and by its buddy MNs).
+    """Readings of one mobile node's beacons by the reference nodes (and by its buddy MNs).
 
-    Published by `cofuse ingest` on `cofuse/{site}/rss/{formation}/{gateway}` once per MT
-    AF_INCOMING_MSG with ClusterId 0xFC01 (SPEC §3), i.e. once per beacon per MN. `t_ns` is when
-    the gateway received the frame. Readings are columns: `rn[k]` heard the beacon at
-    `rss_dbm[k]`; this MN heard the beacon of `peer[k]` (another MN of the same formation) at
-    `peer_rss_dbm[k]`. Readings outside the physical range (>= 0 or < -120 dBm) never appear.
+    Two shapes share this message (schema 2):
+
+    - a **coordinator round**: `cofuse ingest` publishes one per MT AF_INCOMING_MSG with
+      ClusterId 0xFC01 (SPEC §3), i.e. once per beacon per MN, with the MN's `beacon_seq`; every
+      reading was taken at `t_ns` (when the gateway received the frame);
+    - **independent readings**: receivers that report on their own clocks (BLE scanners such as
+      ESPresense nodes, a phone scanning access points) have no round: `beacon_seq` is absent
+      (None), and each reading `rn[k]` was taken at `rss_t_ns[k]` (or at `t_ns` when
+      `rss_t_ns` is empty). One reading per message is valid; so is a partial batch of several
+      receivers' readings forwarded together. `t_ns` is then the latest reading's time.
+
+    Published on `cofuse/{site}/rss/{formation}/{gateway}`. Readings are columns: `rn[k]` heard
+    the beacon at `rss_dbm[k]`; this MN heard the beacon of `peer[k]` (another MN of the same
+    formation) at `peer_rss_dbm[k]`. Readings outside the physical range (>= 0 or < -120 dBm)
+    never appear. How the fuser groups readings into epochs: shared/tracking/rounds.py.
     """
 
-    schema: int = 1
+    schema: int = 2
     gateway: str
     formation: str
     node: str
-    beacon_seq: int
+    beacon_seq: int | None = None
     rn: list[str]
     rss_dbm: list[float]
+    rss_t_ns: list[int] = []
     peer: list[str] = []
     peer_rss_dbm: list[float] = []
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _non_negative("beacon_seq", self.beacon_seq)
+        if self.beacon_seq is not None:
+            _non_negative("beacon_seq", self.beacon_seq)
         _same_length(rn=self.rn, rss_dbm=self.rss_dbm)
+        if self.rss_t_ns:
+            _same_length(rn=self.rn, rss_t_ns=self.rss_t_ns)
+            for i, t in enumerate(self.rss_t_ns):
+                _non_negative(f"rss_t_ns[{i}]", t)
         _same_length(peer=self.peer, peer_rss_dbm=self.peer_rss_dbm)
         _finite("rss_dbm", self.rss_dbm)
         _finite("peer_rss_dbm", self.peer_rss_dbm)
+
+    def reading_times(self) -> list[int]:
+        """When each anchor reading `rn[k]` was taken."""
+        return self.rss_t_ns or [self.t_ns] * len(self.rn)
 
 
 class AttitudeSample(_Message, kw_only=True):
