@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from cofuse.shared.pathloss import PathLossModel
-from cofuse.shared.tracker import FloorOutline
+from cofuse.shared.geometry import FloorOutline
 
 DEFAULT_MARGIN_M = 2.0
 

@@ -11,6 +11,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
+Array = NDArray[np.float64]
+
 
 def rotation_matrices(attitude: ArrayLike) -> NDArray[np.float64]:
     """(..., 3) [roll, pitch, yaw] in radians → (..., 3, 3) body-to-world rotations."""
@@ -44,3 +46,50 @@ def node_positions(host: ArrayLike, offsets_world: ArrayLike) -> NDArray[np.floa
     host = np.asarray(host, dtype=np.float64)
     offsets_world = np.asarray(offsets_world, dtype=np.float64)
     return host[..., None, :] + offsets_world
+
+
+class FloorOutline:
+    """The polygon of the floor where carriers can be (x, y), and the projection onto it.
+
+    RSS readings that are all weaker than the model expects (a body or a wall in the way) pull
+    an estimate away from every anchor, out of the building, where nothing stops it. Knowing the
+    floor, the tracker moves such an estimate to the nearest point of the outline ("estimate
+    projection", D. Simon, IET Control Theory Appl. 4(8), 2010, with the identity weighting) and
+    removes the outward part of its velocity. The covariance is left as it is: the projection
+    corrects the mean, and the next readings are still weighted with the filter's uncertainty.
+    """
+
+    def __init__(self, vertices: ArrayLike) -> None:
+        v = np.array(vertices, dtype=np.float64)
+        if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < 3 or not np.all(np.isfinite(v)):
+            raise ValueError(f"an outline needs (V >= 3, 2) finite vertices, got {v.shape}")
+        if np.array_equal(v[0], v[-1]):
+            v = v[:-1]
+        self.vertices = v
+        self._a = v
+        self._b = np.roll(v, -1, axis=0)
+        self._ab = self._b - self._a
+        self._ab2 = np.maximum(np.sum(self._ab ** 2, axis=1), 1e-300)
+
+    def contains(self, p: Array) -> bool:
+        """Even-odd rule; a point on the boundary may count either way."""
+        a, b = self._a, self._b
+        crosses = (a[:, 1] > p[1]) != (b[:, 1] > p[1])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = a[:, 0] + (p[1] - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+        return bool(np.count_nonzero(crosses & (p[0] < x)) % 2)
+
+    def project(self, p: Array) -> tuple[Array, Array | None]:
+        """(p, None) when p is inside; else (nearest point of the outline, unit outward normal
+        p − nearest, normalised)."""
+        p = np.asarray(p, dtype=np.float64)
+        if self.contains(p):
+            return p, None
+        t = np.clip(np.sum((p - self._a) * self._ab, axis=1) / self._ab2, 0.0, 1.0)
+        nearest = self._a + t[:, None] * self._ab
+        k = int(np.argmin(np.sum((nearest - p) ** 2, axis=1)))
+        outward = p - nearest[k]
+        return nearest[k], outward / max(float(np.linalg.norm(outward)), 1e-300)
+
+    def bounds(self) -> tuple[Array, Array]:
+        return self.vertices.min(axis=0), self.vertices.max(axis=0)

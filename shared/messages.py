@@ -270,7 +270,11 @@ class Estimate(_Message, kw_only=True):
     `node_position[k]`. `readings_used`/`readings_rejected` count the RSS readings of this update
     (rejected = dropped by the robust update's gate). `attitude_age_ns` is how old the attitude
     used was at `t_ns` (-1 when none was available); `attitude_stale` is true when it exceeded the
-    fuser's maximum age and the last good attitude (or none) was used instead.
+    fuser's maximum age and the last good attitude (or none) was used instead. `track_start` is
+    set on the first estimate of a track and says why it (re)started: "first", "silence" (no
+    readings for longer than the restart gap), "diverged" (a numerically failed update),
+    "inconsistent" (innovations beyond the χ² bound for seconds: the track re-initialised from a
+    fresh fix), "resumed" (continued from an earlier estimate); "" on every other estimate.
     """
 
     schema: int = 1
@@ -285,6 +289,7 @@ class Estimate(_Message, kw_only=True):
     readings_rejected: int
     attitude_age_ns: int = -1
     attitude_stale: bool = False
+    track_start: Literal["", "first", "silence", "diverged", "inconsistent", "resumed"] = ""
 
     def __post_init__(self) -> None:
         super().__post_init__()

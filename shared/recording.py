@@ -46,6 +46,9 @@ TRUTH_FILE = "truth.csv"
 MODEL_FILE = "model.json"
 MODEL_UPDATES_FILE = "model-updates.jsonl"
 
+NO_SEQ = -1
+"""RssTable.beacon_seq of a row whose beacon_seq cell is empty."""
+
 # SPEC §3: an RSS of 0 dBm or above, or below -120 dBm, is not a reading.
 RSS_MIN_DBM = -120.0
 RSS_MAX_DBM = 0.0
@@ -419,7 +422,7 @@ def load_model(path: str | Path) -> ModelFile:
 class RssTable:
     """rss.csv as columns, in file (= time) order. `receiver`/`transmitter` index
     `Site.node_names` (RNs first, then MNs); `beacon_seq` is None when the file has no such
-    column. `line` is each row's line number in the file, for messages about a row."""
+    column, and -1 in the rows whose cell is empty (a reading that belongs to no round). `line` is each row's line number in the file, for messages about a row."""
 
     t_ns: np.ndarray
     receiver: np.ndarray
@@ -602,7 +605,8 @@ def _read_rss(path: Path, site: Site) -> RssTable:
         rss.append(value)
         lines.append(table.line)
         if has_seq:
-            seq.append(table.integer(row, "beacon_seq"))
+            empty = not row[table.columns["beacon_seq"]].strip()
+            seq.append(NO_SEQ if empty else table.integer(row, "beacon_seq"))
     return RssTable(np.array(t_ns, dtype=np.int64), np.array(receiver, dtype=np.int64),
                     np.array(transmitter, dtype=np.int64), np.array(rss, dtype=float),
                     np.array(seq, dtype=np.int64) if has_seq else None,
@@ -711,48 +715,61 @@ def load_recording(path: str | Path) -> Recording:
 # Reading a recording as the messages a live pipeline carries
 
 
-def rss_batches(recording: Recording, gateway: str = "recording") -> Iterator[RssBatch]:
-    """The anchor readings of rss.csv as the RssBatch messages `cofuse ingest` would publish:
-    one batch per mobile node per instant (same t_ns, same beacon_seq), in time order.
+def synchronous(recording: Recording) -> bool:
+    """Whether the anchor readings of a recording without beacon_seq come in instants: at least
+    half of them share their time and mobile node with another anchor's reading (a
+    coordinator's round, a phone's scan), rather than arriving one at a time (independent
+    scanners, whose clocks never agree to the nanosecond)."""
+    site = recording.site
+    table = recording.rss
+    n_rn = len(site.reference_nodes)
+    anchor = (table.receiver < n_rn) != (table.transmitter < n_rn)
+    if not anchor.any():
+        return True
+    node = np.where(table.receiver >= n_rn, table.receiver, table.transmitter)[anchor]
+    _, sizes = np.unique(np.stack([table.t_ns[anchor], node]), axis=1, return_counts=True)
+    return int(np.sum(sizes[sizes >= 2])) * 2 >= int(anchor.sum())
+
+
+def rss_batches(recording: Recording, gateway: str = "recording",
+                grouping: Literal["auto", "sequence", "window"] = "auto") -> list[RssBatch]:
+    """The anchor readings of rss.csv as the RssBatch messages a live gateway would publish, in
+    time order.
+
+    - With a beacon_seq column (and `grouping` auto or sequence), each mobile node's readings of
+      one round form one batch (`beacon_seq` set, `rss_t_ns` each reading's time, `t_ns` the
+      latest), however many readings of a link the round holds; rows whose beacon_seq is empty
+      are readings of no round (as below).
+    - Without one, a recording whose readings come in instants (`synchronous`, or `grouping`
+      sequence) gives one batch per mobile node per instant, its round counted as the live
+      coordinator does: a new round starts when a node reports a second time.
+    - Otherwise (or `grouping` window), readings taken one at a time: one batch per mobile node
+      per instant with no `beacon_seq`, which the tracker groups into windows of time.
 
     A reading between a mobile node and a reference node is a reading of that link whichever
     way the radio measured it (a phone hearing an access point, or an anchor hearing a tag): the
     path-loss model of a link does not depend on its direction. Readings between two mobile
-    nodes of the same formation become the batch's `peer` columns. Without a beacon_seq column,
-    a formation's beacon round is counted as the live coordinator does: a new round starts when
-    a node reports a second time (see `synthesised_rounds`)."""
-    site = recording.site
+    nodes of the same formation become the batch's `peer` columns."""
     table = recording.rss
+    if grouping == "window":
+        rounds = "none"
+    elif table.beacon_seq is not None:
+        rounds = "recorded"
+    elif grouping == "sequence" or synchronous(recording):
+        rounds = "counted"
+    else:
+        rounds = "none"
+    site = recording.site
     n_rn = len(site.reference_nodes)
     names = site.node_names
     formation_of = site.formation_of_node
-    rounds: dict[str, _RoundCounter] = {}
-    current: dict[tuple[int, str, int | None], _PendingBatch] = {}
-    order: list[tuple[int, str, int | None]] = []
-    last_t = None
-
-    def flush() -> Iterator[RssBatch]:
-        for key in order:
-            pending = current[key]
-            formation = formation_of[pending.node].name
-            if table.beacon_seq is None:
-                seq = rounds.setdefault(formation, _RoundCounter()).next(pending.node)
-            else:
-                seq = key[2]
-            yield RssBatch(t_ns=key[0], gateway=gateway, formation=formation,
-                           node=pending.node, beacon_seq=seq, rn=pending.rn,
-                           rss_dbm=pending.rss, peer=pending.peer,
-                           peer_rss_dbm=pending.peer_rss)
-        current.clear()
-        order.clear()
-
+    counters: dict[str, _RoundCounter] = {}
+    current: dict[str, tuple[int, int]] = {}
+    """node -> (its seq, the key of its round in `pending`)."""
+    pending: dict[tuple, _PendingBatch] = {}
     for k in range(len(table)):
         t = int(table.t_ns[k])
-        if last_t is not None and t != last_t:
-            yield from flush()
-        last_t = t
         rx, tx = int(table.receiver[k]), int(table.transmitter[k])
-        seq = None if table.beacon_seq is None else int(table.beacon_seq[k])
         if rx < n_rn and tx < n_rn:
             continue  # RN-RN: calibration data only
         if rx >= n_rn and tx >= n_rn:
@@ -761,25 +778,51 @@ def rss_batches(recording: Recording, gateway: str = "recording") -> Iterator[Rs
             node, peer = names[tx], names[rx]
         else:
             node, peer = (names[tx], None) if tx >= n_rn else (names[rx], None)
-        key = (t, node, seq)
-        if key not in current:
-            current[key] = _PendingBatch(node)
-            order.append(key)
-        pending = current[key]
-        if peer is None:
-            pending.rn.append(names[rx] if rx < n_rn else names[tx])
-            pending.rss.append(float(table.rss_dbm[k]))
+        # One batch per node per round (recorded) or per node per instant (otherwise). A node's
+        # rounds follow each other in time, so a change of its seq starts its next round (the
+        # same seq again after a wrap or a reboot is another round).
+        seq = int(table.beacon_seq[k]) if rounds == "recorded" else NO_SEQ
+        if seq != NO_SEQ:
+            if current.get(node, (None,))[0] != seq:
+                current[node] = (seq, len(pending))
+            key = current[node]
         else:
-            pending.peer.append(peer)
-            pending.peer_rss.append(float(table.rss_dbm[k]))
-    yield from flush()
+            key = (t, node, NO_SEQ)
+        batch = pending.get(key)
+        if batch is None:
+            batch = pending[key] = _PendingBatch(node, t)
+        batch.t_ns = max(batch.t_ns, t)
+        if peer is None:
+            batch.rn.append(names[rx] if rx < n_rn else names[tx])
+            batch.rss.append(float(table.rss_dbm[k]))
+            batch.rn_t.append(t)
+        else:
+            batch.peer.append(peer)
+            batch.peer_rss.append(float(table.rss_dbm[k]))
+    out = []
+    # Instants in time order; a round when its last reading was taken (stable: file order).
+    for key, batch in sorted(pending.items(), key=lambda item: item[1].t_ns):
+        formation = formation_of[batch.node].name
+        if rounds == "recorded" and key[-1] != NO_SEQ:
+            seq, times = key[0], batch.rn_t
+        elif rounds == "counted":
+            seq, times = counters.setdefault(formation, _RoundCounter()).next(batch.node), []
+        else:
+            seq, times = None, []
+        out.append(RssBatch(t_ns=batch.t_ns, gateway=gateway, formation=formation,
+                            node=batch.node, beacon_seq=seq, rn=batch.rn, rss_dbm=batch.rss,
+                            rss_t_ns=times if any(t != batch.t_ns for t in times) else [],
+                            peer=batch.peer, peer_rss_dbm=batch.peer_rss))
+    return out
 
 
 class _PendingBatch:
-    def __init__(self, node: str) -> None:
+    def __init__(self, node: str, t_ns: int) -> None:
         self.node = node
+        self.t_ns = t_ns
         self.rn: list[str] = []
         self.rss: list[float] = []
+        self.rn_t: list[int] = []
         self.peer: list[str] = []
         self.peer_rss: list[float] = []
 
@@ -949,16 +992,18 @@ class RecordingWriter:
         cells = [_cell_name(receiver, self._nodes, "a node"),
                  _cell_name(transmitter, self._nodes, "a node"), _cell_float(rss_dbm)]
         if self.beacon_seq:
-            if beacon_seq is None or beacon_seq < 0:
-                raise ValueError("this recording has a beacon_seq column: give beacon_seq >= 0")
-            cells.append(str(int(beacon_seq)))
+            if beacon_seq is not None and beacon_seq < 0:
+                raise ValueError(f"beacon_seq is {beacon_seq}: give beacon_seq >= 0, or None for "
+                                 "a reading that belongs to no round")
+            cells.append("" if beacon_seq is None else str(int(beacon_seq)))
         self._rss.add(t_ns, cells)
 
     def write_rss_batch(self, batch: RssBatch) -> None:
-        """One beacon of `batch.node` as heard by RNs (receiver = RN) and by its peers."""
+        """The readings of `batch.node` by RNs (receiver = RN, each at its own time) and by its
+        peers."""
         seq = batch.beacon_seq if self.beacon_seq else None
-        for rn, rss in zip(batch.rn, batch.rss_dbm, strict=True):
-            self.write_rss(batch.t_ns, rn, batch.node, rss, seq)
+        for rn, rss, t_ns in zip(batch.rn, batch.rss_dbm, batch.reading_times(), strict=True):
+            self.write_rss(t_ns, rn, batch.node, rss, seq)
         for peer, rss in zip(batch.peer, batch.peer_rss_dbm, strict=True):
             self.write_rss(batch.t_ns, peer, batch.node, rss, seq)
 

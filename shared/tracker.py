@@ -32,6 +32,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
+import msgspec
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2
@@ -42,17 +43,32 @@ from cofuse.shared.ekf import (
     FilterSettings,
     RobustUpdate,
     RssMeasurementModel,
-    initial_state,
     position_slice,
     velocity_slice,
 )
+from cofuse.shared.tracking.settings import TrackingSettings
+from cofuse.shared.tracking.start import (
+    DEFAULT_CONSISTENCY_PROBABILITY,
+    DEFAULT_CONSISTENCY_WINDOW_NS,
+    DEFAULT_START_WINDOW_NS,
+    MIN_ANCHORS,
+    ConsistencyMonitor,
+    StartPool,
+    fix,
+)
+from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.messages import Estimate, PathLossModelMsg
 from cofuse.shared.pathloss import D_MIN, PathLossModel
+from cofuse.shared.tracking.rounds import (
+    GroupingSettings,
+    Round,
+    RoundCounters,
+    SequenceRounds,
+    WindowRounds,
+    choose_grouping,
+)
 
 Array = NDArray[np.float64]
-
-SEQ_MODULUS = 1 << 16
-"""Beacon sequence numbers are u16 on the coordinator's wire (SPEC §3) and wrap."""
 
 DEFAULT_ATTITUDE_MAX_AGE_NS = 500_000_000
 """An attitude sample further than 0.5 s from an epoch is stale: a walker turns about 45° in
@@ -74,33 +90,43 @@ DEFAULT_ATTITUDE_CAPACITY = 512
 most the maximum age in message time, see EpochAssembler)."""
 
 
-def seq_newer(a: int, b: int) -> bool:
-    """True when sequence number `a` comes after `b` (serial-number arithmetic modulo 2^16)."""
-    return 0 < (a - b) % SEQ_MODULUS < SEQ_MODULUS // 2
-
-
 @dataclass(frozen=True)
 class Epoch:
-    """One beacon round of one formation: every node's readings of every RN.
+    """One formation's readings for one update: a coordinator round or a window of readings
+    (shared/tracking/rounds.py), with the attitude at its time.
 
-    `z` (M, N) dBm, NaN = not heard. `attitude` (M, 3) roll/pitch/yaw in radians per node, row 0
-    being the carrier's attitude used for the geometry (see `EpochAssembler`), or None when the
-    formation never had one. `attitude_stale` is True when no sample was within the maximum age
-    (the last known or zero attitude was used, or none exists); `attitude_age_ns` is |t − t_sample|
-    of the carrier attitude, -1 when none.
+    `z` (M, N) dBm, the mean of `count` (M, N) readings per link, NaN = not heard. `beacon_seq`
+    is the coordinator's counter, None for a window. `attitude` (M, 3) roll/pitch/yaw in radians
+    per node, row 0 being the carrier's attitude used for the geometry (see `EpochAssembler`), or
+    None when the formation never had one. `attitude_stale` is True when no sample was within the
+    maximum age (the last known or zero attitude was used, or none exists); `attitude_age_ns` is
+    |t − t_sample| of the carrier attitude, -1 when none.
     """
 
     formation: str
     t_ns: int
-    beacon_seq: int
+    beacon_seq: int | None
     z: Array
     attitude: Array | None
     attitude_stale: bool
     attitude_age_ns: int
+    count: NDArray[np.int64] | None = None
 
     @property
     def carrier_attitude(self) -> Array:
         return np.zeros(3) if self.attitude is None else self.attitude[0]
+
+    @property
+    def readings(self) -> int:
+        """Readings this epoch combines."""
+        if self.count is None:
+            return int(np.count_nonzero(np.isfinite(self.z)))
+        return int(self.count.sum())
+
+    @property
+    def anchors(self) -> int:
+        """Distinct reference nodes heard by any node of the formation."""
+        return int(np.count_nonzero(np.isfinite(self.z).any(axis=0)))
 
 
 class AttitudeBuffer:
@@ -169,32 +195,33 @@ class BeaconBatch(Protocol):
     t_ns: int
     formation: str
     node: str
-    beacon_seq: int
+    beacon_seq: int | None
     rn: list[str]
     rss_dbm: list[float]
+
+    def reading_times(self) -> list[int]: ...
 
 
 @dataclass
 class AssemblerCounters:
-    """Inputs the assembler dropped, by reason."""
+    """Inputs the assembler dropped or merged, by reason (readings unless said otherwise)."""
 
     unknown_node: int = 0
+    """Batches of a node that is not in the formation."""
     unknown_rn: int = 0
     bad_reading: int = 0
-    duplicate_batch: int = 0
-    late_batch: int = 0
-    partial_epochs: int = 0
+    """Readings outside [-120, 0) dBm."""
+    no_beacon_seq: int = 0
+    """Readings without a beacon_seq under `--grouping sequence`."""
+    grouping_switched: int = 0
+    """Formations that saw a batch without a beacon_seq after rounds and moved to windows."""
 
 
 class EpochAssembler:
-    """Groups the per-node RSS batches of one formation's beacon rounds into Epochs.
-
-    A round is the batches with one `beacon_seq`. It closes as soon as every node reported, or —
-    incomplete, missing nodes all NaN — when a batch of a newer round arrives, or on `close()`
-    (the live fuser closes an idle round after a timeout) or `flush()`. Batches of a round
-    already closed or older are late and dropped; a second batch of a node within one round is
-    dropped. The epoch's time t is the latest batch time of its round (when its last reading was
-    taken).
+    """Groups one formation's readings into Epochs with the policy of shared/tracking/rounds.py
+    (rounds by `beacon_seq`, else windows of message time; `grouping` chooses, "auto" from the
+    first batch: with a `beacon_seq`, rounds; without, windows — and a formation fed rounds that
+    then gets a batch without one moves to windows for good, counted in `grouping_switched`).
 
     A closed round waits for its attitude before it is released as an Epoch: until every node
     of the formation that has an IMU (has ever delivered a sample) has delivered one at or after
@@ -221,21 +248,21 @@ class EpochAssembler:
     """
 
     def __init__(self, formation: str, nodes: Sequence[str], rn_names: Sequence[str],
-                 attitude: AttitudeBuffer | None = None) -> None:
+                 attitude: AttitudeBuffer | None = None,
+                 grouping: GroupingSettings = GroupingSettings()) -> None:
         self.formation = formation
         self.nodes = tuple(nodes)
         self.rn_names = tuple(rn_names)
         self._node_index = {name: i for i, name in enumerate(self.nodes)}
         self._rn_index = {name: j for j, name in enumerate(self.rn_names)}
         self.attitude = attitude
+        self.grouping = grouping
         self.counters = AssemblerCounters()
-        self._seq: int | None = None
-        self._closed_seq: int | None = None
-        self._t_ns = 0
-        self._z = np.full((len(self.nodes), len(self.rn_names)), np.nan)
-        self._reported: set[int] = set()
-        self._held: deque[tuple[int, int, Array]] = deque()
-        """Closed rounds waiting for their attitude: (t_ns, beacon_seq, z), oldest first."""
+        self.policy: SequenceRounds | WindowRounds | None = None
+        self._retired = RoundCounters()
+        """Counters of a sequence policy the formation moved away from."""
+        self._held: deque[Round] = deque()
+        """Closed rounds waiting for their attitude, oldest first."""
         self._last_carrier: Array | None = None
 
     @property
@@ -243,77 +270,100 @@ class EpochAssembler:
         """Closed rounds waiting for their attitude."""
         return len(self._held)
 
+    @property
+    def round_counters(self) -> RoundCounters:
+        """What the grouping did, over the assembler's life."""
+        current = self.policy.counters if self.policy is not None else RoundCounters()
+        return RoundCounters(**{name: getattr(current, name) + getattr(self._retired, name)
+                                for name in RoundCounters.__dataclass_fields__})
+
+    @property
+    def is_open(self) -> bool:
+        """Whether a round is still collecting readings."""
+        return self.policy is not None and self.policy.is_open
+
     def add(self, batch: BeaconBatch) -> list[Epoch]:
         """Take one batch; the epochs released (rounds it closed whose attitude is known)."""
         node = self._node_index.get(batch.node)
         if node is None or batch.formation != self.formation:
             self.counters.unknown_node += 1
             return []
-        seq = int(batch.beacon_seq) % SEQ_MODULUS
-        if self._seq is None:
-            if self._closed_seq is not None and not seq_newer(seq, self._closed_seq):
-                self.counters.late_batch += 1
-                return []
-            self._seq = seq
-        elif seq != self._seq:
-            if not seq_newer(seq, self._seq):
-                self.counters.late_batch += 1
-                return []
-            self._close()
-            self._seq = seq
-        if node in self._reported:
-            self.counters.duplicate_batch += 1
-            return self.release()
-        self._reported.add(node)
-        self._t_ns = max(self._t_ns, int(batch.t_ns))
-        for rn, rss in zip(batch.rn, batch.rss_dbm):
+        rn, rss, times = self._readings(batch)
+        policy = self._policy_for(batch)
+        if policy is None:
+            self.counters.no_beacon_seq += len(rn)
+            return []
+        if isinstance(policy, SequenceRounds):
+            rounds = policy.add(node, int(batch.beacon_seq), rn, rss, times, int(batch.t_ns))
+        else:
+            rounds = policy.add(node, rn, rss, times)
+        self._held.extend(rounds)
+        return self.release()
+
+    def _readings(self, batch: BeaconBatch) -> tuple[NDArray[np.int64], Array, NDArray[np.int64]]:
+        """The batch's readings of known RNs within the physical range: (RN index, dBm, t_ns)."""
+        keep_rn, keep_rss, keep_t = [], [], []
+        for rn, rss, t in zip(batch.rn, batch.rss_dbm, batch.reading_times()):
             j = self._rn_index.get(rn)
             if j is None:
                 self.counters.unknown_rn += 1
             elif not np.isfinite(rss) or not -120.0 <= rss < 0.0:
                 self.counters.bad_reading += 1
             else:
-                self._z[node, j] = rss
-        if len(self._reported) == len(self.nodes):
-            self._close()
-        return self.release()
+                keep_rn.append(j)
+                keep_rss.append(rss)
+                keep_t.append(t)
+        return (np.array(keep_rn, dtype=np.int64), np.array(keep_rss, dtype=np.float64),
+                np.array(keep_t, dtype=np.int64))
+
+    def _policy_for(self, batch: BeaconBatch) -> SequenceRounds | WindowRounds | None:
+        has_seq = batch.beacon_seq is not None
+        M, N = len(self.nodes), len(self.rn_names)
+        if self.policy is None:
+            if self.grouping.grouping == "sequence" and not has_seq:
+                return None
+            if choose_grouping(self.grouping.grouping, has_seq) == "sequence":
+                self.policy = SequenceRounds(M, N)
+            else:
+                self.policy = WindowRounds(M, N, self.grouping.window_ns,
+                                           self.grouping.lateness_ns)
+        elif isinstance(self.policy, SequenceRounds) and not has_seq:
+            if self.grouping.grouping == "sequence":
+                return None
+            # Auto: readings without a round joined a formation fed rounds (say, a scanner
+            # beside a coordinator); windows group both shapes, rounds only one.
+            self.counters.grouping_switched += 1
+            self._held.extend(self.policy.close())
+            self._retired = self.round_counters
+            self.policy = WindowRounds(M, N, self.grouping.window_ns, self.grouping.lateness_ns)
+        return self.policy
 
     def release(self, clock_ns: int | None = None) -> list[Epoch]:
         """The held rounds whose attitude is now known, or — with the attitude clock `clock_ns`
         (the newest attitude sample time) past their time by more than the maximum attitude age
         — that waited long enough."""
         out = []
-        while self._held and self._settled(self._held[0][0], clock_ns):
-            out.append(self._epoch(*self._held.popleft()))
+        while self._held and self._settled(self._held[0].t_ns, clock_ns):
+            out.append(self._epoch(self._held.popleft()))
         return out
 
     def release_all(self) -> list[Epoch]:
         """Every held round, with whatever attitude has arrived."""
-        out = [self._epoch(*held) for held in self._held]
+        out = [self._epoch(held) for held in self._held]
         self._held.clear()
         return out
 
     def close(self) -> list[Epoch]:
         """Close the open round, if any, however incomplete; the epochs released."""
-        if self._seq is not None:
-            self._close()
+        if self.policy is not None:
+            self._held.extend(self.policy.close())
         return self.release()
 
     def flush(self) -> list[Epoch]:
         """Close the open round and release every round (the end of a stream)."""
-        if self._seq is not None:
-            self._close()
+        if self.policy is not None:
+            self._held.extend(self.policy.close())
         return self.release_all()
-
-    def _close(self) -> None:
-        if len(self._reported) < len(self.nodes):
-            self.counters.partial_epochs += 1
-        self._held.append((self._t_ns, self._seq, self._z))
-        self._closed_seq = self._seq
-        self._seq = None
-        self._t_ns = 0
-        self._z = np.full_like(self._z, np.nan)
-        self._reported = set()
 
     def _settled(self, t_ns: int, clock_ns: int | None) -> bool:
         buffer = self.attitude
@@ -323,9 +373,10 @@ class EpochAssembler:
             return True
         return all(buffer.has_sample_from(n, t_ns) for n in self.nodes if buffer.knows(n))
 
-    def _epoch(self, t_ns: int, seq: int, z: Array) -> Epoch:
-        attitude, stale, age = self._attitude_at(t_ns)
-        return Epoch(self.formation, t_ns, seq, z, attitude, stale, age)
+    def _epoch(self, held: Round) -> Epoch:
+        attitude, stale, age = self._attitude_at(held.t_ns)
+        return Epoch(self.formation, held.t_ns, held.beacon_seq, held.z, attitude, stale, age,
+                     held.count)
 
     def _attitude_at(self, t_ns: int) -> tuple[Array | None, bool, int]:
         buffer = self.attitude
@@ -353,14 +404,24 @@ class ModelSchedule:
     live and offline. A model in force for the whole run starts at 0.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, sigma_db: float | None = None) -> None:
         self._entries: list[tuple[int, PathLossModelMsg]] = []
+        self.sigma_db = sigma_db
+        """The measurement noise of the settings, in place of each model's sigma (None: the
+        model's own)."""
 
     def __len__(self) -> int:
         return len(self._entries)
 
     def add(self, model: PathLossModelMsg, from_ns: int) -> None:
+        if self.sigma_db is not None:
+            model = msgspec.structs.replace(model, sigma=self.sigma_db)
         self._entries.append((int(from_ns), model))
+
+    @property
+    def first(self) -> PathLossModelMsg:
+        """The earliest model added (what a track is built with before any round)."""
+        return self._entries[0][1]
 
     def at(self, t_ns: int) -> PathLossModelMsg | None:
         for from_ns, model in reversed(self._entries):
@@ -374,53 +435,6 @@ class ModelSchedule:
             if self._entries[k][0] <= t_ns:
                 del self._entries[:k]
                 return
-
-
-class FloorOutline:
-    """The polygon of the floor where carriers can be (x, y), and the projection onto it.
-
-    RSS readings that are all weaker than the model expects (a body or a wall in the way) pull
-    an estimate away from every anchor, out of the building, where nothing stops it. Knowing the
-    floor, the tracker moves such an estimate to the nearest point of the outline ("estimate
-    projection", D. Simon, IET Control Theory Appl. 4(8), 2010, with the identity weighting) and
-    removes the outward part of its velocity. The covariance is left as it is: the projection
-    corrects the mean, and the next readings are still weighted with the filter's uncertainty.
-    """
-
-    def __init__(self, vertices: ArrayLike) -> None:
-        v = np.array(vertices, dtype=np.float64)
-        if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < 3 or not np.all(np.isfinite(v)):
-            raise ValueError(f"an outline needs (V >= 3, 2) finite vertices, got {v.shape}")
-        if np.array_equal(v[0], v[-1]):
-            v = v[:-1]
-        self.vertices = v
-        self._a = v
-        self._b = np.roll(v, -1, axis=0)
-        self._ab = self._b - self._a
-        self._ab2 = np.maximum(np.sum(self._ab ** 2, axis=1), 1e-300)
-
-    def contains(self, p: Array) -> bool:
-        """Even-odd rule; a point on the boundary may count either way."""
-        a, b = self._a, self._b
-        crosses = (a[:, 1] > p[1]) != (b[:, 1] > p[1])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = a[:, 0] + (p[1] - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-        return bool(np.count_nonzero(crosses & (p[0] < x)) % 2)
-
-    def project(self, p: Array) -> tuple[Array, Array | None]:
-        """(p, None) when p is inside; else (nearest point of the outline, unit outward normal
-        p − nearest, normalised)."""
-        p = np.asarray(p, dtype=np.float64)
-        if self.contains(p):
-            return p, None
-        t = np.clip(np.sum((p - self._a) * self._ab, axis=1) / self._ab2, 0.0, 1.0)
-        nearest = self._a + t[:, None] * self._ab
-        k = int(np.argmin(np.sum((nearest - p) ** 2, axis=1)))
-        outward = p - nearest[k]
-        return nearest[k], outward / max(float(np.linalg.norm(outward)), 1e-300)
-
-    def bounds(self) -> tuple[Array, Array]:
-        return self.vertices.min(axis=0), self.vertices.max(axis=0)
 
 
 class SlantRangeMeasurementModel(RssMeasurementModel):
@@ -484,7 +498,8 @@ def model_for_formation(model: PathLossModelMsg, rn_names: Sequence[str], nodes:
 
 @dataclass(frozen=True)
 class TrackEstimate:
-    """The state of one formation after fusing one epoch."""
+    """The state of one formation after fusing one epoch. `start` is why this estimate begins a
+    track ("first", "silence", "diverged", "inconsistent"), "" when it continues one."""
 
     formation: str
     t_ns: int
@@ -497,6 +512,7 @@ class TrackEstimate:
     nis: float
     attitude_stale: bool
     attitude_age_ns: int
+    start: str = ""
 
     def to_message(self, nodes: Sequence[str]) -> Estimate:
         """The wire Estimate the live fuser publishes."""
@@ -506,19 +522,25 @@ class TrackEstimate:
                         covariance_dim=self.covariance.shape[0], node=list(nodes),
                         node_position=self.node_positions.tolist(), readings_used=self.used,
                         readings_rejected=self.rejected, attitude_age_ns=self.attitude_age_ns,
-                        attitude_stale=self.attitude_stale)
+                        attitude_stale=self.attitude_stale, track_start=self.start)
 
 
 @dataclass
 class TrackerCounters:
     epochs: int = 0
-    """Epochs fused."""
+    """Epochs fused (a track's start included)."""
     dropped_old: int = 0
     """Epochs older than the last update, dropped (time only moves forward in a filter)."""
     silent: int = 0
     """Epochs without a single usable reading (nothing to fuse)."""
+    pooled: int = 0
+    """Epochs whose readings were kept for a start's fix (too few anchors yet), not fused."""
+    starts: int = 0
+    """Tracks started from a fix: the first one and every restart below."""
     restarts: int = 0
     """Tracks started afresh after a silence longer than `restart_after_ns`."""
+    reinitialised: int = 0
+    """Tracks re-initialised because their innovations stayed inconsistent."""
     future_timestamp: int = 0
     """Epochs more than `max_forward_step_ns` after the last update, not fused (see `step`)."""
     diverged: int = 0
@@ -529,25 +551,37 @@ class TrackerCounters:
     links_dropped: int = 0
 
 
+@dataclass(frozen=True)
+class StartSettings:
+    """How a track starts and when it re-initialises (shared/tracking/start.py)."""
+
+    window_ns: int = DEFAULT_START_WINDOW_NS
+    min_anchors: int = MIN_ANCHORS
+    consistency_window_ns: int = DEFAULT_CONSISTENCY_WINDOW_NS
+    consistency_probability: float | None = DEFAULT_CONSISTENCY_PROBABILITY
+
+
 class FormationTracker:
-    """One formation's EKF track: started from the first epoch with readings
-    (`ekf.initial_state`, a weighted centroid with a 3 m / 1 m/s prior, then updated with that
-    epoch), advanced by the time between epochs from their timestamps, updated by the
+    """One formation's EKF track: started from a multilateration fix on at least three distinct
+    anchors (shared/tracking/start.py; the readings of epochs with fewer are pooled over a short
+    window), advanced by the time between epochs from their timestamps, updated by the
     BatchedEngine with the attitude's world offsets. Deterministic: the same epochs give
     bit-identical estimates.
 
     `height_delta` (M, N): node heights minus RN heights, for a 2D site with heights (slant
-    ranges). After a silence longer than `restart_after_ns` the track starts afresh from the
-    epoch's readings. With an `outline`, the host estimate is kept on the floor (FloorOutline).
-    The engine is a one-formation BatchedEngine (K = 1): formations report at their own
-    times and with their own per-node offsets, which one shared measurement model cannot hold.
+    ranges). After a silence longer than `restart_after_ns`, after a diverged update, and when the
+    innovations stay inconsistent (ConsistencyMonitor), the track starts afresh from a new fix;
+    the first estimate of every track says why (`TrackEstimate.start`). With an `outline`, the
+    host estimate is kept on the floor (FloorOutline). The engine is a one-formation
+    BatchedEngine (K = 1): formations report at their own times and with their own per-node
+    offsets, which one shared measurement model cannot hold.
 
     Two guards keep one bad input from ending a track. An epoch more than `max_forward_step_ns`
     after the last update is not fused but held as a candidate time base: if the next epoch is
     within that bound of it, the clock really moved (a long outage) and that epoch is fused,
     restarting the track; otherwise the candidate was an outlier. Either way the candidate is
     counted in `future_timestamp`. An update whose state or covariance is not finite is counted
-    in `diverged`, not reported, and the next epoch starts a fresh track.
+    in `diverged`, not reported, and the next epochs start a fresh track.
     """
 
     def __init__(self, settings: FilterSettings, rn_positions: ArrayLike, body_offsets: ArrayLike,
@@ -555,7 +589,8 @@ class FormationTracker:
                  height_delta: ArrayLike | None = None, formation: str = "",
                  restart_after_ns: int = DEFAULT_RESTART_AFTER_NS,
                  max_forward_step_ns: int = MAX_FORWARD_STEP_NS,
-                 outline: FloorOutline | None = None) -> None:
+                 outline: FloorOutline | None = None,
+                 start: StartSettings = StartSettings()) -> None:
         self.settings = settings
         self.max_forward_step_ns = int(max_forward_step_ns)
         self._candidate_t_ns: int | None = None
@@ -577,6 +612,11 @@ class FormationTracker:
         self.counters = TrackerCounters()
         self.model: PathLossModelMsg | None = None
         """The model message `use_model` last switched to (None: the constructor's path loss)."""
+        self.pool = StartPool(start.window_ns, start.min_anchors)
+        self.consistency = ConsistencyMonitor(start.consistency_window_ns,
+                                              start.consistency_probability)
+        self._start_reason = "first"
+        """Why the next track starts (while `engine` is None)."""
 
     @property
     def M(self) -> int:
@@ -617,7 +657,8 @@ class FormationTracker:
 
     def step(self, epoch: Epoch) -> TrackEstimate | None:
         """Fuse one epoch; None when it is older than the last update, too far ahead of it
-        (unless confirming a candidate time base), has no reading, or diverged."""
+        (unless confirming a candidate time base), has no reading, is pooled for a start's fix,
+        or diverged."""
         if self.last_t_ns is not None and epoch.t_ns < self.last_t_ns:
             self.counters.dropped_old += 1
             return None
@@ -634,26 +675,52 @@ class FormationTracker:
             self.counters.silent += 1
             return None
         self.offsets_world = geometry.world_offsets(self.body_offsets, epoch.carrier_attitude)
-        offsets = self.offsets_world[None]
-        restart = (self.engine is not None
-                   and epoch.t_ns - self.last_t_ns > self.restart_after_ns)
-        if self.engine is None or restart:
-            self.counters.restarts += restart
-            x0, P0 = initial_state(z, offsets, self.measurement)
-            self.engine = BatchedEngine(self.settings, self.measurement, x0, P0)
-            self.last_t_ns = epoch.t_ns
-        else:
-            self.advance(epoch.t_ns)
+        if self.engine is not None and epoch.t_ns - self.last_t_ns > self.restart_after_ns:
+            self.counters.restarts += 1
+            self._stop_track("silence")
+        if self.engine is None:
+            return self._start(epoch)
+        self.advance(epoch.t_ns)
         with np.errstate(all="ignore"):  # a diverging update is caught just below
-            report = self.engine.update(z, offsets)
+            report = self.engine.update(z, self.offsets_world[None])
         if not (np.isfinite(self.engine.x).all() and np.isfinite(self.engine.P).all()):
             self.counters.diverged += 1
-            self.engine = None
+            self._stop_track("diverged")
             return None
+        used, nis = int(report.used[0]), float(report.nis[0])
+        if self.consistency.add(epoch.t_ns, nis, used):
+            self.counters.reinitialised += 1
+            self._stop_track("inconsistent")
+            return self._start(epoch)
         self.keep_on_floor()
         self.counters.epochs += 1
-        return self.estimate(epoch, int(report.used[0]), int(report.rejected[0]),
-                             float(report.nis[0]))
+        return self.estimate(epoch, used, int(report.rejected[0]), nis)
+
+    def _stop_track(self, reason: str) -> None:
+        self.engine = None
+        self._start_reason = reason
+        self.pool.clear()
+        self.consistency.reset()
+
+    def _start(self, epoch: Epoch) -> TrackEstimate | None:
+        """Pool the epoch's readings; once they hold enough anchors, start the track at their
+        fix (the estimate of this epoch, flagged with why the track starts)."""
+        self.pool.add(epoch.t_ns, epoch.z, epoch.count)
+        if not self.pool.ready:
+            self.counters.pooled += 1
+            return None
+        x0, P0 = fix(self.pool.pooled(), self.offsets_world, self.measurement, self.outline)
+        if not (np.isfinite(x0).all() and np.isfinite(P0).all()):
+            self.counters.pooled += 1
+            return None
+        self.engine = BatchedEngine(self.settings, self.measurement, x0[None], P0[None])
+        self.last_t_ns = epoch.t_ns
+        readings = self.pool.readings
+        self.pool.clear()
+        self.counters.starts += 1
+        self.counters.epochs += 1
+        reason, self._start_reason = self._start_reason, ""
+        return self.estimate(epoch, readings, 0, float("nan"), start=reason)
 
     def keep_on_floor(self) -> None:
         """Move the host estimate back onto the floor outline if it left it."""
@@ -670,17 +737,72 @@ class FormationTracker:
         if speed_out > 0:
             v -= speed_out * outward
 
-    def estimate(self, epoch: Epoch, used: int, rejected: int, nis: float) -> TrackEstimate:
+    def estimate(self, epoch: Epoch, used: int, rejected: int, nis: float, start: str = ""
+                 ) -> TrackEstimate:
         D = self.settings.D
         x, P = self.engine.x[0], self.engine.P[0]
         position = x[position_slice(D)].copy()
         return TrackEstimate(self.formation, epoch.t_ns, position, x[velocity_slice(D)].copy(),
                              P.copy(), geometry.node_positions(position, self.offsets_world),
-                             used, rejected, nis, epoch.attitude_stale, epoch.attitude_age_ns)
+                             used, rejected, nis, epoch.attitude_stale, epoch.attitude_age_ns,
+                             start)
 
     def node_position(self, node: int) -> Array:
         """Current position of node `node` (0 = host) with the last attitude's offsets."""
         return self.engine.x[0, :self.settings.D] + self.offsets_world[node]
+
+
+@dataclass(frozen=True)
+class TrackingParts:
+    """A TrackingSettings file as the pieces the tracking code takes."""
+
+    filter: FilterSettings
+    grouping: GroupingSettings
+    start: StartSettings
+    attitude_max_age_ns: int
+    sigma_db: float | None
+
+
+def tracking_parts(settings: TrackingSettings, dim: int) -> TrackingParts:
+    """What `cofuse fuse` and `cofuse track` both build from one settings file."""
+    robust = RobustUpdate(kind=settings.robust, huber_k=settings.huber_k,
+                          gate_probability=settings.gate_probability)
+    return TrackingParts(
+        FilterSettings(D=dim, q=settings.q, robust=robust),
+        GroupingSettings(settings.grouping, settings.window_ns, settings.lateness_ns),
+        StartSettings(window_ns=settings.start_window_ns,
+                      consistency_probability=settings.reinit_probability),
+        settings.max_attitude_age_ns, settings.sigma_db)
+
+
+DROPS: dict[str, str] = {
+    "unknown_node": "batches of a node that is not in the formation",
+    "unknown_rn": "readings of a reference node the site does not have",
+    "bad_reading": "readings outside [-120, 0) dBm",
+    "no_beacon_seq": "readings without a beacon_seq under grouping `sequence`",
+    "late_readings": "readings of a round or window already closed",
+    "dropped_late": "epochs older than the track's last update",
+    "future_timestamp": "epochs far ahead of the track's time that the next epoch did not confirm",
+    "diverged": "updates whose state came out non-finite (the track restarts)",
+    "silent_epochs": "epochs without a single usable reading",
+}
+"""Why an input of a formation was not fused, by counter name (shared by `cofuse fuse` and
+`cofuse track`, so both report the same reasons)."""
+
+
+def formation_counts(assembler: EpochAssembler, tracker: FormationTracker) -> dict[str, int]:
+    """The counters of one formation's grouping and track, under the names both programs
+    report: the DROPS, and what happened to the rest."""
+    a, r, t = assembler.counters, assembler.round_counters, tracker.counters
+    return {"readings": r.readings, "readings_combined": r.combined,
+            "partial_epochs": r.partial_rounds, "sequence_restarts": r.sequence_restarts,
+            "grouping_switched": a.grouping_switched, "pooled_epochs": t.pooled,
+            "track_starts": t.starts, "restarts": t.restarts, "reinitialised": t.reinitialised,
+            "unknown_node": a.unknown_node, "unknown_rn": a.unknown_rn,
+            "bad_reading": a.bad_reading, "no_beacon_seq": a.no_beacon_seq,
+            "late_readings": r.late, "dropped_late": t.dropped_old,
+            "future_timestamp": t.future_timestamp, "diverged": t.diverged,
+            "silent_epochs": t.silent}
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,9 @@
 Subscribes to the RSS batches of its formations (cofuse/{site}/rss/{formation}/*), their nodes'
 attitude (cofuse/{site}/attitude/{formation}/*) and the calibration model
 (cofuse/{site}/calibration/model, queried at start so that a fuser started long after
-`cofuse calibrate` has the current model at once). It groups each formation's batches into beacon
-rounds, holds each round until every IMU of the formation has reported a sample at or after the
+`cofuse calibrate` has the current model at once). It groups each formation's readings into
+epochs — coordinator rounds by `beacon_seq`, or fixed windows of message time for receivers that
+report on their own clocks (--grouping, shared/tracking/rounds.py) — holds each epoch until every IMU of the formation has reported a sample at or after the
 round's time, takes each node's attitude nearest in time among the two samples bracketing it
 (within --max-attitude-age, else the estimate is flagged `attitude_stale`), advances the track by
 the time between rounds' timestamps, fuses the round with the batched EKF and publishes one
@@ -15,16 +16,18 @@ from its `valid_from_ns` on (the calibration service schedules each refit a seco
 the estimates depend on message times only, and `cofuse track` on a recording of the same
 traffic reproduces them (docs/record-replay.md).
 
-Batches of a round already fused, or older than the formation's last update, are dropped and
-counted; so are malformed payloads, which never reach the filter. Until a model is known (from
+A track starts from a multilateration fix on three or more anchors and re-initialises when its
+innovations stay inconsistent (the estimate's `track_start` says so). Readings of a round already
+fused and rounds older than the formation's last update are dropped and counted; so are malformed payloads, which never reach the filter. Until a model is known (from
 `cofuse calibrate`, or --model FILE) the newest 10 000 batches and attitude samples are kept
 (`waiting_for_model`; older ones are dropped, batches counted as `no_model_yet`); the rounds
 before the first model's `valid_from_ns` are dropped as `rounds_before_model`. On SIGTERM or
 Ctrl-C it fuses what it has received and the rounds still open or waiting, publishes their
 estimates, and exits.
 
-Filter settings come from --service-config FILE (TOML: q, robust, huber_k, gate_probability,
-max_attitude_age, epoch_timeout; unknown keys are an error), each overridden by its flag.
+Tracking settings come from --settings FILE (TOML, as `cofuse tune` writes it and `cofuse track
+--settings` reads it: shared/tracking/settings.py; unknown keys are an error), each overridden by
+its flag.
 Health counters go to cofuse/{site}/health/fuse/{instance}.
 
 examples:
@@ -45,7 +48,11 @@ from pathlib import Path
 import msgspec
 
 from cofuse.services.fuse.current_model import CurrentModel
-from cofuse.services.fuse.settings import FuseSettings, load_settings
+from cofuse.shared.tracking.settings import (
+    TrackingSettings,
+    add_tracking_arguments,
+    tracking_settings,
+)
 from cofuse.shared import keys
 from cofuse.shared.config import (
     ConfigError,
@@ -89,7 +96,7 @@ class FuseConfig(msgspec.Struct, frozen=True):
     site: SiteConfig
     formations: tuple[str, ...]
     """Formations this fuser runs (all of the site's when every one is listed)."""
-    settings: FuseSettings
+    settings: TrackingSettings
     model: PathLossModelMsg | None
     """A pinned model (--model FILE); None follows the calibration service."""
     instance: str = "main"
@@ -104,24 +111,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="use this path-loss model (JSON, as `cofuse calibrate-offline` "
                              "writes and `cofuse calibrate --state` keeps) and ignore the "
                              "calibration service's")
-    parser.add_argument("--service-config", metavar="FILE", type=Path, default=None,
-                        help="TOML file of filter settings (q, robust, huber_k, gate_probability, "
-                             "max_attitude_age, epoch_timeout); flags below override it")
-    parser.add_argument("--q", type=float, default=None, metavar="M2/S3",
-                        help="white-noise acceleration intensity of the constant-velocity motion "
-                             "model (default 0.05, for people walking at about 0.5 m/s)")
-    parser.add_argument("--robust", choices=("none", "huber", "gate"), default=None,
-                        help="update: none (plain EKF), huber (IRLS re-weighting of outlying "
-                             "readings) or gate (χ² NIS gate drops them); default huber")
-    parser.add_argument("--max-attitude-age", type=float, default=None, metavar="S",
-                        help="an attitude sample further than S seconds from a round is stale: "
-                             "the last known one is used and the estimate flagged; a round "
-                             "waits for its IMUs' next samples until another IMU's sample is S "
-                             "seconds past it, or S seconds of wall time when no IMU reports "
-                             "(default 0.5)")
-    parser.add_argument("--epoch-timeout", type=float, default=None, metavar="S",
-                        help="fuse an incomplete round after S seconds without a batch of its "
-                             "formation (default 0.25)")
+    add_tracking_arguments(parser, live=True)
     add_service_arguments(parser, instance="fuser")
 
 
@@ -135,9 +125,7 @@ def build_config(args: argparse.Namespace) -> FuseConfig:
     formations = tuple(dict.fromkeys(args.formation)) or tuple(known)
     if not formations:
         raise ConfigError(f"{args.site_config}: `$.formations` is empty: nothing to fuse")
-    settings = load_settings(args.service_config, {
-        "q": args.q, "robust": args.robust, "max_attitude_age": args.max_attitude_age,
-        "epoch_timeout": args.epoch_timeout})
+    settings = tracking_settings(args)
     model = None
     if args.model is not None:
         try:

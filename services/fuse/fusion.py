@@ -41,53 +41,47 @@ from collections.abc import Iterable, Sequence
 
 import msgspec
 
-from cofuse.services.fuse.settings import FuseSettings
+from cofuse.shared.tracking.settings import TrackingSettings
 from cofuse.shared.config import Formation, SiteConfig
-from cofuse.shared.ekf import FilterSettings, RobustUpdate
 from cofuse.shared.messages import AttitudeSample, Estimate, MessageError, PathLossModelMsg, RssBatch, decode
 from cofuse.shared.service import Counters
 from cofuse.shared.tracker import (
+    DROPS,
+    TrackingParts,
     AttitudeBuffer,
     Epoch,
     EpochAssembler,
     FormationTracker,
     ModelSchedule,
+    formation_counts,
     model_for_formation,
+    tracking_parts,
 )
 
 log = logging.getLogger("cofuse.fuse")
 
 
-def filter_settings(site: SiteConfig, settings: FuseSettings) -> FilterSettings:
-    robust = RobustUpdate(kind=settings.robust, huber_k=settings.huber_k,
-                          gate_probability=settings.gate_probability)
-    return FilterSettings(D=site.dim, q=settings.q, robust=robust)
-
-
 class FormationFusion:
-    """One formation: its beacon rounds assembled into epochs and fused by its own track with
-    the model the schedule has in force at each round's time."""
-
-    # Counters of the assembler and tracker that this class reports as drops (logged once).
-    _DROPS = ("dropped_late", "future_timestamp", "diverged", "duplicate_batch", "unknown_node",
-              "unknown_rn", "bad_reading", "silent_epochs")
+    """One formation: its readings grouped into epochs and fused by its own track with the
+    model the schedule has in force at each epoch's time."""
 
     def __init__(self, site: SiteConfig, formation: Formation, attitude: AttitudeBuffer,
-                 settings: FilterSettings, models: ModelSchedule, first_model: PathLossModelMsg,
-                 epoch_timeout_s: float, counters: Counters) -> None:
+                 parts: TrackingParts, models: ModelSchedule, epoch_timeout_s: float,
+                 counters: Counters) -> None:
         self.name = formation.name
         self.nodes = tuple(formation.nodes)
         self.rn_names = tuple(rn.name for rn in site.reference_nodes)
         self.counters = counters
         self.models = models
         self.epoch_timeout_s = epoch_timeout_s
-        self.assembler = EpochAssembler(formation.name, self.nodes, self.rn_names, attitude)
-        path_loss, bias = model_for_formation(first_model, self.rn_names, self.nodes)
-        self.tracker = FormationTracker(settings, [rn.position for rn in site.reference_nodes],
+        self.assembler = EpochAssembler(formation.name, self.nodes, self.rn_names, attitude,
+                                        parts.grouping)
+        path_loss, bias = model_for_formation(models.first, self.rn_names, self.nodes)
+        self.tracker = FormationTracker(parts.filter, [rn.position for rn in site.reference_nodes],
                                         formation.body_offsets, path_loss, bias,
-                                        formation=formation.name)
+                                        formation=formation.name, start=parts.start)
         self._idle_deadline: float | None = None
-        self._reported = dict.fromkeys(self._DROPS + ("partial_epochs",), 0)
+        self._reported = dict.fromkeys(formation_counts(self.assembler, self.tracker), 0)
 
     def add(self, batch: RssBatch, now: float) -> list[Estimate]:
         """Fuse the rounds `batch` releases; `now` (monotonic seconds) starts the idle timer."""
@@ -136,19 +130,12 @@ class FormationFusion:
         return estimates
 
     def _report(self) -> None:
-        a, t = self.assembler.counters, self.tracker.counters
-        totals = {"dropped_late": a.late_batch + t.dropped_old,
-                  "future_timestamp": t.future_timestamp, "diverged": t.diverged,
-                  "duplicate_batch": a.duplicate_batch,
-                  "unknown_node": a.unknown_node, "unknown_rn": a.unknown_rn,
-                  "bad_reading": a.bad_reading, "silent_epochs": t.silent,
-                  "partial_epochs": a.partial_epochs}
-        for name, total in totals.items():
+        for name, total in formation_counts(self.assembler, self.tracker).items():
             delta = total - self._reported[name]
             if delta:
                 self._reported[name] = total
-                if name in self._DROPS:
-                    self.counters.drop(name, f"formation {self.name}", n=delta)
+                if name in DROPS:
+                    self.counters.drop(name, f"formation {self.name}: {DROPS[name]}", n=delta)
                 else:
                     self.counters.add(name, delta)
 
@@ -165,17 +152,16 @@ class Fuser:
     round, else from its `in_force_from_ns`; later ones come through `add_model`.
     """
 
-    def __init__(self, site: SiteConfig, formations: Sequence[Formation], settings: FuseSettings,
+    def __init__(self, site: SiteConfig, formations: Sequence[Formation], settings: TrackingSettings,
                  model: PathLossModelMsg, counters: Counters, *, from_start: bool = False) -> None:
         self.counters = counters
-        self.attitude = AttitudeBuffer(settings.max_attitude_age_ns)
+        parts = tracking_parts(settings, site.dim)
+        self.attitude = AttitudeBuffer(parts.attitude_max_age_ns)
         self.attitude_wait_s = settings.max_attitude_age
-        self.models = ModelSchedule()
+        self.models = ModelSchedule(parts.sigma_db)
         self.models.add(model, 0 if from_start else model.in_force_from_ns)
-        engine_settings = filter_settings(site, settings)
-        self.formations = {f.name: FormationFusion(site, f, self.attitude, engine_settings,
-                                                   self.models, model, settings.epoch_timeout,
-                                                   counters)
+        self.formations = {f.name: FormationFusion(site, f, self.attitude, parts, self.models,
+                                                   settings.epoch_timeout, counters)
                            for f in formations}
         self._formation_of_node = {node: f.name for f in formations for node in f.nodes}
         self.clock_ns: int | None = None

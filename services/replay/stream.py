@@ -39,12 +39,9 @@ from cofuse.shared.messages import (
     GroundTruth,
     PathLossModelMsg,
 )
-from cofuse.shared.recording import Recording, Track, inter_formation_links, rss_batches
-from cofuse.shared.tracker import (
-    DEFAULT_ATTITUDE_MAX_AGE_NS,
-    DEFAULT_RESTART_AFTER_NS,
-    SEQ_MODULUS,
-)
+from cofuse.shared.recording import NO_SEQ, Recording, Track, inter_formation_links, rss_batches
+from cofuse.shared.tracker import DEFAULT_ATTITUDE_MAX_AGE_NS, DEFAULT_RESTART_AFTER_NS
+from cofuse.shared.tracking.rounds import SEQ_MODULUS
 
 RSS, CALIBRATION, ATTITUDE, TRUTH, MODEL = "rss", "calibration", "attitude", "truth", "model"
 RANK = {ATTITUDE: 0, MODEL: 1, CALIBRATION: 2, RSS: 3, TRUTH: 4}
@@ -148,6 +145,7 @@ def _calibration_events(recording: Recording, site: str, gateway: str) -> list[E
     for k in rows.tolist():
         t = int(table.t_ns[k])
         seq = None if table.beacon_seq is None else int(table.beacon_seq[k])
+        seq = None if seq == NO_SEQ else seq
         if report is None or report["t_ns"] != t or (seq is not None
                                                      and report["beacon_seq"] != seq):
             close()
@@ -251,7 +249,7 @@ class LoopPlan:
         last: dict[str, int] = {}
         fitted = [m.fitted_at_ns for m in [stream.initial_model] if m is not None]
         for event in stream.events:
-            if event.kind in (RSS, CALIBRATION):
+            if event.kind in (RSS, CALIBRATION) and event.message.beacon_seq is not None:
                 group = event.message.formation if event.kind == RSS else ""
                 first.setdefault(group, event.message.beacon_seq)
                 last[group] = event.message.beacon_seq
@@ -270,7 +268,7 @@ class LoopPlan:
 
     def shift_message(self, message: msgspec.Struct, kind: str, lap: int) -> msgspec.Struct:
         changes: dict[str, int] = {"t_ns": message.t_ns + lap * self.lap_ns}
-        if kind in (RSS, CALIBRATION):
+        if kind in (RSS, CALIBRATION) and message.beacon_seq is not None:
             step = self.seq_step[message.formation if kind == RSS else ""]
             changes["beacon_seq"] = (message.beacon_seq + lap * step) % SEQ_MODULUS
         elif kind == MODEL:

@@ -18,11 +18,15 @@ from __future__ import annotations
 
 import argparse
 import sys
+
+import msgspec
 from dataclasses import dataclass
 from pathlib import Path
 
 from cofuse.services.track.offline import OfflineConfig, TrackingError, track_recording
 from cofuse.services.track.report import (
+    format_behaviour,
+    format_counts,
     format_table,
     pooled,
     report_dict,
@@ -32,24 +36,30 @@ from cofuse.services.track.report import (
     write_plot,
     write_rerun,
 )
-from cofuse.shared.ekf import FilterSettings, RobustUpdate
+from cofuse.shared.config import ConfigError
 from cofuse.shared.recording import RecordingError, load_model, load_recording
+from cofuse.shared.tracking.settings import (
+    TrackingSettings,
+    add_tracking_arguments,
+    tracking_settings,
+)
 
 EXIT_INPUT = 2
-DEFAULT_Q = 0.05
-DEFAULT_ROBUST = "huber"
 DEFAULT_MAX_GAP_S = 1.0
-DEFAULT_ATTITUDE_AGE_S = 0.5
+
+
+def describe(settings: TrackingSettings) -> str:
+    noise = f", sigma {settings.sigma_db:g} dB" if settings.sigma_db is not None else ""
+    return (f"q={settings.q:g} m²/s³, robust {settings.robust}{noise}, grouping "
+            f"{settings.grouping} (window {settings.window:g} s)")
 
 
 @dataclass(frozen=True)
 class TrackConfig:
     recording: Path
     model: Path | None
-    q: float
-    robust: RobustUpdate
+    settings: TrackingSettings
     links: bool
-    attitude_max_age_s: float
     truth_max_gap_s: float
     horizontal: bool
     out: Path | None
@@ -74,18 +84,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="path-loss model JSON for the whole recording (default: the "
                              "recording's model.json and model-updates.jsonl, each update from "
                              "its valid_from_ns on)")
-    parser.add_argument("--robust", choices=("none", "huber", "gate"), default=DEFAULT_ROBUST,
-                        help="EKF update: none, huber (IRLS re-weighting of outlying readings) "
-                             f"or gate (χ² NIS gate); default {DEFAULT_ROBUST}")
-    parser.add_argument("--q", type=_positive, default=DEFAULT_Q,
-                        help="white-noise acceleration intensity of the constant-velocity model, "
-                             f"m²/s³ (default {DEFAULT_Q})")
+    add_tracking_arguments(parser, live=False)
     parser.add_argument("--links", action="store_true",
                         help="also fuse RSS between mobile nodes of different formations (a "
                              "joint update of both tracks; needs a model with `mn_link`)")
-    parser.add_argument("--attitude-max-age", type=_positive, default=DEFAULT_ATTITUDE_AGE_S,
-                        metavar="S", help="an attitude sample further than S seconds from an "
-                        f"epoch is stale (default {DEFAULT_ATTITUDE_AGE_S})")
     parser.add_argument("--truth-max-gap", type=_positive, default=DEFAULT_MAX_GAP_S, metavar="S",
                         help="score an epoch only if truth samples lie within S seconds on both "
                              f"sides (default {DEFAULT_MAX_GAP_S})")
@@ -102,11 +104,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    try:
+        settings = tracking_settings(args)
+    except ConfigError as exc:
+        print(f"cofuse track: {exc}", file=sys.stderr)
+        return EXIT_INPUT
     return main(TrackConfig(
-        recording=args.recording, model=args.model, q=args.q,
-        robust=RobustUpdate(kind=args.robust), links=args.links,
-        attitude_max_age_s=args.attitude_max_age, truth_max_gap_s=args.truth_max_gap,
-        horizontal=args.error == "horizontal", out=args.out, json=args.json, plot=args.plot, rerun_save=args.rerun_save))
+        recording=args.recording, model=args.model, settings=settings, links=args.links,
+        truth_max_gap_s=args.truth_max_gap, horizontal=args.error == "horizontal", out=args.out,
+        json=args.json, plot=args.plot, rerun_save=args.rerun_save))
 
 
 def main(config: TrackConfig) -> int:
@@ -125,8 +131,7 @@ def main(config: TrackConfig) -> int:
             raise TrackingError(f"{config.recording} has no model.json: give --model FILE (fit "
                                 "one with `cofuse calibrate-offline`)")
         first = model or updates[0]
-        settings = FilterSettings(D=recording.site.dim, q=config.q, robust=config.robust)
-        offline = OfflineConfig(settings, int(config.attitude_max_age_s * 1e9), config.links)
+        offline = OfflineConfig(config.settings, config.links)
         run = track_recording(recording, model, updates, offline,
                               getattr(first, "mn_link", None))
     except RecordingError as exc:
@@ -140,8 +145,8 @@ def main(config: TrackConfig) -> int:
     epochs = sum(len(f.epochs) for f in run.formations.values())
     print(f"{config.recording}: {len(run.formations)} formation(s), {epochs} epochs tracked in "
           f"{run.cpu_s:.3f} s CPU; model {source} ({first.kind}, A={first.A:.2f} dBm, "
-          f"n={first.n:.3f}, sigma={first.sigma:.2f} dB); q={config.q:g} m²/s³, robust "
-          f"{config.robust.kind}{', links fused' if config.links else ''}")
+          f"n={first.n:.3f}, sigma={first.sigma:.2f} dB); {describe(config.settings)}"
+          f"{', links fused' if config.links else ''}")
     before_model = sum(f.before_model for f in run.formations.values())
     if before_model:
         print(f"  {before_model} epochs before the first model came into force were not tracked "
@@ -154,20 +159,25 @@ def main(config: TrackConfig) -> int:
         print("  no ground truth to score against")
     else:
         for name, s in scores.items():
-            print(format_table(f"formation {name}: host position error{kind} (m)", s.stats))
+            print(format_table(f"formation {name}: host position error{kind} (m)", s.stats,
+                               s.skipped))
+            print(format_behaviour(s.behaviour))
         if len(scores) > 1:
-            print(format_table(f"all formations: host position error{kind} (m)", pooled(scores)))
-    settings_record = {"q": config.q, "robust": config.robust.kind, "links": config.links,
-                       "model": source, "attitude_max_age_s": config.attitude_max_age_s,
-                       "truth_max_gap_s": config.truth_max_gap_s,
-                       "error": "horizontal" if config.horizontal else "full"}
+            print(format_table(f"all formations: host position error{kind} (m)", pooled(scores),
+                               sum(s.skipped for s in scores.values())))
+    for name, formation in run.formations.items():
+        print(f"formation {name}:" if len(run.formations) > 1 else "", end="")
+        print(format_counts(formation.counts))
+    settings_record = msgspec.to_builtins(config.settings) | {
+        "links": config.links, "model": source, "truth_max_gap_s": config.truth_max_gap_s,
+        "error": "horizontal" if config.horizontal else "full"}
     if config.out:
         write_estimates(config.out, recording, run, scores)
     if config.json:
         write_json(config.json, report_dict(scores, run, settings_record))
     if config.plot:
-        write_plot(config.plot, f"{config.recording} — {source}, q={config.q:g}, "
-                                f"robust {config.robust.kind}", scores)
+        write_plot(config.plot, f"{config.recording} — {source}, {describe(config.settings)}",
+                   scores)
     if config.rerun_save:
         write_rerun(config.rerun_save, recording, scores)
     return 0

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cofuse.shared import pathloss
-from cofuse.shared.ekf import FilterSettings, RssMeasurementModel
+from cofuse.shared.ekf import RssMeasurementModel
 from cofuse.shared.messages import PathLossModelMsg
 from cofuse.shared.recording import (
     LinkModel,
@@ -25,17 +25,20 @@ from cofuse.shared.recording import (
     inter_formation_links,
     rss_batches,
 )
+from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.tracker import (
     AttitudeBuffer,
     Epoch,
     EpochAssembler,
-    FloorOutline,
     FormationTracker,
     ModelSchedule,
     TrackEstimate,
     joint_link_update,
+    formation_counts,
     model_for_formation,
+    tracking_parts,
 )
+from cofuse.shared.tracking.settings import TrackingSettings
 
 _ATTITUDE, _RSS, _LINK = range(3)
 
@@ -46,8 +49,7 @@ class TrackingError(Exception):
 
 @dataclass(frozen=True)
 class OfflineConfig:
-    settings: FilterSettings
-    attitude_max_age_ns: int
+    settings: TrackingSettings
     links: bool
     """Fuse RSS readings between mobile nodes of different formations (joint update)."""
 
@@ -66,6 +68,11 @@ class FormationRun:
     assembler: EpochAssembler | None = None
     before_model: int = 0
     """Epochs earlier than the first model's start, not tracked (the live fuser drops them)."""
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Readings grouped, combined and dropped by reason (shared/tracker.formation_counts)."""
+        return formation_counts(self.assembler, self.tracker)
 
 
 @dataclass(frozen=True)
@@ -93,9 +100,11 @@ def floor_outline(recording: Recording) -> FloorOutline | None:
 
 
 def model_schedule(model: PathLossModelMsg | None,
-                   model_updates: tuple[PathLossModelMsg, ...]) -> ModelSchedule:
-    """`model` in force for every round, each update from its `in_force_from_ns` on."""
-    schedule = ModelSchedule()
+                   model_updates: tuple[PathLossModelMsg, ...], sigma_db: float | None = None
+                   ) -> ModelSchedule:
+    """`model` in force for every round, each update from its `in_force_from_ns` on (with the
+    measurement noise `sigma_db` in place of their sigma when given)."""
+    schedule = ModelSchedule(sigma_db)
     if model is not None:
         schedule.add(model, 0)
     for update in model_updates:
@@ -117,26 +126,29 @@ def track_recording(recording: Recording, model: PathLossModelMsg | None,
                             "(fit one with `cofuse calibrate-offline` on a recording whose "
                             "mobile nodes heard each other)")
     started = time.process_time()
-    buffer = AttitudeBuffer(config.attitude_max_age_ns)
+    parts = tracking_parts(config.settings, site.dim)
+    buffer = AttitudeBuffer(parts.attitude_max_age_ns)
     outline = floor_outline(recording)
-    models = model_schedule(model, model_updates)
-    first = model if model is not None else model_updates[0]
+    models = model_schedule(model, model_updates, parts.sigma_db)
     runs: dict[str, FormationRun] = {}
     for formation in site.formations:
         run = FormationRun(formation.name, tuple(formation.nodes))
-        path_loss, bias = model_for_formation(first, site.rn_names, formation.nodes)
-        run.tracker = FormationTracker(config.settings, site.rn_positions,
+        path_loss, bias = model_for_formation(models.first, site.rn_names, formation.nodes)
+        run.tracker = FormationTracker(parts.filter, site.rn_positions,
                                        site.body_offsets(formation.name), path_loss, bias,
                                        height_delta=height_delta(recording, formation.name),
-                                       formation=formation.name, outline=outline)
-        run.assembler = EpochAssembler(formation.name, formation.nodes, site.rn_names, buffer)
+                                       formation=formation.name, outline=outline,
+                                       start=parts.start)
+        run.assembler = EpochAssembler(formation.name, formation.nodes, site.rn_names, buffer,
+                                       parts.grouping)
         runs[formation.name] = run
 
     events: list[tuple[int, int, int, object]] = []
     for node, track in recording.attitude.items():
         events += [(int(t), _ATTITUDE, i, (node, track.values[i]))
                    for i, t in enumerate(track.t_ns)]
-    events += [(b.t_ns, _RSS, i, b) for i, b in enumerate(rss_batches(recording))]
+    events += [(b.t_ns, _RSS, i, b)
+               for i, b in enumerate(rss_batches(recording, grouping=config.settings.grouping))]
     if config.links:
         events += [(link.t_ns, _LINK, i, link)
                    for i, link in enumerate(inter_formation_links(recording))]
@@ -180,7 +192,7 @@ def track_recording(recording: Recording, model: PathLossModelMsg | None,
                 delta = site.mn_heights[payload.node_a] - site.mn_heights[payload.node_b]
             report = joint_link_update(a.tracker, a.nodes.index(payload.node_a), b.tracker,
                                        b.nodes.index(payload.node_b), payload.t_ns,
-                                       payload.rss_dbm, link_loss, config.settings.robust,
+                                       payload.rss_dbm, link_loss, parts.filter.robust,
                                        height_delta=delta)
             fused += report.used
             rejected += not report.used

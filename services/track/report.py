@@ -4,8 +4,16 @@ the same readings, and the report's outputs (table, CSV, JSON, plot, Rerun recor
 Error = Euclidean distance between the estimated and the true host position (the paper's
 Eq. 33-34), in the site's dimensions or, with `horizontal`, in x, y only (a 3D filter judged
 against a floor-plan truth), at each epoch whose time lies within the truth samples
-(interpolated linearly, no further than `max_gap` from a truth sample on each side). Every
-method is scored on the same epochs: those with truth and a tracker estimate.
+(interpolated linearly, no further than `max_gap` from a truth sample on each side). The tracker
+is scored on every epoch with truth and an estimate; the baselines, which fix a position from one
+epoch alone, only on those of them with at least three distinct anchors (MIN_ANCHORS: fewer do
+not determine a position), and the tracker again on just those epochs, so the comparison is on
+equal footing. How many epochs the baselines skipped is reported.
+
+What users of trackers complain about most — positions that jump or get stuck — is measured per
+formation (`Behaviour`): the largest step between consecutive estimates, the time from each
+track start until the error first falls to 2 m or less, and the longest stretch with the error
+above 2 m.
 """
 
 from __future__ import annotations
@@ -21,9 +29,12 @@ import numpy as np
 from cofuse.services.track.offline import OfflineRun, floor_outline
 from cofuse.shared import baselines, geometry
 from cofuse.shared.recording import Recording
+from cofuse.shared.tracker import DROPS
+from cofuse.shared.tracking.start import MIN_ANCHORS
 
 METHODS = ("tracker", "nls", "centroid")
-LABELS = {"tracker": "cofuse EKF", "nls": "NLS multilateration", "centroid": "weighted centroid"}
+LABELS = {"tracker": "cofuse EKF", "nls": "NLS multilateration", "centroid": "weighted centroid",
+          "tracker_anchored": "cofuse EKF, ≥3 anchors"}
 OVER_M = 2.0
 
 
@@ -56,15 +67,40 @@ class FormationScore:
     positions: dict[str, np.ndarray]
     """method -> (E, D) host positions (NaN where the method gave none)."""
     scored: np.ndarray
-    """(E,) bool: epochs counted in the statistics."""
+    """(E,) bool: epochs with truth and a tracker estimate (the tracker's statistics)."""
+    anchored: np.ndarray
+    """(E,) bool: the scored epochs with at least MIN_ANCHORS anchors (the baselines')."""
     errors: dict[str, np.ndarray]
     """method -> (E,) errors (NaN where not scored)."""
     stats: dict[str, ErrorStats]
+    """tracker on `scored`; nls, centroid and tracker_anchored on `anchored`."""
+    behaviour: Behaviour
+
+    @property
+    def skipped(self) -> int:
+        """Scored epochs the baselines skipped (fewer than MIN_ANCHORS anchors)."""
+        return int(np.count_nonzero(self.scored & ~self.anchored))
+
+
+@dataclass(frozen=True)
+class Behaviour:
+    """Jumps and sticking of one formation's track."""
+
+    starts: int
+    """Estimates that began a track (the first and every restart or re-initialisation)."""
+    max_step_m: float
+    """Largest distance between consecutive estimates of one track."""
+    converge_s: float
+    """Longest time, over the track starts with truth, from a start until the error first
+    fell to OVER_M or less (NaN without truth; inf when it never did)."""
+    longest_over_2m_s: float
+    """Longest stretch of scored epochs with the error above OVER_M."""
 
 
 def score(recording: Recording, run: OfflineRun, max_gap_ns: int, horizontal: bool = False
           ) -> dict[str, FormationScore]:
-    """Baselines on every epoch's readings and the errors of all three methods."""
+    """Baselines on the readings of every epoch with enough anchors, and the errors of all
+    three methods."""
     site = recording.site
     D = site.dim
     outline = floor_outline(recording)
@@ -74,10 +110,13 @@ def score(recording: Recording, run: OfflineRun, max_gap_ns: int, horizontal: bo
         E = len(formation.epochs)
         t = np.array([e.t_ns for e in formation.epochs], dtype=np.int64)
         positions = {m: np.full((E, D), np.nan) for m in METHODS}
+        anchors = np.array([e.anchors for e in formation.epochs], dtype=np.int64)
         for k, (epoch, estimate, measurement) in enumerate(
                 zip(formation.epochs, formation.estimates, formation.measurements)):
             if estimate is not None:
                 positions["tracker"][k] = estimate.position
+            if anchors[k] < MIN_ANCHORS:
+                continue
             offsets = geometry.world_offsets(body, epoch.carrier_attitude)
             heights = getattr(measurement, "height_delta", None)
             positions["nls"][k] = baselines.multilaterate(
@@ -87,15 +126,59 @@ def score(recording: Recording, run: OfflineRun, max_gap_ns: int, horizontal: bo
                 epoch.z, site.rn_positions, offsets, measurement.bias, outline=outline)
         truth = _truth(recording, name, t, max_gap_ns)
         scored = np.isfinite(truth).all(axis=1) & np.isfinite(positions["tracker"]).all(axis=1)
+        anchored = scored & (anchors >= MIN_ANCHORS)
         errors = {}
         axes = slice(0, 2) if horizontal else slice(0, D)
         for method, p in positions.items():
             e = np.linalg.norm(p[:, axes] - truth[:, axes], axis=1)
-            e[~scored] = np.nan
+            e[~(anchored if method != "tracker" else scored)] = np.nan
             errors[method] = e
-        stats = {m: ErrorStats.of(e[scored]) for m, e in errors.items()}
-        scores[name] = FormationScore(name, t, truth, positions, scored, errors, stats)
+        stats = {"tracker": ErrorStats.of(errors["tracker"][scored]),
+                 "tracker_anchored": ErrorStats.of(errors["tracker"][anchored])}
+        stats |= {m: ErrorStats.of(errors[m][anchored]) for m in METHODS[1:]}
+        behaviour = _behaviour(formation, t, errors["tracker"], scored)
+        scores[name] = FormationScore(name, t, truth, positions, scored, anchored, errors, stats,
+                                      behaviour)
     return scores
+
+
+def _behaviour(formation, t: np.ndarray, error: np.ndarray, scored: np.ndarray) -> Behaviour:
+    estimates = [(k, e) for k, e in enumerate(formation.estimates) if e is not None]
+    starts = [k for k, e in estimates if e.start]
+    steps = [float(np.linalg.norm(b.position - a.position))
+             for (_, a), (_, b) in zip(estimates, estimates[1:]) if not b.start]
+    converge = []
+    for k in starts:
+        later = np.flatnonzero(scored[k:])
+        if later.size == 0:
+            continue
+        within = later[error[k:][later] <= OVER_M]
+        converge.append((t[k + within[0]] - t[k]) * 1e-9 if within.size else math.inf)
+    longest = 0.0
+    run_start = None
+    for k in np.flatnonzero(scored):
+        if error[k] > OVER_M:
+            run_start = t[k] if run_start is None else run_start
+            longest = max(longest, (t[k] - run_start) * 1e-9)
+        else:
+            run_start = None
+    return Behaviour(len(starts), max(steps, default=0.0),
+                     max(converge) if converge else math.nan, longest)
+
+
+def format_behaviour(b: Behaviour) -> str:
+    return (f"  track: {b.starts} start(s), largest step {b.max_step_m:.2f} m, within "
+            f"{OVER_M:g} m {b.converge_s:.1f} s after a start (worst), longest stretch over "
+            f"{OVER_M:g} m {b.longest_over_2m_s:.1f} s")
+
+
+def format_counts(counts: dict[str, int]) -> str:
+    """Readings taken, combined and dropped by reason (DROPS): nothing is dropped silently."""
+    drops = {reason: counts[reason] for reason in DROPS if counts.get(reason)}
+    dropped = ", ".join(f"{reason} {n}" for reason, n in drops.items()) or "none"
+    return (f"  readings: {counts['readings']} grouped ({counts['readings_combined']} combined "
+            f"with another of the same link), {counts['pooled_epochs']} epochs pooled for a "
+            f"start; dropped: {dropped}")
 
 
 def _truth(recording: Recording, formation: str, t: np.ndarray, max_gap_ns: int) -> np.ndarray:
@@ -109,18 +192,29 @@ def _truth(recording: Recording, formation: str, t: np.ndarray, max_gap_ns: int)
 
 def pooled(scores: dict[str, FormationScore]) -> dict[str, ErrorStats]:
     """Statistics over the scored epochs of every formation together."""
-    return {m: ErrorStats.of(np.concatenate([s.errors[m][s.scored] for s in scores.values()]))
-            for m in METHODS}
+    out = {"tracker": ErrorStats.of(np.concatenate([s.errors["tracker"][s.scored]
+                                                    for s in scores.values()])),
+           "tracker_anchored": ErrorStats.of(np.concatenate([s.errors["tracker"][s.anchored]
+                                                             for s in scores.values()]))}
+    return out | {m: ErrorStats.of(np.concatenate([s.errors[m][s.anchored]
+                                                   for s in scores.values()]))
+                  for m in METHODS[1:]}
 
 
-def format_table(title: str, stats: dict[str, ErrorStats]) -> str:
+def format_table(title: str, stats: dict[str, ErrorStats], skipped: int = 0) -> str:
+    """The accuracy table; with `skipped` epochs the baselines could not fix (fewer than three
+    anchors), a row of the tracker on the baselines' epochs too."""
     lines = [title,
-             f"  {'method':<20} {'epochs':>6} {'mean':>7} {'rmse':>7} {'p50':>7} {'p90':>7} "
+             f"  {'method':<22} {'epochs':>6} {'mean':>7} {'rmse':>7} {'p50':>7} {'p90':>7} "
              f"{'p95':>7} {'>2 m':>6}"]
-    for method in METHODS:
+    rows = ("tracker", "tracker_anchored", "nls", "centroid") if skipped else METHODS
+    for method in rows:
         s = stats[method]
-        lines.append(f"  {LABELS[method]:<20} {s.epochs:>6} {s.mean:>7.3f} {s.rmse:>7.3f} "
+        lines.append(f"  {LABELS[method]:<22} {s.epochs:>6} {s.mean:>7.3f} {s.rmse:>7.3f} "
                      f"{s.p50:>7.3f} {s.p90:>7.3f} {s.p95:>7.3f} {s.over_2m:>6.1%}")
+    if skipped:
+        lines.append(f"  baselines on the {stats['nls'].epochs} epochs with ≥ {MIN_ANCHORS} "
+                     f"anchors ({skipped} skipped)")
     return "\n".join(lines)
 
 
@@ -141,10 +235,11 @@ def report_dict(scores: dict[str, FormationScore], run: OfflineRun, settings: di
     out["links_fused"] = run.links_fused
     out["links_rejected"] = run.links_rejected
     out["settings"] = settings
+    out["baseline_epochs_skipped"] = sum(s.skipped for s in scores.values())
     out["formations"] = {
-        name: {method: asdict(s.stats[method]) for method in METHODS}
-        | {"counters": asdict(run.formations[name].tracker.counters),
-           "assembler": asdict(run.formations[name].assembler.counters)}
+        name: {method: asdict(stats) for method, stats in s.stats.items()}
+        | {"behaviour": asdict(s.behaviour), "baseline_epochs_skipped": s.skipped,
+           "counts": run.formations[name].counts}
         for name, s in scores.items()}
     return out
 

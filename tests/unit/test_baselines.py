@@ -6,7 +6,7 @@ import numpy as np
 
 from cofuse.shared import pathloss
 from cofuse.shared.baselines import link_distances, multilaterate, search_box, weighted_centroid
-from cofuse.shared.tracker import FloorOutline
+from cofuse.shared.geometry import FloorOutline
 
 RN = np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0]])
 MODEL = pathloss.LogDistance(A=-40.0, n=2.0, sigma=2.0)

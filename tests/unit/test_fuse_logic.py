@@ -9,9 +9,9 @@ import pytest
 from cofuse.services.fuse import cli
 from cofuse.services.fuse.current_model import CurrentModel
 from cofuse.services.fuse.fusion import Fuser
-from cofuse.services.fuse.settings import FuseSettings, load_settings
+from cofuse.shared.tracking.settings import TrackingSettings, load_settings
 from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
-from cofuse.shared.messages import AttitudeSample, PathLossModelMsg, RssBatch, encode
+from cofuse.shared.messages import AttitudeSample, PathLossModelMsg, RssBatch, decode, encode
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import format_model
 from cofuse.shared.service import Counters
@@ -47,7 +47,7 @@ def attitude(node: str, t_ns: int, yaw: float) -> bytes:
                                  yaw=yaw))
 
 
-def make_fuser(settings: FuseSettings = FuseSettings(), site: SiteConfig = SITE,
+def make_fuser(settings: TrackingSettings = TrackingSettings(), site: SiteConfig = SITE,
                formations=None) -> tuple[Fuser, Counters]:
     counters = Counters(cli.COUNTERS)
     chosen = [site.formation_by_name["cart1"]] if formations is None else formations
@@ -89,7 +89,7 @@ def test_without_attitude_the_estimate_is_flagged_stale_and_counted():
 
 
 def test_fresh_attitude_is_used_and_an_old_one_is_stale():
-    fuser, counters = make_fuser(FuseSettings(max_attitude_age=0.2))
+    fuser, counters = make_fuser(TrackingSettings(max_attitude_age=0.2))
     assert fuser.attitude_sample(attitude("mn1a", T0 - 50_000_000, np.pi / 2), 0.0) == []
     assert round_of(fuser, 0, [4.0, 3.0], yaw=np.pi / 2) == []  # waits for mn1a's next sample
     [estimate] = fuser.attitude_sample(attitude("mn1a", T0 + 80_000_000, np.pi / 2), 0.0)
@@ -109,7 +109,7 @@ def test_fresh_attitude_is_used_and_an_old_one_is_stale():
 
 
 def test_a_round_stops_waiting_once_the_attitude_clock_is_past_the_maximum_age():
-    fuser, _ = make_fuser(FuseSettings(max_attitude_age=0.2))
+    fuser, _ = make_fuser(TrackingSettings(max_attitude_age=0.2))
     fuser.attitude_sample(attitude("mn1a", T0 - 10_000_000, 0.0), 0.0)
     assert round_of(fuser, 0, [4.0, 3.0]) == []
     assert round_of(fuser, 3, [4.0, 3.0]) == []     # RSS moves no clock: round 0 still waits
@@ -192,11 +192,11 @@ def test_a_refit_applies_from_its_valid_from_whenever_it_arrives():
 def test_rounds_before_the_first_model_comes_into_force_are_dropped():
     counters = Counters(cli.COUNTERS)
     first = model(fitted_at_ns=1, valid_from_ns=T0 + 5 * PERIOD)
-    fuser = Fuser(SITE, [CART], FuseSettings(), first, counters)
+    fuser = Fuser(SITE, [CART], TrackingSettings(), first, counters)
     estimates = _fuse_in_order(_traffic(rounds=8), fuser)
     assert [e.t_ns for e in estimates] == [T0 + seq * PERIOD + 3_000_000 for seq in (5, 6, 7)]
     assert counters["rounds_before_model"] == 5
-    pinned = Fuser(SITE, [CART], FuseSettings(), first, Counters(), from_start=True)
+    pinned = Fuser(SITE, [CART], TrackingSettings(), first, Counters(), from_start=True)
     assert len(_fuse_in_order(_traffic(rounds=8), pinned)) == 8
 
 
@@ -224,9 +224,10 @@ def test_a_one_node_formation_is_never_stale():
 def test_batches_of_a_round_already_fused_are_dropped_and_counted():
     fuser, counters = make_fuser()
     round_of(fuser, 5, [4.0, 3.0])
-    assert fuser.rss(beacon("mn1a", 4, np.array([4.0, 3.0])), 0.0) == []
-    assert fuser.rss(beacon("mn1b", 5, np.array([4.0, 3.0])), 0.0) == []
-    assert counters["dropped_late"] == 2
+    late = [beacon("mn1a", 4, np.array([4.0, 3.0])), beacon("mn1b", 5, np.array([4.0, 3.0]))]
+    assert [fuser.rss(payload, 0.0) for payload in late] == [[], []]
+    readings = sum(len(decode(RssBatch, payload).rn) for payload in late)
+    assert counters["late_readings"] == readings > 0 and counters["dropped_late"] == 0
 
 
 def test_a_newer_round_stamped_before_the_last_update_is_dropped():
@@ -261,7 +262,7 @@ def test_one_round_stamped_far_in_the_future_does_not_freeze_the_formation():
 
 
 def test_an_incomplete_round_is_fused_after_the_idle_timeout():
-    fuser, counters = make_fuser(FuseSettings(epoch_timeout=0.25))
+    fuser, counters = make_fuser(TrackingSettings(epoch_timeout=0.25))
     assert fuser.rss(beacon("mn1a", 0, np.array([4.0, 3.0])), now=10.0) == []
     assert fuser.release_due(10.2) == []
     [estimate] = fuser.release_due(10.3)

@@ -38,7 +38,7 @@ def test_round_trip_as_msgpack_map(message):
     assert m.decode(type(message), payload) == message
     as_map = msgspec.msgpack.decode(payload)  # what a consumer in another language sees
     assert isinstance(as_map, dict)
-    assert as_map["schema"] == 1 and as_map["t_ns"] == message.t_ns
+    assert as_map["schema"] == message.schema and as_map["t_ns"] == message.t_ns
 
 
 def test_every_message_type_has_an_example():

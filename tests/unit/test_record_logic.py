@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from cofuse.services.fuse.fusion import Fuser
-from cofuse.services.fuse.settings import FuseSettings
+from cofuse.shared.tracking.settings import TrackingSettings
 from cofuse.services.record.recorder import (
     ATTITUDE,
     CALIBRATION,
@@ -31,7 +31,6 @@ from cofuse.services.replay.cli import _speed
 from cofuse.services.track.offline import OfflineConfig, track_recording
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, load_site_config
-from cofuse.shared.ekf import FilterSettings, RobustUpdate
 from cofuse.shared.messages import (
     AttitudeSample,
     CalibrationSamples,
@@ -50,7 +49,7 @@ from cofuse.shared.recording import (
     rss_batches,
 )
 from cofuse.shared.service import Counters
-from cofuse.shared.tracker import seq_newer
+from cofuse.shared.tracking.rounds import seq_newer
 
 REPO = Path(__file__).resolve().parents[2]
 SITE_FILE = REPO / "configs" / "site.toml"
@@ -422,7 +421,7 @@ def test_fuser_fed_the_replay_matches_offline_tracking_bit_for_bit(recorded):
     rec = load_recording(folder)
     stream = replay.build_stream(rec, LIVE.site, "gw0")
     formations = [LIVE.formation_by_name[name] for name in CARTS]
-    fuser = Fuser(LIVE, formations, FuseSettings(), stream.initial_model, Counters())
+    fuser = Fuser(LIVE, formations, TrackingSettings(), stream.initial_model, Counters())
     live = []
     for event in stream.events:
         if event.kind == replay.RSS:
@@ -433,9 +432,8 @@ def test_fuser_fed_the_replay_matches_offline_tracking_bit_for_bit(recorded):
             fuser.add_model(event.message)
     live += fuser.flush()
 
-    settings = FilterSettings(D=2, q=FuseSettings().q, robust=RobustUpdate(kind="huber"))
     offline = track_recording(rec, rec.model, rec.model_updates,
-                              OfflineConfig(settings, FuseSettings().max_attitude_age_ns, False))
+                              OfflineConfig(TrackingSettings(), False))
     tracked = [(e.formation, e.t_ns, e.position.tolist())
                for run in offline.formations.values() for e in run.estimates if e is not None]
     assert len(tracked) == len(live) > 70
@@ -469,7 +467,7 @@ def _live_fuser(traffic, delay_models_by: int = 0) -> list[Estimate]:
         for due, fit in [p for p in pending if p[0] <= k]:
             pending.remove((due, fit))
             if fuser is None:
-                fuser = Fuser(LIVE, [LIVE.formation_by_name[n] for n in CARTS], FuseSettings(),
+                fuser = Fuser(LIVE, [LIVE.formation_by_name[n] for n in CARTS], TrackingSettings(),
                               fit, Counters())
             else:
                 fuser.add_model(fit)
@@ -487,9 +485,7 @@ def test_without_model_json_track_starts_where_the_live_fuser_did_and_switches_w
     record(tmp_path / "rec", traffic)
     rec = load_recording(tmp_path / "rec")
     assert rec.model is None and len(rec.model_updates) == 2
-    settings = FilterSettings(D=2, q=FuseSettings().q, robust=RobustUpdate(kind="huber"))
-    offline = track_recording(rec, None, rec.model_updates,
-                              OfflineConfig(settings, FuseSettings().max_attitude_age_ns, False))
+    offline = track_recording(rec, None, rec.model_updates, OfflineConfig(TrackingSettings(), False))
     tracked = sorted((e.formation, e.t_ns, e.position.tolist())
                      for run in offline.formations.values() for e in run.estimates if e)
     assert min(t for _, t, _ in tracked) >= T0 + 15 * PERIOD

@@ -16,14 +16,14 @@ from cofuse.shared.tracker import (
     AttitudeBuffer,
     Epoch,
     EpochAssembler,
-    FloorOutline,
     FormationTracker,
     ModelSchedule,
     SlantRangeMeasurementModel,
     joint_link_update,
     model_for_formation,
-    seq_newer,
 )
+from cofuse.shared.geometry import FloorOutline
+from cofuse.shared.tracking.rounds import GroupingSettings, seq_newer
 
 RN = np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0]])
 RN_NAMES = ("r0", "r1", "r2", "r3")
@@ -70,14 +70,46 @@ def test_a_newer_round_emits_the_open_one_incomplete_and_late_batches_are_droppe
     assembler.add(batch("a", 65535, 100, {"r0": -50.0}))
     (partial,) = assembler.add(batch("a", 0, 200, {"r0": -51.0}))   # seq wrapped: newer
     assert partial.beacon_seq == 65535 and np.isnan(partial.z[1]).all()
-    assert assembler.add(batch("b", 65535, 210, {"r0": -52.0})) == []  # its round is gone
-    assert assembler.add(batch("a", 0, 220, {"r1": -53.0})) == []      # a twice in round 0
+    assert assembler.add(batch("b", 65535, 190, {"r0": -52.0})) == []  # its round is gone
+    assert assembler.add(batch("a", 0, 220, {"r0": -49.0, "r1": -53.0})) == []  # a again
     (last,) = assembler.flush()
-    assert last.beacon_seq == 0 and last.z[0, 0] == -51.0 and np.isnan(last.z[0, 1])
-    c = assembler.counters
-    assert (c.late_batch, c.duplicate_batch, c.partial_epochs) == (1, 1, 2)
-    assert assembler.add(batch("b", 0, 230, {"r0": -50.0})) == []    # emitted round: late
-    assert assembler.counters.late_batch == 2
+    # a's two readings of r0 in round 0 are averaged, not dropped.
+    assert last.beacon_seq == 0 and last.z[0, 0] == -50.0 and last.z[0, 1] == -53.0
+    assert last.count[0, 0] == 2 and last.t_ns == 220
+    r = assembler.round_counters
+    assert (r.late, r.combined, r.partial_rounds, r.readings) == (1, 1, 2, 4)
+    assert assembler.add(batch("b", 0, 210, {"r0": -50.0})) == []    # emitted round: late
+    assert assembler.round_counters.late == 2
+
+
+def test_a_sequence_that_restarts_or_jumps_starts_a_new_round_at_once():
+    assembler = EpochAssembler("f", ["a"], RN_NAMES)
+    assert len(assembler.add(batch("a", 5100, 100, {"r0": -50.0}))) == 1
+    # The node rebooted: its counter restarts at 0 while time goes on.
+    (restarted,) = assembler.add(batch("a", 0, 200, {"r0": -51.0}))
+    assert restarted.beacon_seq == 0 and restarted.t_ns == 200
+    # A forged jump far ahead, then genuine traffic again: every genuine round still fuses.
+    assert len(assembler.add(batch("a", 30000, 250, {"r0": -90.0}))) == 1
+    (genuine,) = assembler.add(batch("a", 1, 300, {"r0": -52.0}))
+    assert genuine.beacon_seq == 1 and genuine.z[0, 0] == -52.0
+    assert assembler.round_counters.sequence_restarts == 2 and assembler.round_counters.late == 0
+
+
+def test_readings_without_a_round_are_grouped_in_windows_of_message_time():
+    assembler = EpochAssembler("f", ["a"], RN_NAMES, grouping=GroupingSettings(
+        "auto", window_ns=1000, lateness_ns=200))
+    def one(t, rn, rss):
+        return RssBatch(t_ns=t, gateway="g", formation="f", node="a", rn=[rn], rss_dbm=[rss])
+    assert assembler.add(one(100, "r0", -50.0)) == []
+    assert assembler.add(one(900, "r1", -60.0)) == []
+    assert assembler.add(one(1100, "r0", -54.0)) == []      # next window; the first still waits
+    assert assembler.add(one(950, "r0", -52.0)) == []       # delayed, within the lateness
+    (first,) = assembler.add(one(1250, "r2", -70.0))         # clock past 1000 + 200
+    assert first.beacon_seq is None and first.t_ns == (100 + 900 + 950) // 3
+    assert first.z[0, 0] == -51.0 and first.count[0, 0] == 2 and first.z[0, 1] == -60.0
+    assert assembler.add(one(990, "r3", -65.0)) == []       # its window is closed: late
+    (second,) = assembler.flush()
+    assert second.readings == 2 and assembler.round_counters.late == 1
 
 
 def test_unknown_names_and_bad_readings_are_counted_not_fused():
@@ -87,7 +119,8 @@ def test_unknown_names_and_bad_readings_are_counted_not_fused():
     # A batch that never went through message validation (the assembler reads any object with
     # RssBatch's fields).
     bad = SimpleNamespace(t_ns=2, formation="f", node="a", beacon_seq=2,
-                          rn=["r0", "rX", "r1", "r2"], rss_dbm=[-50.0, -50.0, float("nan"), 3.0])
+                          rn=["r0", "rX", "r1", "r2"], rss_dbm=[-50.0, -50.0, float("nan"), 3.0],
+                          reading_times=lambda: [2] * 4)
     (out,) = assembler.add(bad)
     assert out.z[0, 0] == -50.0 and np.isnan(out.z[0, 1:]).all()
     c = assembler.counters
@@ -359,15 +392,17 @@ def test_a_jump_within_the_bound_is_fused_at_once():
 def test_a_diverging_update_is_not_reported_and_the_track_restarts():
     offsets = np.zeros((1, 2))
     z = readings(np.array([4.0, 3.0]), offsets)
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    assert tracker.step(epoch(0, z)).start == "first"
     # Unvalidated on purpose: a PathLossModelMsg can no longer carry such a sigma.
-    tracker = FormationTracker(settings(), RN, offsets,
-                               pathloss.LogDistance(A=-40.0, n=2.0, sigma=1e-200))
-    assert tracker.step(epoch(0, z)) is None
+    tracker.set_path_loss(pathloss.LogDistance(A=-40.0, n=2.0, sigma=1e-200))
+    assert tracker.step(epoch(100_000_000, z + 3.0)) is None
     assert tracker.counters.diverged == 1 and not tracker.started
     tracker.set_path_loss(MODEL)
-    est = tracker.step(epoch(100_000_000, z))
-    assert est is not None and np.linalg.norm(est.position - [4.0, 3.0]) < 0.5
-    assert np.isfinite(est.covariance).all() and tracker.counters.epochs == 1
+    est = tracker.step(epoch(200_000_000, z))
+    assert est is not None and est.start == "diverged"
+    assert np.linalg.norm(est.position - [4.0, 3.0]) < 0.5
+    assert np.isfinite(est.covariance).all() and tracker.counters.starts == 2
 
 
 def test_a_new_model_applies_from_the_next_update_and_keeps_the_track():

@@ -1,0 +1,260 @@
+"""How one formation's readings become rounds: the round-grouping policies.
+
+A reading is (time, receiver, transmitter, RSS). Receivers report in two shapes, and each has its
+policy:
+
+- **`SequenceRounds`** — a coordinator round: the batches that carry one `beacon_seq` (one per
+  mobile node per beacon, SPEC §3). A round closes when every node of the formation reported,
+  when a batch of another round arrives, or when it is closed from outside (the live fuser's idle
+  timeout, the end of a stream). Several readings of one link in a round are combined, never
+  dropped. Sequence numbers are trusted only as far as time agrees with them: a batch whose
+  sequence is older than the open round's but whose time is later is a counter that restarted (a
+  node rebooted, a forged jump was followed by genuine traffic) and starts a new round at once,
+  counted in `sequence_restarts`; a batch older in both is late.
+- **`WindowRounds`** — receivers on their own clocks (BLE scanners, phones scanning access
+  points): readings grouped by fixed windows of message time, `[k·W, (k+1)·W)`, per formation.
+  A window closes once a reading at or after its end plus `lateness` has been seen (the
+  formation's reading clock), so a reading delayed by up to `lateness` behind another receiver's
+  still joins its window; the windows are a function of message time only, the same for a live
+  fuser and for `cofuse track`. A reading for a window already closed is late.
+
+Combining: the readings of one link (node i, RN j) in one round are averaged in dB; the round
+keeps how many were averaged (`count`), so the update can weight the mean by its lower variance.
+A round's time is the latest reading's time in a coordinator round (when the round was complete)
+and the mean of its readings' times in a window (where the readings were, on average, taken).
+
+`choose_grouping` picks the policy from the data: `beacon_seq` present → rounds, absent →
+windows; `--grouping` overrides it.
+
+Each policy only groups: unknown names and out-of-range values are filtered by the caller
+(shared/tracker.EpochAssembler), and the clock checks against far-future times live in the
+tracker and the fuser.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+Grouping = Literal["auto", "sequence", "window"]
+GROUPINGS: tuple[str, ...] = ("auto", "sequence", "window")
+
+SEQ_MODULUS = 1 << 16
+"""Beacon sequence numbers are u16 on the coordinator's wire (SPEC §3) and wrap."""
+
+DEFAULT_WINDOW_NS = 500_000_000
+"""Width of a grouping window. Chosen by `cofuse tune` on calibration recordings (docs/tuning.md):
+long enough that scanners at 1-3 Hz put three or more anchors in most windows, short enough that
+a walker moves less than the RSS range error (0.25 m at 0.5 m/s) within one."""
+
+DEFAULT_LATENESS_NS = 200_000_000
+"""How long after its end a window waits for a reading delayed behind other receivers' (network
+and gateway buffering; an ESPresense node publishes within tens of ms of hearing a beacon)."""
+
+
+def seq_newer(a: int, b: int) -> bool:
+    """True when sequence number `a` comes after `b` (serial-number arithmetic modulo 2^16)."""
+    return 0 < (a - b) % SEQ_MODULUS < SEQ_MODULUS // 2
+
+
+@dataclass
+class Round:
+    """One formation's readings grouped for one update.
+
+    `z` (M, N) mean RSS in dBm per link, NaN where not heard; `count` (M, N) how many readings
+    each mean combines; `t_ns` the round's time; `beacon_seq` the coordinator's counter (None for
+    a window); `complete` False for a coordinator round closed before every node reported."""
+
+    t_ns: int
+    beacon_seq: int | None
+    z: Array
+    count: NDArray[np.int64]
+    complete: bool = True
+
+    @property
+    def readings(self) -> int:
+        return int(self.count.sum())
+
+
+@dataclass
+class RoundCounters:
+    """What the grouping did with the readings it was given."""
+
+    readings: int = 0
+    """Readings taken into a round."""
+    combined: int = 0
+    """Readings averaged with an earlier reading of the same link in the same round."""
+    late: int = 0
+    """Readings of a round already closed (dropped)."""
+    sequence_restarts: int = 0
+    """Coordinator rounds started because the sequence went back while time went on."""
+    partial_rounds: int = 0
+    """Coordinator rounds closed before every node reported."""
+
+
+class _Accumulator:
+    """Sums and counts of one round's readings, per link."""
+
+    def __init__(self, M: int, N: int) -> None:
+        self.total = np.zeros((M, N))
+        self.count = np.zeros((M, N), dtype=np.int64)
+        self.t_max = -1
+        self.t_sum = 0
+        self.nodes: set[int] = set()
+
+    def add(self, node: int, rn: NDArray[np.int64], rss: Array, t_ns: NDArray[np.int64],
+            counters: RoundCounters) -> None:
+        before = self.count[node].copy()
+        # np.add.at: one batch may repeat a link (a scanner reporting twice in one message).
+        np.add.at(self.total, (node, rn), rss)
+        np.add.at(self.count, (node, rn), 1)
+        started = np.count_nonzero((before == 0) & (self.count[node] > 0))
+        counters.combined += len(rn) - int(started)
+        counters.readings += len(rn)
+        self.nodes.add(node)
+        if len(t_ns):
+            self.t_max = max(self.t_max, int(t_ns.max()))
+            self.t_sum += int(t_ns.sum())
+
+    def mean(self) -> Array:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.count > 0, self.total / np.maximum(self.count, 1), np.nan)
+
+
+class SequenceRounds:
+    """Coordinator rounds by `beacon_seq` (see the module docstring)."""
+
+    def __init__(self, M: int, N: int) -> None:
+        self.M, self.N = M, N
+        self.counters = RoundCounters()
+        self._open: _Accumulator | None = None
+        self._seq: int | None = None
+        self._closed: tuple[int, int] | None = None
+        """(beacon_seq, t_ns) of the last round closed."""
+
+    @property
+    def is_open(self) -> bool:
+        return self._open is not None
+
+    def add(self, node: int, seq: int, rn: NDArray[np.int64], rss: Array,
+            t_ns: NDArray[np.int64], batch_t_ns: int) -> list[Round]:
+        seq %= SEQ_MODULUS
+        out: list[Round] = []
+        if self._open is not None and seq != self._seq:
+            if seq_newer(seq, self._seq):
+                out += self.close()
+            elif batch_t_ns > self._open.t_max:
+                self.counters.sequence_restarts += 1
+                out += self.close()
+            else:
+                self.counters.late += len(rn)
+                return out
+        if self._open is None:
+            if self._closed is not None and not seq_newer(seq, self._closed[0]):
+                if batch_t_ns <= self._closed[1]:
+                    self.counters.late += len(rn)
+                    return out
+                self.counters.sequence_restarts += 1
+            self._open, self._seq = _Accumulator(self.M, self.N), seq
+        self._open.add(node, rn, rss, t_ns, self.counters)
+        self._open.t_max = max(self._open.t_max, batch_t_ns)
+        if len(self._open.nodes) == self.M:
+            out += self.close()
+        return out
+
+    def close(self) -> list[Round]:
+        """Close the open round, however incomplete."""
+        acc = self._open
+        if acc is None:
+            return []
+        complete = len(acc.nodes) == self.M
+        self.counters.partial_rounds += not complete
+        self._closed = (self._seq, acc.t_max)
+        self._open = self._seq = None
+        return [Round(acc.t_max, self._closed[0], acc.mean(), acc.count, complete)]
+
+
+@dataclass
+class _Window:
+    acc: _Accumulator
+    index: int
+
+
+class WindowRounds:
+    """Fixed windows of message time per formation (see the module docstring)."""
+
+    def __init__(self, M: int, N: int, width_ns: int = DEFAULT_WINDOW_NS,
+                 lateness_ns: int = DEFAULT_LATENESS_NS) -> None:
+        if width_ns <= 0 or lateness_ns < 0:
+            raise ValueError(f"need width_ns > 0 and lateness_ns >= 0, got {width_ns}, "
+                             f"{lateness_ns}")
+        self.M, self.N = M, N
+        self.width_ns, self.lateness_ns = int(width_ns), int(lateness_ns)
+        self.counters = RoundCounters()
+        self._windows: dict[int, _Accumulator] = {}
+        self._closed_below: int | None = None
+        """Windows with an index below this are closed."""
+        self.clock_ns: int | None = None
+        """The newest reading time seen."""
+
+    @property
+    def is_open(self) -> bool:
+        return bool(self._windows)
+
+    def add(self, node: int, rn: NDArray[np.int64], rss: Array, t_ns: NDArray[np.int64]
+            ) -> list[Round]:
+        if not len(rn):
+            return []
+        index = t_ns // self.width_ns
+        late = np.zeros(len(rn), dtype=bool)
+        if self._closed_below is not None:
+            late = index < self._closed_below
+            self.counters.late += int(np.count_nonzero(late))
+        for k in np.unique(index[~late]):
+            take = (index == k) & ~late
+            acc = self._windows.get(int(k))
+            if acc is None:
+                acc = self._windows[int(k)] = _Accumulator(self.M, self.N)
+            acc.add(node, rn[take], rss[take], t_ns[take], self.counters)
+        newest = int(t_ns.max())
+        self.clock_ns = newest if self.clock_ns is None else max(self.clock_ns, newest)
+        # Every window whose end plus the lateness is at or before the clock is complete.
+        return self._close_below((self.clock_ns - self.lateness_ns) // self.width_ns)
+
+    def close(self) -> list[Round]:
+        """Close every open window."""
+        if not self._windows:
+            return []
+        return self._close_below(max(self._windows) + 1)
+
+    def _close_below(self, index: int) -> list[Round]:
+        if self._closed_below is None or index > self._closed_below:
+            self._closed_below = index
+        out = []
+        for k in sorted(k for k in self._windows if k < index):
+            acc = self._windows.pop(k)
+            t_ns = acc.t_sum // max(int(acc.count.sum()), 1)
+            out.append(Round(int(t_ns), None, acc.mean(), acc.count))
+        return out
+
+
+@dataclass(frozen=True)
+class GroupingSettings:
+    """Which policy, and the window's parameters."""
+
+    grouping: Grouping = "auto"
+    window_ns: int = DEFAULT_WINDOW_NS
+    lateness_ns: int = DEFAULT_LATENESS_NS
+
+
+def choose_grouping(requested: Grouping, has_sequence: bool) -> Literal["sequence", "window"]:
+    """The policy for a formation: what was asked for, or — auto — rounds when the data says
+    which readings belong together (a `beacon_seq`), else windows."""
+    if requested != "auto":
+        return requested
+    return "sequence" if has_sequence else "window"
