@@ -20,8 +20,10 @@ policy:
 
 Combining: the readings of one link (node i, RN j) in one round are averaged in dB; the round
 keeps how many were averaged (`count`), so the update can weight the mean by its lower variance.
-A round's time is the latest reading's time in a coordinator round (when the round was complete)
-and the mean of its readings' times in a window (where the readings were, on average, taken).
+A round's time is the mean of its readings' times: where the readings were, on average, taken
+(in a coordinator round every reading of a node shares its batch's time; a window or a round of
+several scanners' reports spreads over its width, and its latest reading's time would be up to a
+width late for most of them).
 
 `choose_grouping` picks the policy from the data: `beacon_seq` present → rounds, absent →
 windows; `--grouping` overrides it.
@@ -104,6 +106,7 @@ class _Accumulator:
         self.total = np.zeros((M, N))
         self.count = np.zeros((M, N), dtype=np.int64)
         self.t_max = -1
+        self.t_base: int | None = None
         self.t_sum = 0
         self.nodes: set[int] = set()
 
@@ -119,7 +122,15 @@ class _Accumulator:
         self.nodes.add(node)
         if len(t_ns):
             self.t_max = max(self.t_max, int(t_ns.max()))
-            self.t_sum += int(t_ns.sum())
+            if self.t_base is None:
+                self.t_base = int(t_ns[0])
+            # Offsets from the first reading: a sum of epoch nanoseconds overflows int64.
+            self.t_sum += int((t_ns - self.t_base).sum())
+
+    def mean_time(self) -> int:
+        """The mean of the readings' times (the latest batch time when there are none)."""
+        n = int(self.count.sum())
+        return self.t_base + self.t_sum // n if n else self.t_max
 
     def mean(self) -> Array:
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -176,7 +187,7 @@ class SequenceRounds:
         self.counters.partial_rounds += not complete
         self._closed = (self._seq, acc.t_max)
         self._open = self._seq = None
-        return [Round(acc.t_max, self._closed[0], acc.mean(), acc.count, complete)]
+        return [Round(acc.mean_time(), self._closed[0], acc.mean(), acc.count, complete)]
 
 
 @dataclass
@@ -238,8 +249,7 @@ class WindowRounds:
         out = []
         for k in sorted(k for k in self._windows if k < index):
             acc = self._windows.pop(k)
-            t_ns = acc.t_sum // max(int(acc.count.sum()), 1)
-            out.append(Round(int(t_ns), None, acc.mean(), acc.count))
+            out.append(Round(acc.mean_time(), None, acc.mean(), acc.count))
         return out
 
 
