@@ -194,7 +194,8 @@ def test_rounds_before_the_first_model_comes_into_force_are_dropped():
     first = model(fitted_at_ns=1, valid_from_ns=T0 + 5 * PERIOD)
     fuser = Fuser(SITE, [CART], TrackingSettings(), first, counters)
     estimates = _fuse_in_order(_traffic(rounds=8), fuser)
-    assert [e.t_ns for e in estimates] == [T0 + seq * PERIOD + 3_000_000 for seq in (5, 6, 7)]
+    # A round's time is the mean of its readings': the two nodes' batches, 3 ms apart.
+    assert [e.t_ns for e in estimates] == [T0 + seq * PERIOD + 1_500_000 for seq in (5, 6, 7)]
     assert counters["rounds_before_model"] == 5
     pinned = Fuser(SITE, [CART], TrackingSettings(), first, Counters(), from_start=True)
     assert len(_fuse_in_order(_traffic(rounds=8), pinned)) == 8

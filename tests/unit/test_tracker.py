@@ -57,7 +57,7 @@ def test_a_round_is_emitted_when_every_node_reported():
     assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
     assert assembler.add(batch("a", 7, 100, {"r0": -50.0, "r2": -60.0})) == []
     (out,) = assembler.add(batch("b", 7, 130, {"r1": -55.0}))
-    assert out.beacon_seq == 7 and out.t_ns == 130      # the latest batch time of the round
+    assert out.beacon_seq == 7 and out.t_ns == 110      # the mean of its readings' times
     expected = np.full((2, 4), np.nan)
     expected[0, 0], expected[0, 2], expected[1, 1] = -50.0, -60.0, -55.0
     np.testing.assert_array_equal(out.z, expected)
@@ -75,7 +75,7 @@ def test_a_newer_round_emits_the_open_one_incomplete_and_late_batches_are_droppe
     (last,) = assembler.flush()
     # a's two readings of r0 in round 0 are averaged, not dropped.
     assert last.beacon_seq == 0 and last.z[0, 0] == -50.0 and last.z[0, 1] == -53.0
-    assert last.count[0, 0] == 2 and last.t_ns == 220
+    assert last.count[0, 0] == 2 and last.t_ns == (200 + 220 + 220) // 3
     r = assembler.round_counters
     assert (r.late, r.combined, r.partial_rounds, r.readings) == (1, 1, 2, 4)
     assert assembler.add(batch("b", 0, 210, {"r0": -50.0})) == []    # emitted round: late
@@ -151,11 +151,11 @@ def test_the_carrier_attitude_rule():
     buffer.add("a", 1000, 0.0, 0.0, 1.5)
     assert assembler.add(batch("a", 1, 110, {"r0": -50.0})) + \
         assembler.add(batch("b", 1, 120, {"r0": -50.0})) == []
-    assert assembler.held == 1                          # b has reported nothing since 120
-    assert assembler.release(clock_ns=170) == []        # a sample of b at 170 would be fresh
-    (e1,) = assembler.release(clock_ns=171)
+    assert assembler.held == 1                          # round time 115; b reported at 100
+    assert assembler.release(clock_ns=165) == []        # a sample of b at 165 would be fresh
+    (e1,) = assembler.release(clock_ns=166)
     np.testing.assert_array_equal(e1.attitude, [[0.1, 0.2, 0.3]] * 2)   # b stands in for a
-    assert not e1.attitude_stale and e1.attitude_age_ns == 20
+    assert not e1.attitude_stale and e1.attitude_age_ns == 15
     assembler.add(batch("a", 2, 500, {"r0": -50.0}))
     assert assembler.add(batch("b", 2, 500, {"r0": -50.0})) == []
     (e2,) = assembler.release(clock_ns=551)
@@ -205,8 +205,9 @@ def test_a_round_takes_the_nearer_of_the_samples_bracketing_it_whatever_the_arri
     in_time_order = sorted(samples + batches, key=lambda item: (t_of(item), item[0] == "rss"))
     offline = fuse(in_time_order)
     assert len(offline) == 17 and not any(stale for _, _, stale, _ in offline)
-    # Round 1 closes at t = 135: a's samples at 123 and 143 bracket it, b's at 134 and 154.
-    assert offline[0][0] == 135 and offline[0][3] == 143 - 135   # the host's, the nearer one
+    # Round 1 is at t = (130 + 135) // 2 = 132: a's samples at 123 and 143 bracket it, b's at
+    # 114 and 134.
+    assert offline[0][0] == 132 and offline[0][3] == 132 - 123   # the host's, the nearer one
     for seed in range(20):
         delays = np.random.default_rng(seed)
         arrivals = []
