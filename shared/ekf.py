@@ -189,8 +189,11 @@ class RssMeasurementModel:
         N = self.rn_positions.shape[0]
         self.path_loss = path_loss
         self.bias = None if bias is None else np.array(bias, dtype=np.float64)
-        if self.bias is not None and (self.bias.ndim != 2 or self.bias.shape[1] != N or not np.all(np.isfinite(self.bias))):
-            raise ValueError(f"bias must be a finite (M, {N}) array, got shape {self.bias.shape}")
+        # (K, M, N): one bias per formation of a stack (the model's per-node offsets differ).
+        if self.bias is not None and (self.bias.ndim not in (2, 3) or self.bias.shape[-1] != N
+                                      or not np.all(np.isfinite(self.bias))):
+            raise ValueError(f"bias must be a finite (M, {N}) or (K, M, {N}) array, got shape "
+                             f"{self.bias.shape}")
         self.sigma2 = float(path_loss.sigma) ** 2
         self.drss_reference = drss_reference
         self.common_variance = 0.0
@@ -337,8 +340,8 @@ def _readings(measurement: RssMeasurementModel, z: ArrayLike, offsets_world: Arr
     z = np.asarray(z, dtype=np.float64)
     if z.shape != (K, M * measurement.N):
         raise ValueError(f"z must be (K={K}, M·N={M * measurement.N}), got {z.shape}")
-    if measurement.bias is not None and measurement.bias.shape[0] != M:
-        raise ValueError(f"the measurement bias is for {measurement.bias.shape[0]} nodes, offsets for {M}")
+    if measurement.bias is not None and measurement.bias.shape[-2] != M:
+        raise ValueError(f"the measurement bias is for {measurement.bias.shape[-2]} nodes, offsets for {M}")
     z = measurement.measurements(z)
     node_ok = np.all(np.isfinite(offsets_world), axis=-1)
     valid = np.isfinite(z) & np.repeat(node_ok, measurement.N, axis=1)

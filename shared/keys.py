@@ -14,6 +14,7 @@ concrete key back into its parts.
 | estimate            | cofuse/{site}/estimate/{formation}               |
 | truth               | cofuse/{site}/truth/{formation}                  |
 | alive               | cofuse/{site}/alive/{service}/{instance}         |
+| shard               | cofuse/{site}/shard/{service}/{instance}         |
 | health              | cofuse/{site}/health/{service}/{instance}        |
 """
 
@@ -81,6 +82,13 @@ def alive(site: str, service: str = ANY, instance: str = ANY) -> str:
                 _chunk(instance, "instance"))
 
 
+def shard(site: str, service: str = ANY, instance: str = ANY) -> str:
+    """Liveliness of a service instance that is ready to take a share of the site's work (a
+    fuser declares it once it can fuse; `alive` is declared as soon as it joins)."""
+    return _key(_chunk(site, "site"), "shard", _chunk(service, "service"),
+                _chunk(instance, "instance"))
+
+
 def health(site: str, service: str = ANY, instance: str = ANY) -> str:
     return _key(_chunk(site, "site"), "health", _chunk(service, "service"),
                 _chunk(instance, "instance"))
@@ -108,6 +116,7 @@ _LAYOUTS: dict[str, tuple[str, ...]] = {
     "estimate": ("estimate", "{formation}"),
     "truth": ("truth", "{formation}"),
     "alive": ("alive", "{service}", "{instance}"),
+    "shard": ("shard", "{service}", "{instance}"),
     "health": ("health", "{service}", "{instance}"),
 }
 

@@ -275,6 +275,8 @@ class Estimate(_Message, kw_only=True):
     readings for longer than the restart gap), "diverged" (a numerically failed update),
     "inconsistent" (innovations beyond the χ² bound for seconds: the track re-initialised from a
     fresh fix), "resumed" (continued from an earlier estimate); "" on every other estimate.
+    `fuser` is the instance that published it: while a formation moves between fusers (one joins
+    or leaves) two may briefly publish it, and a consumer tells them apart by this field.
     """
 
     schema: int = 1
@@ -290,6 +292,7 @@ class Estimate(_Message, kw_only=True):
     attitude_age_ns: int = -1
     attitude_stale: bool = False
     track_start: Literal["", "first", "silence", "diverged", "inconsistent", "resumed"] = ""
+    fuser: str = ""
 
     def __post_init__(self) -> None:
         super().__post_init__()

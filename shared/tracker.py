@@ -452,8 +452,9 @@ class SlantRangeMeasurementModel(RssMeasurementModel):
                  bias: ArrayLike | None, height_delta: ArrayLike) -> None:
         super().__init__(rn_positions, path_loss, bias)
         self.height_delta = np.array(height_delta, dtype=np.float64)
-        if self.height_delta.ndim != 2 or self.height_delta.shape[1] != self.N:
-            raise ValueError(f"height_delta must be (M, {self.N}), got {self.height_delta.shape}")
+        if self.height_delta.ndim not in (2, 3) or self.height_delta.shape[-1] != self.N:
+            raise ValueError(f"height_delta must be (M, {self.N}) or (K, M, {self.N}), got "
+                             f"{self.height_delta.shape}")
 
     def predict(self, x: Array, offsets_world: Array, d_min: float = D_MIN
                 ) -> tuple[Array, Array]:
@@ -514,15 +515,16 @@ class TrackEstimate:
     attitude_age_ns: int
     start: str = ""
 
-    def to_message(self, nodes: Sequence[str]) -> Estimate:
-        """The wire Estimate the live fuser publishes."""
+    def to_message(self, nodes: Sequence[str], fuser: str = "") -> Estimate:
+        """The wire Estimate the live fuser (instance `fuser`) publishes."""
         return Estimate(t_ns=self.t_ns, formation=self.formation,
                         position=self.position.tolist(), velocity=self.velocity.tolist(),
                         covariance=self.covariance.ravel().tolist(),
                         covariance_dim=self.covariance.shape[0], node=list(nodes),
                         node_position=self.node_positions.tolist(), readings_used=self.used,
                         readings_rejected=self.rejected, attitude_age_ns=self.attitude_age_ns,
-                        attitude_stale=self.attitude_stale, track_start=self.start)
+                        attitude_stale=self.attitude_stale, track_start=self.start,
+                        fuser=fuser)
 
 
 @dataclass
@@ -549,6 +551,13 @@ class TrackerCounters:
     """Updates whose estimate left the floor outline and was moved back onto it."""
     link_updates: int = 0
     links_dropped: int = 0
+
+
+@dataclass(frozen=True)
+class UpdatePlan:
+    """An epoch that is an ordinary EKF update of a running track: its readings (1, M·N)."""
+
+    z: Array
 
 
 @dataclass(frozen=True)
@@ -617,6 +626,8 @@ class FormationTracker:
                                               start.consistency_probability)
         self._start_reason = "first"
         """Why the next track starts (while `engine` is None)."""
+        self._resumed = False
+        """The next estimate continues a resumed track (flagged "resumed")."""
 
     @property
     def M(self) -> int:
@@ -646,6 +657,25 @@ class FormationTracker:
             self.set_path_loss(*model_for_formation(model, rn_names, nodes))
             self.model = model
 
+    def resume(self, t_ns: int, x: ArrayLike, P: ArrayLike) -> bool:
+        """Continue the track that an estimate published at t_ns describes (state x (S,) =
+        [position, velocity], covariance P (S, S)): a formation taken over from another fuser,
+        or this fuser's own before a restart. Its next estimate is flagged "resumed"; a silence
+        longer than the restart gap still starts afresh. False (nothing changes) when the track
+        has started already or the state does not fit."""
+        x = np.asarray(x, dtype=np.float64)
+        P = np.asarray(P, dtype=np.float64)
+        S = self.settings.S
+        if (self.engine is not None or x.shape != (S,) or P.shape != (S, S)
+                or not (np.isfinite(x).all() and np.isfinite(P).all())):
+            return False
+        self.engine = BatchedEngine(self.settings, self.measurement, x[None].copy(),
+                                    P[None].copy())
+        self.last_t_ns = int(t_ns)
+        self._resumed = True
+        self.consistency.reset()
+        return True
+
     def advance(self, t_ns: int) -> bool:
         """Predict the track to t_ns; False (and nothing changes) when t_ns is in its past or
         the track has not started."""
@@ -658,7 +688,20 @@ class FormationTracker:
     def step(self, epoch: Epoch) -> TrackEstimate | None:
         """Fuse one epoch; None when it is older than the last update, too far ahead of it
         (unless confirming a candidate time base), has no reading, is pooled for a start's fix,
-        or diverged."""
+        or diverged. `step_many` does the same for many trackers at once."""
+        plan = self.prepare(epoch)
+        if not isinstance(plan, UpdatePlan):
+            return plan
+        self.advance(epoch.t_ns)
+        with np.errstate(all="ignore"):  # a diverging update is caught in finish()
+            report = self.engine.update(plan.z, self.offsets_world[None])
+        return self.finish(epoch, int(report.used[0]), int(report.rejected[0]),
+                           float(report.nis[0]))
+
+    def prepare(self, epoch: Epoch) -> UpdatePlan | TrackEstimate | None:
+        """Everything of `step` before the EKF update: the guards, and a track's (re)start. An
+        UpdatePlan when the epoch is an ordinary update of a running track, else what `step`
+        returns for it."""
         if self.last_t_ns is not None and epoch.t_ns < self.last_t_ns:
             self.counters.dropped_old += 1
             return None
@@ -680,24 +723,27 @@ class FormationTracker:
             self._stop_track("silence")
         if self.engine is None:
             return self._start(epoch)
-        self.advance(epoch.t_ns)
-        with np.errstate(all="ignore"):  # a diverging update is caught just below
-            report = self.engine.update(z, self.offsets_world[None])
+        return UpdatePlan(z)
+
+    def finish(self, epoch: Epoch, used: int, rejected: int, nis: float
+               ) -> TrackEstimate | None:
+        """Everything of `step` after the EKF update of an UpdatePlan."""
         if not (np.isfinite(self.engine.x).all() and np.isfinite(self.engine.P).all()):
             self.counters.diverged += 1
             self._stop_track("diverged")
             return None
-        used, nis = int(report.used[0]), float(report.nis[0])
         if self.consistency.add(epoch.t_ns, nis, used):
             self.counters.reinitialised += 1
             self._stop_track("inconsistent")
             return self._start(epoch)
         self.keep_on_floor()
         self.counters.epochs += 1
-        return self.estimate(epoch, used, int(report.rejected[0]), nis)
+        start, self._resumed = ("resumed" if self._resumed else ""), False
+        return self.estimate(epoch, used, rejected, nis, start=start)
 
     def _stop_track(self, reason: str) -> None:
         self.engine = None
+        self._resumed = False
         self._start_reason = reason
         self.pool.clear()
         self.consistency.reset()
@@ -750,6 +796,57 @@ class FormationTracker:
     def node_position(self, node: int) -> Array:
         """Current position of node `node` (0 = host) with the last attitude's offsets."""
         return self.engine.x[0, :self.settings.D] + self.offsets_world[node]
+
+
+def step_many(work: Sequence[tuple[FormationTracker, Epoch]]) -> list[TrackEstimate | None]:
+    """`tracker.step(epoch)` for each (tracker, epoch) pair — each tracker at most once — with
+    the EKF predict and update of every ordinary update done in one BatchedEngine call per
+    stack of alike formations: the same filter settings, model in force and shape (M, N, slant
+    ranges or not). Formations are stacked with their own state, covariance, time step, attitude
+    offsets, per-node model offsets and heights, so the estimates are those of `step`, bit for
+    bit (tests/unit/test_tracker.py), at a fraction of the cost per formation."""
+    out: list[TrackEstimate | None] = [None] * len(work)
+    stacks: dict[tuple, list[int]] = {}
+    plans: dict[int, UpdatePlan] = {}
+    for k, (tracker, epoch) in enumerate(work):
+        plan = tracker.prepare(epoch)
+        if isinstance(plan, UpdatePlan) and not (np.isfinite(tracker.engine.x).all()
+                                                 and np.isfinite(tracker.engine.P).all()):
+            out[k] = tracker.finish(epoch, 0, 0, float("nan"))  # counted as diverged
+        elif isinstance(plan, UpdatePlan):
+            plans[k] = plan
+            m = tracker.measurement
+            key = (id(tracker.settings), id(tracker.model) if tracker.model is not None
+                   else id(m.path_loss), tracker.M, tracker.N, type(m), m.bias is None)
+            stacks.setdefault(key, []).append(k)
+        else:
+            out[k] = plan
+    for members in stacks.values():
+        trackers = [work[k][0] for k in members]
+        epochs = [work[k][1] for k in members]
+        first = trackers[0]
+        m = first.measurement
+        T = np.array([(e.t_ns - t.last_t_ns) * 1e-9 for t, e in zip(trackers, epochs)])
+        x = np.concatenate([t.engine.x for t in trackers])
+        P = np.concatenate([t.engine.P for t in trackers])
+        bias = None if m.bias is None else np.stack([t.measurement.bias for t in trackers])
+        heights = getattr(m, "height_delta", None)
+        if heights is not None:
+            heights = np.stack([t.measurement.height_delta for t in trackers])
+        stacked = measurement_model(first.rn_positions, m.path_loss, bias, heights)
+        engine = BatchedEngine(first.settings, stacked, x, P)
+        engine.predict(T)
+        z = np.concatenate([plans[k].z for k in members])
+        offsets = np.stack([t.offsets_world for t in trackers])
+        with np.errstate(all="ignore"):  # a diverging update is caught in finish()
+            report = engine.update(z, offsets)
+        for i, (k, tracker, epoch) in enumerate(zip(members, trackers, epochs)):
+            tracker.engine.x[0] = engine.x[i]
+            tracker.engine.P[0] = engine.P[i]
+            tracker.last_t_ns = epoch.t_ns
+            out[k] = tracker.finish(epoch, int(report.used[i]), int(report.rejected[i]),
+                                    float(report.nis[i]))
+    return out
 
 
 @dataclass(frozen=True)

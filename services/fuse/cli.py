@@ -46,8 +46,10 @@ from collections import deque
 from pathlib import Path
 
 import msgspec
+import zenoh
 
 from cofuse.services.fuse.current_model import CurrentModel
+from cofuse.services.fuse.shards import ShardMap
 from cofuse.shared.tracking.settings import (
     TrackingSettings,
     add_tracking_arguments,
@@ -56,7 +58,6 @@ from cofuse.shared.tracking.settings import (
 from cofuse.shared import keys
 from cofuse.shared.config import (
     ConfigError,
-    Formation,
     SiteConfig,
     load_site_config,
 )
@@ -82,10 +83,14 @@ BACKLOG = INBOX_CAPACITY  # messages kept while no model is known (see phase 1)
 MODEL_QUERY_TIMEOUT_S = 2.0
 MODEL_RETRY_S = 1.0  # while no model is known, ask again this often (a calibration service
 # started later publishes on its own, but a put racing the fuser's subscription can be missed)
+SHARD_QUERY_TIMEOUT_S = 1.0  # the ready fusers' tokens, asked once at start
+RESUME_QUERY_TIMEOUT_S = 1.0  # the last estimates, from the router's cache
 
 COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "attitude_stale",
-            "dropped_late", "future_timestamp", "diverged", "malformed", "no_model_yet",
-            "rounds_before_model", "models_late")
+            "dropped_late", "late_readings", "future_timestamp", "diverged", "malformed",
+            "no_model_yet", "rounds_before_model", "models_late", "formations_owned", "resumed",
+            "handed_over", "inbox_depth", "inbox_oldest_ms", "latency_p50_ms", "latency_p99_ms",
+            "estimates_per_s")
 
 # Inbox item kinds.
 RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
@@ -161,10 +166,38 @@ def _drain(inbox: queue.Queue, limit: int = DRAIN_MAX) -> list[tuple[str, object
     return items
 
 
+class LoadGauges:
+    """What the fuser's Health shows of its load before anything is dropped: the inbox depth,
+    the age of its oldest item, and over the last health period the latency from a round's
+    reading time to its estimate's publication (p50, p99) and the estimates per second."""
+
+    def __init__(self, counters: Counters) -> None:
+        self.counters = counters
+        self._latencies_ms: list[float] = []
+        self._since = time.monotonic()
+
+    def published(self, estimate_t_ns: int) -> None:
+        self._latencies_ms.append((time.time_ns() - estimate_t_ns) * 1e-6)
+
+    def report(self, inbox: queue.Queue) -> None:
+        with inbox.mutex:
+            oldest = inbox.queue[0][2] if inbox.queue else None
+        now = time.monotonic()
+        self.counters.set("inbox_depth", inbox.qsize())
+        self.counters.set("inbox_oldest_ms", 0 if oldest is None else round((now - oldest) * 1e3))
+        if self._latencies_ms:
+            ordered = sorted(self._latencies_ms)
+            for name, q in (("latency_p50_ms", 0.50), ("latency_p99_ms", 0.99)):
+                value = ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+                self.counters.set(name, max(0, round(value)))
+        self.counters.set("estimates_per_s", round(len(self._latencies_ms)
+                                                   / max(now - self._since, 1e-9)))
+        self._latencies_ms.clear()
+        self._since = now
+
+
 def main(config: FuseConfig) -> int:
     site = config.site
-    formations: list[Formation] = [site.formation_by_name[name] for name in config.formations]
-    every_formation = len(formations) == len(site.formations)
     counters = Counters(COUNTERS)
     current = CurrentModel(counters, config.model)
     with ServiceRuntime(config.zenoh, site.site, SERVICE, config.instance, counters,
@@ -172,23 +205,49 @@ def main(config: FuseConfig) -> int:
         if runtime.session is None:
             return 0
         session = runtime.session
+        # Items are (kind, payload bytes, monotonic time queued): bytes, not Samples, which
+        # hold Zenoh's receive buffers (10 000 Samples are about 200 MB).
         inbox: queue.Queue = queue.Queue(maxsize=INBOX_CAPACITY)
 
         def enqueue(kind: str):
-            return lambda item: offer(inbox, (kind, item), counters)
+            return lambda sample: offer(inbox, (kind, sample.payload.to_bytes(), time.monotonic()),
+                                        counters)
 
-        chunks = [keys.ANY] if every_formation else [f.name for f in formations]
-        for chunk in chunks:
-            session.declare_subscriber(keys.rss(site.site, chunk), enqueue(RSS))
-            session.declare_subscriber(keys.attitude(site.site, chunk), enqueue(ATTITUDE))
+        # Ownership: the formations that rendezvous hashing over the ready fusers gives this
+        # one (services/fuse/shards.py), followed as fusers come and go.
+        members: queue.Queue = queue.Queue()
+        shard_key = keys.shard(site.site, SERVICE)
+        membership = session.liveliness().declare_subscriber(  # noqa: F841 - kept while fusing
+            shard_key, lambda sample: members.put((sample.kind, str(sample.key_expr))))
+        shards = ShardMap(config.instance, config.formations)
+        live = {keys.parse(str(reply.ok.key_expr)).instance
+                for reply in session.liveliness().get(shard_key, timeout=SHARD_QUERY_TIMEOUT_S)
+                if reply.ok is not None}
+        shards.update(live)
+        subscriptions: dict[str, list] = {}
+        publishers: dict[str, object] = {}
+
+        def subscribe(name: str) -> None:
+            subscriptions[name] = [
+                session.declare_subscriber(keys.rss(site.site, name), enqueue(RSS)),
+                session.declare_subscriber(keys.attitude(site.site, name), enqueue(ATTITUDE))]
+            publishers[name] = session.declare_publisher(keys.estimate(site.site, name))
+
+        def unsubscribe(name: str) -> None:
+            for subscriber in subscriptions.pop(name, []):
+                subscriber.undeclare()
+            publishers.pop(name).undeclare()
+
+        for name in config.formations:
+            if name in shards.owned:
+                subscribe(name)
         model_key = keys.calibration_model(site.site)
         if current.model is None:
             session.declare_subscriber(model_key, enqueue(MODEL))
-        publishers = {f.name: session.declare_publisher(keys.estimate(site.site, f.name))
-                      for f in formations}
 
         def ask_for_model() -> None:
-            session.get(model_key, enqueue(MODEL_REPLY), timeout=MODEL_QUERY_TIMEOUT_S)
+            session.get(model_key, lambda reply: offer(inbox, (MODEL_REPLY, reply, 0.0), counters),
+                        timeout=MODEL_QUERY_TIMEOUT_S)
 
         def take_model(kind: str, item: object) -> PathLossModelMsg | None:
             if kind == MODEL_REPLY:
@@ -197,7 +256,8 @@ def main(config: FuseConfig) -> int:
                     counters.drop("model_query_errors", "the calibration service answered with "
                                                         "an error")
                     return None
-            model = current.offer(item.payload)
+                item = item.payload.to_bytes()
+            model = current.offer(item)
             if model is not None:
                 log.info("using the calibration service's model: %s", _describe(model))
                 runtime.publish_health()  # let observers see the model arrive at once
@@ -209,21 +269,21 @@ def main(config: FuseConfig) -> int:
         # What arrives before the model is kept (the newest BACKLOG items) and fused once the
         # model is known: the model decides from its valid_from_ns which rounds it applies to,
         # whichever subscription's thread delivered first.
-        backlog: deque[tuple[str, object]] = deque()
+        backlog: deque[tuple[str, object, float]] = deque()
         next_query = 0.0
         while current.model is None and not runtime.stopping:
             if time.monotonic() >= next_query:
                 ask_for_model()
                 next_query = time.monotonic() + MODEL_RETRY_S
             # One at a time: the batches after the model's arrival are for the filter.
-            for kind, value in _drain(inbox, limit=1):
-                if kind in (MODEL, MODEL_REPLY):
-                    take_model(kind, value)
+            for item in _drain(inbox, limit=1):
+                if item[0] in (MODEL, MODEL_REPLY):
+                    take_model(item[0], item[1])
                     continue
                 if not backlog:
                     log.warning("no path-loss model yet: start `cofuse calibrate` or give "
                                 "--model FILE; the newest %d messages are kept for it", BACKLOG)
-                backlog.append((kind, value))
+                backlog.append(item)
                 if len(backlog) > BACKLOG:
                     if backlog.popleft()[0] == RSS:
                         counters.add("batches")
@@ -239,34 +299,95 @@ def main(config: FuseConfig) -> int:
 
         from cofuse.services.fuse.fusion import Fuser  # the numerical stack, see phase 1
 
-        fuser = Fuser(site, formations, config.settings, current.model, counters,
-                      from_start=current.pinned)
-        log.info("fusing %s", ", ".join(config.formations))
+        fuser = Fuser(site, [site.formation_by_name[n] for n in config.formations
+                             if n in shards.owned],
+                      config.settings, current.model, counters, from_start=current.pinned,
+                      instance=config.instance)
+        gauges = LoadGauges(counters)
+
+        def resume(names: set[str]) -> None:
+            """Continue each formation in `names` from its last published estimate (the
+            router keeps them: services/router/cache.py)."""
+            if not names:
+                return
+            for reply in session.get(keys.estimate(site.site), timeout=RESUME_QUERY_TIMEOUT_S):
+                if reply.ok is not None:
+                    parsed = keys.parse(str(reply.ok.key_expr))
+                    if parsed.formation in names:
+                        fuser.resume(reply.ok.payload.to_bytes())
 
         def publish(estimates) -> None:
             for estimate in estimates:
-                publishers[estimate.formation].put(encode(estimate))
-                counters.add("estimates")
+                publisher = publishers.get(estimate.formation)
+                if publisher is not None:
+                    publisher.put(encode(estimate))
+                    counters.add("estimates")
+                    gauges.published(estimate.t_ns)
 
-        def take(items: list[tuple[str, object]], now: float) -> None:
-            for kind, value in items:
-                if kind == RSS:
-                    publish(fuser.rss(value.payload, now))
-                elif kind == ATTITUDE:
-                    publish(fuser.attitude_sample(value.payload, now))
+        def take(items: list[tuple[str, object, float]], now: float) -> None:
+            """A burst of inbox items, fused together; a model applies between the readings
+            that came before and after it."""
+            burst = []
+            for kind, value, _ in items:
+                if kind in (RSS, ATTITUDE):
+                    burst.append((kind, value))
+                    continue
+                publish(fuser.take(burst, now))
+                burst = []
+                model = take_model(kind, value)
+                if model is not None:
+                    fuser.add_model(model)
+            publish(fuser.take(burst, now))
+
+        def follow_members() -> None:
+            changed = False
+            while True:
+                try:
+                    kind, key = members.get_nowait()
+                except queue.Empty:
+                    break
+                instance = keys.parse(key).instance
+                if kind == zenoh.SampleKind.PUT:
+                    live.add(instance)
                 else:
-                    model = take_model(kind, value)
-                    if model is not None:
-                        fuser.add_model(model)
+                    live.discard(instance)
+                changed = True
+            if not changed:
+                return
+            gained, lost = shards.update(live)
+            for name in lost:
+                unsubscribe(name)
+                fuser.drop(name)
+            for name in gained:
+                subscribe(name)
+                fuser.own(site.formation_by_name[name])
+            resume(set(gained))
+            if gained or lost:
+                log.info("fusers %s: took %d formation(s), handed %d over; fusing %d",
+                         ", ".join(sorted(live | {config.instance})), len(gained), len(lost),
+                         len(shards.owned))
+            counters.set("formations_owned", len(shards.owned))
 
-        # Phase 2: fuse, first what came before the model.
+        # Phase 2: continue the tracks the last estimates describe, say that this fuser is
+        # ready (the other fusers hand over its share), then fuse, first what came before the
+        # model.
+        resume(set(shards.owned))
+        ready = session.liveliness().declare_token(  # noqa: F841 - undeclared when dropped
+            keys.shard(site.site, SERVICE, config.instance))
+        counters.set("formations_owned", len(shards.owned))
+        log.info("fusing %s", ", ".join(sorted(shards.owned)) or "nothing yet")
         take(list(backlog), time.monotonic())
         counters.set("waiting_for_model", 0)
+        next_gauges = time.monotonic() + config.health_period
         while not runtime.stopping:
+            follow_members()
             items = _drain(inbox)
             now = time.monotonic()
             take(items, now)
             publish(fuser.release_due(now))
+            if now >= next_gauges:
+                next_gauges = now + config.health_period
+                gauges.report(inbox)
             runtime.tick()
         # Stopping: what has arrived is fused, and the rounds still open or waiting for their
         # attitude are published, as `cofuse track` ends a recording.

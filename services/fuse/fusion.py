@@ -37,9 +37,11 @@ the rounds in between used the previous model, unlike in `cofuse track`).
 from __future__ import annotations
 
 import logging
+from collections import deque
 from collections.abc import Iterable, Sequence
 
 import msgspec
+import numpy as np
 
 from cofuse.shared.tracking.settings import TrackingSettings
 from cofuse.shared.config import Formation, SiteConfig
@@ -47,6 +49,7 @@ from cofuse.shared.messages import AttitudeSample, Estimate, MessageError, PathL
 from cofuse.shared.service import Counters
 from cofuse.shared.tracker import (
     DROPS,
+    TrackEstimate,
     TrackingParts,
     AttitudeBuffer,
     Epoch,
@@ -55,6 +58,7 @@ from cofuse.shared.tracker import (
     ModelSchedule,
     formation_counts,
     model_for_formation,
+    step_many,
     tracking_parts,
 )
 
@@ -67,8 +71,9 @@ class FormationFusion:
 
     def __init__(self, site: SiteConfig, formation: Formation, attitude: AttitudeBuffer,
                  parts: TrackingParts, models: ModelSchedule, epoch_timeout_s: float,
-                 counters: Counters) -> None:
+                 counters: Counters, instance: str = "") -> None:
         self.name = formation.name
+        self.instance = instance
         self.nodes = tuple(formation.nodes)
         self.rn_names = tuple(rn.name for rn in site.reference_nodes)
         self.counters = counters
@@ -82,34 +87,43 @@ class FormationFusion:
                                         formation=formation.name, start=parts.start)
         self._idle_deadline: float | None = None
         self._reported = dict.fromkeys(formation_counts(self.assembler, self.tracker), 0)
+        self.pending: deque[Epoch] = deque()
+        """Epochs released and not yet fused, oldest first."""
 
-    def add(self, batch: RssBatch, now: float) -> list[Estimate]:
-        """Fuse the rounds `batch` releases; `now` (monotonic seconds) starts the idle timer."""
+    # Each of these queues the epochs it releases in `pending`; the Fuser fuses the pending
+    # epochs of all its formations together (step_many).
+
+    def add(self, batch: RssBatch, now: float) -> None:
+        """Take `batch`; `now` (monotonic seconds) starts the idle timer."""
         self._idle_deadline = now + self.epoch_timeout_s
-        return self._fuse(self.assembler.add(batch))
+        self.pending.extend(self.assembler.add(batch))
 
-    def release(self, clock_ns: int | None) -> list[Estimate]:
-        """Fuse the rounds whose attitude has arrived or that waited long enough by the
-        attitude clock `clock_ns`."""
-        return self._fuse(self.assembler.release(clock_ns)) if self.assembler.held else []
+    def release(self, clock_ns: int | None) -> None:
+        """The rounds whose attitude has arrived or that waited long enough by the attitude
+        clock `clock_ns`."""
+        if self.assembler.held:
+            self.pending.extend(self.assembler.release(clock_ns))
 
-    def close_if_idle(self, now: float) -> list[Estimate]:
+    def close_if_idle(self, now: float) -> None:
         """Close the open round, however incomplete, once no batch came for `epoch_timeout_s`."""
         if self._idle_deadline is None or now < self._idle_deadline:
-            return []
+            return
         self._idle_deadline = None
-        return self._fuse(self.assembler.close())
+        self.pending.extend(self.assembler.close())
 
-    def release_all(self) -> list[Estimate]:
-        return self._fuse(self.assembler.release_all()) if self.assembler.held else []
+    def release_all(self) -> None:
+        if self.assembler.held:
+            self.pending.extend(self.assembler.release_all())
 
-    def flush(self) -> list[Estimate]:
+    def flush(self) -> None:
         self._idle_deadline = None
-        return self._fuse(self.assembler.flush())
+        self.pending.extend(self.assembler.flush())
 
-    def _fuse(self, epochs: Iterable[Epoch]) -> list[Estimate]:
-        estimates = []
-        for epoch in epochs:
+    def next_epoch(self) -> Epoch | None:
+        """The oldest pending epoch that a model applies to, switched to that model; None when
+        nothing is pending (epochs before the first model are dropped, counted)."""
+        while self.pending:
+            epoch = self.pending.popleft()
             self.counters.add("epochs")
             model = self.models.at(epoch.t_ns)
             if model is None:
@@ -117,19 +131,23 @@ class FormationFusion:
                                    "before the first model's valid_from_ns")
                 continue
             self.tracker.use_model(model, self.rn_names, self.nodes)
-            estimate = self.tracker.step(epoch)
-            if estimate is not None:
-                message = estimate.to_message(self.nodes)
-                if len(self.nodes) == 1:
-                    # One node needs no attitude: its position is the host's whatever it is.
-                    message = msgspec.structs.replace(message, attitude_stale=False)
-                elif message.attitude_stale:
-                    self.counters.add("attitude_stale")
-                estimates.append(message)
-        self._report()
-        return estimates
+            return epoch
+        return None
 
-    def _report(self) -> None:
+    def message(self, estimate: TrackEstimate | None) -> Estimate | None:
+        """The wire Estimate of a fused epoch."""
+        if estimate is None:
+            return None
+        message = estimate.to_message(self.nodes, self.instance)
+        if len(self.nodes) == 1:
+            # One node needs no attitude: its position is the host's whatever it is.
+            return msgspec.structs.replace(message, attitude_stale=False)
+        if message.attitude_stale:
+            self.counters.add("attitude_stale")
+        return message
+
+    def report(self) -> None:
+        """Count what the grouping and the track did since the last report."""
         for name, total in formation_counts(self.assembler, self.tracker).items():
             delta = total - self._reported[name]
             if delta:
@@ -153,20 +171,58 @@ class Fuser:
     """
 
     def __init__(self, site: SiteConfig, formations: Sequence[Formation], settings: TrackingSettings,
-                 model: PathLossModelMsg, counters: Counters, *, from_start: bool = False) -> None:
+                 model: PathLossModelMsg, counters: Counters, *, from_start: bool = False,
+                 instance: str = "") -> None:
+        self.site = site
         self.counters = counters
-        parts = tracking_parts(settings, site.dim)
-        self.attitude = AttitudeBuffer(parts.attitude_max_age_ns)
+        self.instance = instance
+        self.parts = tracking_parts(settings, site.dim)
+        self.epoch_timeout_s = settings.epoch_timeout
+        self.attitude = AttitudeBuffer(self.parts.attitude_max_age_ns)
         self.attitude_wait_s = settings.max_attitude_age
-        self.models = ModelSchedule(parts.sigma_db)
+        self.models = ModelSchedule(self.parts.sigma_db)
         self.models.add(model, 0 if from_start else model.in_force_from_ns)
-        self.formations = {f.name: FormationFusion(site, f, self.attitude, parts, self.models,
-                                                   settings.epoch_timeout, counters)
-                           for f in formations}
-        self._formation_of_node = {node: f.name for f in formations for node in f.nodes}
+        self.formations: dict[str, FormationFusion] = {}
+        for formation in formations:
+            self.own(formation)
+        self._formation_of_node = {node: f.name for f in site.formations for node in f.nodes}
         self.clock_ns: int | None = None
         """The attitude clock: the newest t_ns of the attitude samples taken so far."""
         self._clock_moved_at: float | None = None
+        self._touched: set[FormationFusion] = set()
+        """Formations given input since they were last fused."""
+
+    def own(self, formation: Formation) -> None:
+        """Fuse `formation` from now on (a fresh track unless `resume` gives it one)."""
+        if formation.name not in self.formations:
+            self.formations[formation.name] = FormationFusion(
+                self.site, formation, self.attitude, self.parts, self.models,
+                self.epoch_timeout_s, self.counters, self.instance)
+
+    def drop(self, name: str) -> None:
+        """Stop fusing formation `name` (another fuser owns it now); what it held is dropped
+        with it, counted in `handed_over`: its new owner continues from the last estimate."""
+        dropped = self.formations.pop(name, None)
+        if dropped is not None:
+            self._touched.discard(dropped)
+            self.counters.add("handed_over")
+
+    def resume(self, payload: object) -> bool:
+        """Continue the track of the Estimate `payload` (the last one published for a
+        formation this fuser runs and has not started yet); False when it does not apply."""
+        try:
+            estimate = decode(Estimate, payload)
+        except MessageError as exc:
+            self.counters.drop("malformed", str(exc))
+            return False
+        formation = self.formations.get(estimate.formation)
+        if formation is None or len(estimate.position) != self.site.dim:
+            return False
+        x = estimate.position + estimate.velocity
+        P = np.reshape(estimate.covariance, (estimate.covariance_dim,) * 2)
+        resumed = formation.tracker.resume(estimate.t_ns, x, P)
+        self.counters.add("resumed", resumed)
+        return resumed
 
     def add_model(self, model: PathLossModelMsg) -> None:
         """Schedule a newer model from its `in_force_from_ns` on."""
@@ -184,36 +240,56 @@ class Fuser:
         if in_use:
             self.models.forget_before(min(in_use))
 
+    def take(self, items: Iterable[tuple[str, bytes]], now: float) -> list[Estimate]:
+        """Take a burst of ("rss" | "attitude", payload) items, then fuse every epoch they
+        released, all formations together; the estimates."""
+        for kind, payload in items:
+            if kind == "rss":
+                self._rss(payload, now)
+            else:
+                self._attitude(payload, now)
+        return self._fuse_pending()
+
     def rss(self, payload: object, now: float) -> list[Estimate]:
         """Take one RssBatch payload; the estimates of the rounds it released."""
+        self._rss(payload, now)
+        return self._fuse_pending()
+
+    def attitude_sample(self, payload: object, now: float) -> list[Estimate]:
+        """Take one AttitudeSample payload; the estimates of the rounds it released."""
+        self._attitude(payload, now)
+        return self._fuse_pending()
+
+    def _rss(self, payload: object, now: float) -> None:
         self.counters.add("batches")
         try:
             batch = decode(RssBatch, payload)
         except MessageError as exc:
             self.counters.drop("malformed", str(exc))
-            return []
+            return
         formation = self.formations.get(batch.formation)
         if formation is None:
             self.counters.drop("unknown_formation", f"RSS batch of {batch.formation!r}")
-            return []
-        return formation.add(batch, now)
+            return
+        formation.add(batch, now)
+        self._touched.add(formation)
 
-    def attitude_sample(self, payload: object, now: float) -> list[Estimate]:
-        """Take one AttitudeSample payload; the estimates of the rounds it released."""
+    def _attitude(self, payload: object, now: float) -> None:
         self.counters.add("attitude_samples")
         try:
             sample = decode(AttitudeSample, payload)
         except MessageError as exc:
             self.counters.drop("malformed", str(exc))
-            return []
+            return
         formation = self.formations.get(self._formation_of_node.get(sample.node, ""))
         if formation is None or formation.name != sample.formation:
             self.counters.drop("unknown_formation",
                                f"attitude of {sample.node!r} in {sample.formation!r}")
-            return []
+            return
         self.attitude.add(sample.node, sample.t_ns, sample.roll, sample.pitch, sample.yaw)
         self._tick_clock(sample.t_ns, now)
-        return formation.release(self.clock_ns)
+        formation.release(self.clock_ns)
+        self._touched.add(formation)
 
     def release_due(self, now: float) -> list[Estimate]:
         """What time alone releases: idle rounds closed, rounds whose attitude waited past the
@@ -221,15 +297,40 @@ class Fuser:
         newer attitude sample — every waiting round."""
         silent = (self._clock_moved_at is not None
                   and now - self._clock_moved_at >= self.attitude_wait_s)
-        estimates = []
         for formation in self.formations.values():
-            estimates += formation.close_if_idle(now)
-            estimates += formation.release_all() if silent else formation.release(self.clock_ns)
-        return estimates
+            formation.close_if_idle(now)
+            if silent:
+                formation.release_all()
+            else:
+                formation.release(self.clock_ns)
+            if formation.pending:
+                self._touched.add(formation)
+        return self._fuse_pending()
 
     def flush(self) -> list[Estimate]:
         """Every open and waiting round, fused with what has arrived (the fuser is stopping)."""
-        return [e for f in self.formations.values() for e in f.flush()]
+        for formation in self.formations.values():
+            formation.flush()
+            self._touched.add(formation)
+        return self._fuse_pending()
+
+    def _fuse_pending(self) -> list[Estimate]:
+        """Fuse the pending epochs in waves — the oldest of every formation, then the next... —
+        each wave in one `step_many` call."""
+        estimates = []
+        waiting = [f for f in self._touched if f.pending]
+        while waiting:
+            work = [(f, epoch) for f in waiting if (epoch := f.next_epoch()) is not None]
+            results = step_many([(f.tracker, epoch) for f, epoch in work])
+            for (f, _), result in zip(work, results):
+                message = f.message(result)
+                if message is not None:
+                    estimates.append(message)
+            waiting = [f for f in waiting if f.pending]
+        for formation in self._touched:
+            formation.report()
+        self._touched.clear()
+        return estimates
 
     def _tick_clock(self, t_ns: int, now: float) -> None:
         if self.clock_ns is None or t_ns > self.clock_ns:

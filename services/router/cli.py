@@ -1,7 +1,9 @@
 """Embedded Zenoh router: the meeting point of every cofuse service, in a Python process.
 
 Listens on tcp/127.0.0.1:7447 unless --listen says otherwise, with multicast scouting off (so
-it never announces itself beyond the endpoints given). For a deployment, the official
+it never announces itself beyond the endpoints given). It keeps the newest estimate of every
+formation and answers queries for them (services/router/cache.py), so that a fuser taking a
+formation over continues its track. For a deployment, the official
 `eclipse/zenoh` router image does the same job; this one needs nothing beyond the Python
 package. It declares its liveliness token cofuse/{site}/alive/router/{instance} and publishes
 Health (open transports, i.e. connected sessions) for the site of --site-config.
@@ -14,10 +16,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 
 import msgspec
 import zenoh
 
+from cofuse.services.router.cache import EstimateCache
 from cofuse.shared.config import ConfigError, load_site_config
 from cofuse.shared.service import (
     Counters,
@@ -31,6 +35,8 @@ from cofuse.shared.service import (
 log = logging.getLogger("cofuse.router")
 
 SERVICE = "router"
+QUERY_POLL_S = 0.005
+"""How long a query for the cached estimates waits at most before the loop answers it."""
 
 
 class RouterConfig(msgspec.Struct, frozen=True):
@@ -66,8 +72,13 @@ def main(config: RouterConfig) -> int:
             if runtime.session is None:
                 return 0
             log.info("routing on %s", config.zenoh.to_config().get_json("listen/endpoints"))
-            while not runtime.wait(0.2):
-                counters.set("transports_open", len(runtime.session.info.transports()))
+            cache = EstimateCache(runtime.session, counters)
+            next_count = 0.0
+            while not runtime.wait(QUERY_POLL_S):
+                cache.serve()
+                if time.monotonic() >= next_count:
+                    next_count = time.monotonic() + 0.2
+                    counters.set("transports_open", len(runtime.session.info.transports()))
                 runtime.tick()
     except zenoh.ZError as error:
         log.error("cannot start the router: %s", error)

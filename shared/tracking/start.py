@@ -19,6 +19,7 @@ the estimate). The window spans seconds so that a burst of multipath does not tr
 from __future__ import annotations
 
 from collections import deque
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -144,4 +145,10 @@ class ConsistencyMonitor:
         # A window only judges once it spans most of its length: a start's first updates are few.
         if self._entries[-1][0] - self._entries[0][0] < self.window_ns // 2:
             return False
-        return self._nis > float(chi2.ppf(self.probability, self._dof))
+        return self._nis > _quantile(self.probability, self._dof)
+
+
+@lru_cache(maxsize=4096)
+def _quantile(probability: float, dof: int) -> float:
+    """χ² quantile, memoised: scipy's ppf costs tens of µs, more than the whole update."""
+    return float(chi2.ppf(probability, dof))

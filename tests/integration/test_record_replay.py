@@ -27,7 +27,7 @@ from cofuse.shared import keys
 from cofuse.shared.config import load_site_config
 from cofuse.services.replay.stream import LOOP_GAP_NS
 from cofuse.shared.messages import PathLossModelMsg, RssBatch, decode
-from cofuse.shared.tracker import seq_newer
+from cofuse.shared.tracking.rounds import seq_newer
 
 from .conftest import (
     SITE_FILE,

@@ -21,6 +21,7 @@ from cofuse.shared.tracker import (
     SlantRangeMeasurementModel,
     joint_link_update,
     model_for_formation,
+    step_many,
 )
 from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.tracking.rounds import GroupingSettings, seq_newer
@@ -524,3 +525,47 @@ def test_the_gate_rejects_an_impossible_link_reading():
     report = joint_link_update(a, 0, b, 0, 1, -110.0, link, RobustUpdate("gate"))
     assert not report.used and report.nis > 100
     np.testing.assert_array_equal(a.engine.x, x)
+
+
+def test_step_many_is_step_bit_for_bit_whatever_else_is_stacked():
+    """Twenty formations of two nodes, each with its own offsets, model offsets, attitude and
+    times, advanced together in one stacked update per wave and one at a time: the same bits."""
+    rng = np.random.default_rng(11)
+    body = np.array([[0.0, 0.0], [0.0, -0.5]])
+
+    def trackers():
+        out = []
+        for k in range(20):
+            bias = rng.normal(0, 1.0, (2, 4))
+            out.append(FormationTracker(settings(), RN, body, MODEL, bias, formation=f"f{k}"))
+        return out
+
+    rng_state = rng.bit_generator.state
+    alone, together = trackers(), None
+    rng.bit_generator.state = rng_state
+    together = trackers()
+    plans = []
+    for step in range(15):
+        wave = []
+        for k in range(20):
+            if rng.random() < 0.2:
+                continue  # formations report at their own times
+            host = np.array([1.0 + 0.3 * step, 1.5 + 0.1 * k])
+            yaw = rng.normal(0, 0.5)
+            c, s = np.cos(yaw), np.sin(yaw)
+            offsets = body @ np.array([[c, s], [-s, c]])
+            z = readings(host, offsets, rng, 2.0) + alone[k].measurement.bias
+            z[rng.random(z.shape) < 0.2] = np.nan
+            t = 10**9 + step * 100_000_000 + int(rng.integers(0, 5_000_000))
+            wave.append((k, epoch(t, z, attitude=np.array([[0, 0, yaw]] * 2))))
+        plans.append(wave)
+    for wave in plans:
+        one = [alone[k].step(e) for k, e in wave]
+        many = step_many([(together[k], e) for k, e in wave])
+        assert len(one) == len(many)
+        for a, b in zip(one, many):
+            assert (a is None) == (b is None)
+            if a is not None:
+                assert a.position.tobytes() == b.position.tobytes()
+                assert a.covariance.tobytes() == b.covariance.tobytes()
+                assert a.start == b.start and a.nis == b.nis or (np.isnan(a.nis) and np.isnan(b.nis))
