@@ -128,7 +128,8 @@ def test_fusers_share_the_formations_and_a_dead_ones_move_on_from_their_last_est
     tracks = by_formation(estimates.snapshot())
     for f in moved:
         before = [m for m in tracks[f] if m.fuser == "a"]
-        taken = [m for m in tracks[f] if m.fuser == "b"]
+        # (b fused every formation for the moments before a was ready: not a move.)
+        taken = [m for m in tracks[f] if m.fuser == "b" and before and m.t_ns > before[-1].t_ns]
         assert before and taken, f
         first = taken[0]
         # Estimates again within 3 s of message time, continuing the last track.
