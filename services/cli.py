@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate-offline": ("cofuse.services.calibrate_offline.cli", "fit the path-loss model from a recording with ground truth"),
     "router": ("cofuse.services.router.cli", "Zenoh router for the services (tcp/127.0.0.1:7447 by default)"),
     "ingest": ("cofuse.services.ingest.cli", "read a Z-Stack coordinator's serial line, publish RSS batches and calibration samples"),
+    "ingest-espresense": ("cofuse.services.ingest_espresense.cli", "bridge from ESPresense: its nodes' BLE readings from MQTT, published as RSS readings"),
     "attitude": ("cofuse.services.attitude.cli", "read one mobile node's IMU (WT901 or raw lines), publish its attitude"),
     "sim-coordinator": ("cofuse.services.sim_coordinator.cli", "simulated coordinator: real MT frames from a scenario into a pty or socket, plus ground truth"),
     "sim-imu": ("cofuse.services.sim_imu.cli", "simulated IMU: WT901 packets or raw IMU lines from a scenario into a pty or socket"),
@@ -36,8 +37,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 # Long-running services: they stop cleanly (exit 0) on SIGTERM or Ctrl-C from their first moment.
-SERVICES = frozenset({"router", "ingest", "attitude", "sim-coordinator", "sim-imu", "calibrate",
-                      "fuse", "viz", "up", "record", "replay"})
+SERVICES = frozenset({"router", "ingest", "ingest-espresense", "attitude", "sim-coordinator",
+                      "sim-imu", "calibrate", "fuse", "viz", "up", "record", "replay"})
 
 EXIT_USAGE = 2
 

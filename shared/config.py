@@ -34,6 +34,10 @@ EXIT_CONFIG = 2
 Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", max_length=64)]
 # ZigBee short addresses: 0x0000 is the coordinator itself, 0xFFF8-0xFFFF are broadcast/reserved.
 Address = Annotated[int, msgspec.Meta(ge=0x0001, le=0xFFF7)]
+# An ESPresense node or device id is one level of an MQTT topic (`espresense/devices/{device}/
+# {node}`), so it cannot hold the topic separator or wildcards; ids such as "irk:0123abcd..." or
+# "iBeacon:uuid-1-2" are common, so ':' and the like are allowed.
+EspresenseId = Annotated[str, msgspec.Meta(pattern=r"^[^/+#\s]+$", max_length=128)]
 
 
 class ConfigError(Exception):
@@ -51,18 +55,24 @@ class _Strict(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
 
 class ReferenceNode(_Strict):
-    """A fixed node at a surveyed position (metres, site frame)."""
+    """A fixed node at a surveyed position (metres, site frame). `espresense_id` is the id of the
+    ESPresense node at this position (its room name as ESPresense slugifies it, the last level
+    of `espresense/devices/{device}/{node}`); None means the node's `name`."""
 
     name: Name
     address: Address
     position: list[float]
+    espresense_id: EspresenseId | None = None
 
 
 class MobileNode(_Strict):
-    """A node on a carrier; its position comes from the filter."""
+    """A node on a carrier; its position comes from the filter. `espresense_id` is the id under
+    which ESPresense reports this radio (e.g. "irk:...", "iBeacon:...", or an alias set in
+    ESPresense); None means the node's `name`."""
 
     name: Name
     address: Address
+    espresense_id: EspresenseId | None = None
 
 
 class Formation(_Strict):
@@ -107,6 +117,8 @@ class SiteConfig(_Strict, dict=True):
                             for i, rn in enumerate(self.reference_nodes)]
                 + [("mobile_nodes", i, mn.address) for i, mn in enumerate(self.mobile_nodes)],
                 show=lambda a: f"0x{a:04X}")
+        _unique_espresense_ids("reference_nodes", self.reference_nodes)
+        _unique_espresense_ids("mobile_nodes", self.mobile_nodes)
         _unique("name", [("formations", i, f.name) for i, f in enumerate(self.formations)])
         _unique("name", [("gateways", i, g.name) for i, g in enumerate(self.gateways)])
 
@@ -179,6 +191,18 @@ def check_formations(formations: Sequence, mobile_nodes: Sequence, dim: int) -> 
     for i, mn in enumerate(mobile_nodes):
         if mn.name not in member_of:
             raise ValueError(f"`$.mobile_nodes[{i}]` ({mn.name!r}) belongs to no formation")
+
+
+def _unique_espresense_ids(table: str, nodes: Sequence[ReferenceNode | MobileNode]) -> None:
+    """One ESPresense id per node (its `espresense_id`, else its name) within `table`: ESPresense
+    node ids (RNs) and device ids (MNs) are separate topic levels, so they may repeat across."""
+    seen: dict[str, str] = {}
+    for i, node in enumerate(nodes):
+        ident = node.espresense_id or node.name
+        where = f"$.{table}[{i}].{'name' if node.espresense_id is None else 'espresense_id'}"
+        if ident in seen:
+            raise ValueError(f"`{where}` {ident!r} is already the ESPresense id of `{seen[ident]}`")
+        seen[ident] = where
 
 
 def _unique(field: str, entries: Iterable[tuple[str, int, object]], show=repr) -> None:

@@ -110,3 +110,43 @@ def test_toml_syntax_error_names_file(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_site_config(tmp_path / "absent.toml")
+
+
+def test_espresense_ids_default_to_none_and_are_read(tmp_path):
+    site = load_site_config(write(tmp_path, GOOD))
+    assert [rn.espresense_id for rn in site.reference_nodes] == [None, None]
+    text = GOOD.replace('name = "mn1"\n', 'name = "mn1"\nespresense_id = "irk:0123abcd"\n', 1)
+    assert load_site_config(write(tmp_path, text)).mobile_nodes[0].espresense_id == "irk:0123abcd"
+
+
+@pytest.mark.parametrize("edits, fragments", [
+    # An explicit id that is another node's name (its default id) would map two nodes to one.
+    ([('name = "rn2"\n', 'name = "rn2"\nespresense_id = "rn1"\n')],
+     ["$.reference_nodes[1].espresense_id", "'rn1'", "$.reference_nodes[0].name"]),
+    ([('name = "mn1"\n', 'name = "mn1"\nespresense_id = "phone"\n'),
+      ('name = "mn2"\n', 'name = "mn2"\nespresense_id = "phone"\n')],
+     ["$.mobile_nodes[1].espresense_id", "$.mobile_nodes[0].espresense_id"]),
+    # One topic level: no separator, wildcard or whitespace, not empty.
+    ([('name = "rn2"\n', 'name = "rn2"\nespresense_id = "living/room"\n')],
+     ["$.reference_nodes[1].espresense_id"]),
+    ([('name = "mn1"\n', 'name = "mn1"\nespresense_id = "irk:+"\n')],
+     ["$.mobile_nodes[0].espresense_id"]),
+    ([('name = "rn1"\n', 'name = "rn1"\nespresense_id = ""\n')],
+     ["$.reference_nodes[0].espresense_id"]),
+])
+def test_espresense_id_mistakes(tmp_path, edits, fragments):
+    text = GOOD
+    for old, new in edits:
+        assert old in text
+        text = text.replace(old, new, 1)
+    with pytest.raises(ConfigError) as info:
+        load_site_config(write(tmp_path, text))
+    for fragment in fragments:
+        assert fragment in str(info.value)
+
+
+def test_espresense_ids_of_nodes_and_devices_are_separate(tmp_path):
+    """A reference node and a mobile node may share an id: one is a topic's node level, the
+    other its device level."""
+    text = GOOD.replace('name = "mn1"\n', 'name = "mn1"\nespresense_id = "rn1"\n', 1)
+    assert load_site_config(write(tmp_path, text)).mobile_nodes[0].espresense_id == "rn1"

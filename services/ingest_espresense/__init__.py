@@ -1,0 +1,1 @@
+"""cofuse ingest-espresense service: an MQTT bridge from ESPresense BLE scanners."""
