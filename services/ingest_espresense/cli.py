@@ -164,8 +164,9 @@ def main(config: EspresenseConfig) -> int:
                               client_id) as subscription:
             while not runtime.stopping:
                 subscription.keep_subscribed()
-                readings = [reading for message in inbox.take(POLL_S, DRAIN_MAX)
-                            if (reading := translator.translate(*message)) is not None]
+                readings = [reading for t_ns, topic, payload in inbox.take(POLL_S, DRAIN_MAX)
+                            if (reading := translator.translate(topic, payload, t_ns))
+                            is not None]
                 counters.add("readings", len(readings))
                 for batch in batches(readings, config.gateway):
                     publishers[batch.formation].put(encode(batch))

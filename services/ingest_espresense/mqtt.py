@@ -121,6 +121,7 @@ class MqttSubscription:
         self.inbox = inbox
         self.counters = counters
         self._subscribe_due = threading.Event()
+        self._closing = False
         self._refusals_logged: set[str] = set()
         self.client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=client_id,
                                   clean_session=True)
@@ -140,6 +141,7 @@ class MqttSubscription:
         return self
 
     def __exit__(self, *_exc: object) -> None:
+        self._closing = True
         self.client.disconnect()
         self.client.loop_stop()
 
@@ -168,6 +170,8 @@ class MqttSubscription:
         self._subscribe_due.set()
 
     def _on_disconnect(self, _client, _userdata, _flags, reason_code, _properties) -> None:
+        if self._closing:
+            return
         self.counters.add("mqtt_disconnects")
         log.warning("lost the MQTT broker %s (%s); reconnecting", self.settings.url, reason_code)
 

@@ -5,6 +5,7 @@ independent receivers, the MQTT URL and options, the bounded inbox."""
 import argparse
 import json
 import logging
+from pathlib import Path
 
 import msgspec
 import pytest
@@ -23,45 +24,13 @@ from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
 from cofuse.shared.messages import RssBatch, decode, encode
 from cofuse.shared.service import Counters
 
-SITE_TOML = """
-site = "home"
-dim = 2
-[[reference_nodes]]
-name = "rn1"
-address = 0x0101
-position = [0.0, 0.0]
-espresense_id = "living_room"
-[[reference_nodes]]
-name = "kitchen"
-address = 0x0102
-position = [5.0, 0.0]
-[[reference_nodes]]
-name = "rn3"
-address = 0x0103
-position = [0.0, 4.0]
-[[mobile_nodes]]
-name = "phone"
-address = 0x0201
-espresense_id = "irk:0123456789abcdef0123456789abcdef"
-[[mobile_nodes]]
-name = "watch"
-address = 0x0202
-[[formations]]
-name = "alice"
-nodes = ["phone"]
-body_offsets = [[0.0, 0.0]]
-[[formations]]
-name = "bob"
-nodes = ["watch"]
-body_offsets = [[0.0, 0.0]]
-"""
-
-PHONE = "irk:0123456789abcdef0123456789abcdef"
+SITE_FILE = Path(__file__).resolve().parents[2] / "configs" / "site-espresense.toml"
+TAG = "irk:00112233445566778899aabbccddeeff"  # the tag's espresense_id; the badge goes by name
 
 
 def report(rssi: object = -67.5, **extra: object) -> bytes:
     """A device report as ESPresense firmware writes it (BleFingerprint::fill)."""
-    fields = {"mac": "5c:f3:70:01:02:03", "id": PHONE, "name": "Alice's phone", "rssi@1m": -59,
+    fields = {"mac": "5c:f3:70:01:02:03", "id": TAG, "name": "walker", "rssi@1m": -59,
               "rssi": rssi, "rxAdj": 0, "rssiVar": 1.25, "distance": 2.51, "var": 0.32,
               "int": 312}
     fields.update(extra)
@@ -69,10 +38,8 @@ def report(rssi: object = -67.5, **extra: object) -> bytes:
 
 
 @pytest.fixture
-def site(tmp_path) -> SiteConfig:
-    path = tmp_path / "site.toml"
-    path.write_text(SITE_TOML)
-    return load_site_config(path)
+def site() -> SiteConfig:
+    return load_site_config(SITE_FILE)
 
 
 @pytest.fixture
@@ -83,47 +50,47 @@ def counters() -> Counters:
 def test_ids_map_to_nodes_explicitly_or_by_name(site, counters):
     translator = DeviceReportTranslator(site, counters)
     assert translator.subscription == "espresense/devices/+/+"
-    assert translator.translate(f"espresense/devices/{PHONE}/living_room", report(-67.5), 7) == \
-        Reading(t_ns=7, formation="alice", node="phone", rn="rn1", rss_dbm=-67.5)
+    assert translator.translate(f"espresense/devices/{TAG}/living_room", report(-67.5), 7) == \
+        Reading(t_ns=7, formation="walker", node="tag", rn="rn1", rss_dbm=-67.5)
     # Without espresense_id the name is the id, for reference and mobile nodes alike.
-    assert translator.translate("espresense/devices/watch/kitchen", report(-80), 9) == \
-        Reading(t_ns=9, formation="bob", node="watch", rn="kitchen", rss_dbm=-80.0)
+    assert translator.translate("espresense/devices/badge/kitchen", report(-80), 9) == \
+        Reading(t_ns=9, formation="visitor", node="badge", rn="kitchen", rss_dbm=-80.0)
     assert not any(counters.snapshot().values())
 
 
 def test_a_prefix_of_several_levels(site, counters):
     translator = DeviceReportTranslator(site, counters, prefix="home/ble")
     assert translator.subscription == "home/ble/devices/+/+"
-    assert translator.translate("home/ble/devices/watch/kitchen", report(), 1) is not None
-    assert translator.translate("espresense/devices/watch/kitchen", report(), 1) is None
+    assert translator.translate("home/ble/devices/badge/kitchen", report(), 1) is not None
+    assert translator.translate("espresense/devices/badge/kitchen", report(), 1) is None
     assert counters["bad_topic"] == 1
 
 
 @pytest.mark.parametrize("topic, payload, reason", [
     ("espresense/devices//living_room", report(), "bad_topic"),
-    ("espresense/devices/watch/", report(), "bad_topic"),
-    ("espresense/devices/watch/kitchen/name", report(), "bad_topic"),
+    ("espresense/devices/badge/", report(), "bad_topic"),
+    ("espresense/devices/badge/kitchen/name", report(), "bad_topic"),
     ("espresense/rooms/kitchen", report(), "bad_topic"),
-    ("espresense/devices/watch/kitchen", b"", "empty_payload"),
+    ("espresense/devices/badge/kitchen", b"", "empty_payload"),
     ("espresense/devices/tv:samsung/kitchen", report(), "unknown_device"),
-    ("espresense/devices/watch/garage", report(), "unknown_node"),
-    ("espresense/devices/watch/kitchen", b'{"rssi": -60', "bad_json"),
-    ("espresense/devices/watch/kitchen", b'{"rssi":nan}', "bad_json"),  # old firmware's NaN
-    ("espresense/devices/watch/kitchen", b"\xff\xfe{}", "bad_json"),
-    ("espresense/devices/watch/kitchen", b"[-60]", "bad_json"),
-    ("espresense/devices/watch/kitchen", b"[" * 3000, "bad_json"),  # deeper than the parser goes
-    ("espresense/devices/watch/kitchen", json.dumps({"distance": 1.0}).encode(), "missing_rssi"),
-    ("espresense/devices/watch/kitchen", report("-60"), "non_numeric_rssi"),
-    ("espresense/devices/watch/kitchen", report(None), "non_numeric_rssi"),
-    ("espresense/devices/watch/kitchen", report(True), "non_numeric_rssi"),
-    ("espresense/devices/watch/kitchen", report([-60]), "non_numeric_rssi"),
-    ("espresense/devices/watch/kitchen", b'{"rssi": NaN}', "non_finite_rssi"),
-    ("espresense/devices/watch/kitchen", b'{"rssi": -Infinity}', "non_finite_rssi"),
-    ("espresense/devices/watch/kitchen", b'{"rssi": -1e400}', "non_finite_rssi"),
-    ("espresense/devices/watch/kitchen", b'{"rssi": -1' + b"0" * 400 + b"}", "non_finite_rssi"),
-    ("espresense/devices/watch/kitchen", report(0), "out_of_range_rssi"),
-    ("espresense/devices/watch/kitchen", report(3.5), "out_of_range_rssi"),
-    ("espresense/devices/watch/kitchen", report(-120.5), "out_of_range_rssi"),
+    ("espresense/devices/badge/garage", report(), "unknown_node"),
+    ("espresense/devices/badge/kitchen", b'{"rssi": -60', "bad_json"),
+    ("espresense/devices/badge/kitchen", b'{"rssi":nan}', "bad_json"),  # old firmware's NaN
+    ("espresense/devices/badge/kitchen", b"\xff\xfe{}", "bad_json"),
+    ("espresense/devices/badge/kitchen", b"[-60]", "bad_json"),
+    ("espresense/devices/badge/kitchen", b"[" * 3000, "bad_json"),  # deeper than the parser goes
+    ("espresense/devices/badge/kitchen", json.dumps({"distance": 1.0}).encode(), "missing_rssi"),
+    ("espresense/devices/badge/kitchen", report("-60"), "non_numeric_rssi"),
+    ("espresense/devices/badge/kitchen", report(None), "non_numeric_rssi"),
+    ("espresense/devices/badge/kitchen", report(True), "non_numeric_rssi"),
+    ("espresense/devices/badge/kitchen", report([-60]), "non_numeric_rssi"),
+    ("espresense/devices/badge/kitchen", b'{"rssi": NaN}', "non_finite_rssi"),
+    ("espresense/devices/badge/kitchen", b'{"rssi": -Infinity}', "non_finite_rssi"),
+    ("espresense/devices/badge/kitchen", b'{"rssi": -1e400}', "non_finite_rssi"),
+    ("espresense/devices/badge/kitchen", b'{"rssi": -1' + b"0" * 400 + b"}", "non_finite_rssi"),
+    ("espresense/devices/badge/kitchen", report(0), "out_of_range_rssi"),
+    ("espresense/devices/badge/kitchen", report(3.5), "out_of_range_rssi"),
+    ("espresense/devices/badge/kitchen", report(-120.5), "out_of_range_rssi"),
 ])
 def test_each_bad_input_is_dropped_under_its_reason(site, counters, caplog, topic, payload,
                                                     reason):
@@ -137,8 +104,8 @@ def test_each_bad_input_is_dropped_under_its_reason(site, counters, caplog, topi
 
 def test_range_limits_are_inclusive_below_exclusive_above(site, counters):
     translator = DeviceReportTranslator(site, counters)
-    assert translator.translate("espresense/devices/watch/kitchen", report(-120), 1).rss_dbm == -120
-    assert translator.translate("espresense/devices/watch/kitchen", report(-0.01), 1) is not None
+    assert translator.translate("espresense/devices/badge/kitchen", report(-120), 1).rss_dbm == -120
+    assert translator.translate("espresense/devices/badge/kitchen", report(-0.01), 1) is not None
 
 
 def test_oversized_payloads_are_refused_on_receipt():
@@ -155,23 +122,23 @@ def test_prefix_is_checked(site, counters):
 
 
 def reading(t_ns, node, rn, rss, formation=None):
-    return Reading(t_ns=t_ns, formation=formation or {"phone": "alice", "watch": "bob"}[node],
+    return Reading(t_ns=t_ns, formation=formation or {"tag": "walker", "badge": "visitor"}[node],
                    node=node, rn=rn, rss_dbm=rss)
 
 
 def test_a_lone_reading_is_one_batch_at_its_own_time():
-    [batch] = batches([reading(5, "phone", "rn1", -60.0)], "esp")
-    assert batch == RssBatch(t_ns=5, gateway="esp", formation="alice", node="phone",
+    [batch] = batches([reading(5, "tag", "rn1", -60.0)], "esp")
+    assert batch == RssBatch(t_ns=5, gateway="esp", formation="walker", node="tag",
                              beacon_seq=None, rn=["rn1"], rss_dbm=[-60.0])
     assert decode(RssBatch, encode(batch)).reading_times() == [5]
 
 
 def test_readings_that_arrive_together_are_one_batch_per_device_with_their_times():
-    out = batches([reading(5, "phone", "rn1", -60.0), reading(6, "watch", "kitchen", -70.0),
-                   reading(8, "phone", "rn1", -61.0), reading(9, "phone", "rn3", -75.0)], "esp")
+    out = batches([reading(5, "tag", "rn1", -60.0), reading(6, "badge", "kitchen", -70.0),
+                   reading(8, "tag", "rn1", -61.0), reading(9, "tag", "rn3", -75.0)], "esp")
     assert [(b.node, b.t_ns, b.rn, b.rss_dbm, b.rss_t_ns, b.beacon_seq) for b in out] == [
-        ("phone", 9, ["rn1", "rn1", "rn3"], [-60.0, -61.0, -75.0], [5, 8, 9], None),
-        ("watch", 6, ["kitchen"], [-70.0], [], None)]
+        ("tag", 9, ["rn1", "rn1", "rn3"], [-60.0, -61.0, -75.0], [5, 8, 9], None),
+        ("badge", 6, ["kitchen"], [-70.0], [], None)]
     assert batches([], "esp") == []
 
 
@@ -219,11 +186,9 @@ def test_inbox_is_bounded_in_messages_and_in_bytes():
 
 
 def parse(tmp_path, *argv):
-    site = tmp_path / "site.toml"
-    site.write_text(SITE_TOML)
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)
-    return parser.parse_args(["--site-config", str(site), *argv])
+    return parser.parse_args(["--site-config", str(SITE_FILE), *argv])
 
 
 def test_options_build_the_config(tmp_path):
