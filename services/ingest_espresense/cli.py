@@ -25,9 +25,9 @@ a median over the last 15 s, so fast motion is smoothed. See README, "Using an e
 ESPresense installation".
 
 examples:
-  cofuse ingest-espresense --site-config configs/home.toml
+  cofuse ingest-espresense --site-config configs/site-espresense.toml
   cofuse ingest-espresense --mqtt mqtt://homeassistant.local:1883 --mqtt-user cofuse \\
-      --mqtt-password-file /run/secrets/mqtt --gateway espresense-home --connect tcp/10.0.0.2:7447
+      --mqtt-password-file /run/secrets/mqtt --site-config home.toml --connect tcp/10.0.0.2:7447
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ INBOX_BYTES = 8 * 1024 * 1024
 DRAIN_MAX = 500  # messages turned into batches per loop turn
 POLL_S = 0.05  # how long the loop waits for a message: bounds the Health and shutdown latency
 COUNTERS = ("mqtt_connects", "mqtt_disconnects", "mqtt_refused", "mqtt_messages", "readings",
-            "published_rss") + DROP_REASONS
+            "published_rss", "inbox_full") + DROP_REASONS
 
 
 class EspresenseConfig(msgspec.Struct, frozen=True):
