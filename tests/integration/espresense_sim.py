@@ -160,7 +160,7 @@ class EspresenseNodes:
             return list(self.sent)
 
     def start(self) -> None:
-        if not self.connected.wait(20):
+        if not self.connected.wait(60):
             raise RuntimeError("the simulated nodes could not connect to the broker")
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()

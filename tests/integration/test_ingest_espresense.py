@@ -23,7 +23,7 @@ import pytest
 from cofuse.services.record.sites import recording_site
 from cofuse.shared import keys
 from cofuse.shared.config import load_site_config
-from cofuse.shared.messages import Estimate, PathLossModelMsg, RssBatch
+from cofuse.shared.messages import Estimate, Health, PathLossModelMsg, RssBatch
 from cofuse.shared.recording import RecordingWriter, format_model, load_recording
 
 from .conftest import REPO, Collector, free_port, poll, wait_alive, wait_health
@@ -90,9 +90,10 @@ def match(got: list[tuple], sent: list) -> tuple[list[tuple], list]:
     return strays, unmatched
 
 
-def wait_until_bridged(nodes: EspresenseNodes, collector: Collector, timeout: float = 20.0):
+def wait_until_bridged(nodes: EspresenseNodes, collector: Collector, timeout: float = 60.0):
     """Publish real reports of the walking device until one comes out of the bridge: from then
-    on the bridge is subscribed. Returns how many reports had been sent by then."""
+    on the bridge is subscribed. Returns how many reports had been sent by then. (A bridge
+    starting on a loaded 2-core machine can take half a minute to import and connect.)"""
     node = NODES[0]
 
     def arrived():
@@ -106,7 +107,7 @@ def wait_until_bridged(nodes: EspresenseNodes, collector: Collector, timeout: fl
 def test_reports_of_known_devices_arrive_mapped_and_intact(router, session, launch, broker, nodes):
     rss = Collector(session, keys.rss(SITE_NAME), RssBatch)
     bridge = start_bridge(launch, router, broker)
-    assert wait_alive(session, keys.alive(SITE_NAME, SERVICE, GATEWAY)), bridge.output()
+    assert wait_alive(session, keys.alive(SITE_NAME, SERVICE, GATEWAY), 60), bridge.output()
     ready = wait_until_bridged(nodes, rss)
     nodes.publish("badge", "kitchen", -71.25)
     nodes.start()
@@ -116,7 +117,7 @@ def test_reports_of_known_devices_arrive_mapped_and_intact(router, session, laun
     known = [s for s in sent if s.device_id in NODE_OF]
     unknown = len(sent) - len(known)
     health = wait_health(session, SITE_NAME, SERVICE, GATEWAY,
-                         lambda c: c["mqtt_messages"] >= len(sent) - ready, timeout=10)
+                         lambda c: c["mqtt_messages"] >= len(sent) - ready, timeout=30)
     assert health is not None, bridge.output()
     # Every report sent once the bridge was subscribed arrives; none arrives twice or altered.
     after = [s for s in sent[ready:] if s.device_id in NODE_OF]
@@ -219,18 +220,24 @@ def test_fused_track_of_a_walking_device_is_as_good_as_offline_tracking(
     estimates = Collector(session, keys.estimate(SITE_NAME, "walker"), Estimate)
     fuser = launch("fuse", "--connect", router.endpoint, "--site-config", SITE_FILE, "--model",
                    model_file, "--formation", "walker", "--health-period", "0.2")
-    assert wait_alive(session, keys.alive(SITE_NAME, "fuse", "main")), fuser.output()
+    assert wait_alive(session, keys.alive(SITE_NAME, "fuse", "main"), 60), fuser.output()
     bridge = start_bridge(launch, router, broker)
-    wait_until_bridged(nodes, rss)
+    ready = wait_until_bridged(nodes, rss)
     nodes.start()
     started = time.monotonic()
     assert not poll(lambda: bridge.process.poll() is not None or fuser.process.poll() is not None,
                     WALK_S), f"{bridge.output()}\n{fuser.output()}"
     nodes.stop()
-    sent = len([s for s in nodes.sent_snapshot() if s.device_id == DEVICE])
-    assert rss.wait_for(lambda b: len(readings(b)) >= sent * 0.99, 10), bridge.output()
-    code, _ = fuser.stop(timeout=10)  # fuses what it holds and exits
+    after = [s for s in nodes.sent_snapshot()[ready:] if s.device_id == DEVICE]
+    assert rss.wait_for(lambda b: not match(readings(b), after)[1], 10), \
+        f"{len(match(readings(rss.snapshot()), after)[1])} of {len(after)} reports did not " \
+        f"arrive\n{bridge.output()}"
+    fuse_health = Collector(session, keys.health(SITE_NAME, "fuse", "main"), Health)
+    stopped_ns = time.time_ns()
+    code, _ = fuser.stop(timeout=10)  # fuses what it holds, publishes its last Health, exits
     assert code == 0, fuser.output()
+    final = fuse_health.wait_for(lambda h: next((m for m in h if m.t_ns >= stopped_ns), None), 5)
+    assert final, fuser.output()
     live = estimates.snapshot()
     assert len(live) >= WALK_S, f"{len(live)} estimates in {time.monotonic() - started:.0f} s\n" \
                                 f"{fuser.output()}"
@@ -257,5 +264,6 @@ def test_fused_track_of_a_walking_device_is_as_good_as_offline_tracking(
                             axis=1)
     fused = float(np.nanmean(errors))
     print(f"\n{len(readings(batches))} readings bridged; live fuser: {len(live)} estimates, mean "
-          f"error {fused:.3f} m; cofuse track on the same readings: {offline:.3f} m")
+          f"error {fused:.3f} m; cofuse track on the same readings: {offline:.3f} m; the "
+          f"fuser's counters: {final.counters}")
     assert fused <= FUSED_OVER_OFFLINE * offline, (fused, offline)
