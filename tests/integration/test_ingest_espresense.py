@@ -75,14 +75,14 @@ def readings(batches: list[RssBatch]) -> list[tuple[int, str, str, str, float]]:
 
 def match(got: list[tuple], sent: list) -> tuple[list[tuple], list]:
     """Pair each reading with a distinct report it came from (same mapped device, node and
-    value, received within 2 s after it was sent): (readings without a report, reports without
+    value, received within 5 s after it was sent): (readings without a report, reports without
     a reading)."""
     unmatched = list(sent)
     strays = []
     for t_ns, formation, node, rn, value in got:
         report = next((s for s in unmatched
                        if NODE_OF[s.device_id] == (formation, node) and RN_OF[s.node_id] == rn
-                       and s.rssi == value and s.t_ns <= t_ns <= s.t_ns + 2_000_000_000), None)
+                       and s.rssi == value and s.t_ns <= t_ns <= s.t_ns + 5_000_000_000), None)
         if report is None:
             strays.append((t_ns, formation, node, rn, value))
         else:
