@@ -21,6 +21,7 @@ from cofuse.shared.tracker import (
     SlantRangeMeasurementModel,
     joint_link_update,
     model_for_formation,
+    step_many,
 )
 from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.tracking.rounds import GroupingSettings, seq_newer
@@ -57,7 +58,7 @@ def test_a_round_is_emitted_when_every_node_reported():
     assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
     assert assembler.add(batch("a", 7, 100, {"r0": -50.0, "r2": -60.0})) == []
     (out,) = assembler.add(batch("b", 7, 130, {"r1": -55.0}))
-    assert out.beacon_seq == 7 and out.t_ns == 130      # the latest batch time of the round
+    assert out.beacon_seq == 7 and out.t_ns == 110      # the mean of its readings' times
     expected = np.full((2, 4), np.nan)
     expected[0, 0], expected[0, 2], expected[1, 1] = -50.0, -60.0, -55.0
     np.testing.assert_array_equal(out.z, expected)
@@ -75,7 +76,7 @@ def test_a_newer_round_emits_the_open_one_incomplete_and_late_batches_are_droppe
     (last,) = assembler.flush()
     # a's two readings of r0 in round 0 are averaged, not dropped.
     assert last.beacon_seq == 0 and last.z[0, 0] == -50.0 and last.z[0, 1] == -53.0
-    assert last.count[0, 0] == 2 and last.t_ns == 220
+    assert last.count[0, 0] == 2 and last.t_ns == (200 + 220 + 220) // 3
     r = assembler.round_counters
     assert (r.late, r.combined, r.partial_rounds, r.readings) == (1, 1, 2, 4)
     assert assembler.add(batch("b", 0, 210, {"r0": -50.0})) == []    # emitted round: late
@@ -151,11 +152,11 @@ def test_the_carrier_attitude_rule():
     buffer.add("a", 1000, 0.0, 0.0, 1.5)
     assert assembler.add(batch("a", 1, 110, {"r0": -50.0})) + \
         assembler.add(batch("b", 1, 120, {"r0": -50.0})) == []
-    assert assembler.held == 1                          # b has reported nothing since 120
-    assert assembler.release(clock_ns=170) == []        # a sample of b at 170 would be fresh
-    (e1,) = assembler.release(clock_ns=171)
+    assert assembler.held == 1                          # round time 115; b reported at 100
+    assert assembler.release(clock_ns=165) == []        # a sample of b at 165 would be fresh
+    (e1,) = assembler.release(clock_ns=166)
     np.testing.assert_array_equal(e1.attitude, [[0.1, 0.2, 0.3]] * 2)   # b stands in for a
-    assert not e1.attitude_stale and e1.attitude_age_ns == 20
+    assert not e1.attitude_stale and e1.attitude_age_ns == 15
     assembler.add(batch("a", 2, 500, {"r0": -50.0}))
     assert assembler.add(batch("b", 2, 500, {"r0": -50.0})) == []
     (e2,) = assembler.release(clock_ns=551)
@@ -205,8 +206,9 @@ def test_a_round_takes_the_nearer_of_the_samples_bracketing_it_whatever_the_arri
     in_time_order = sorted(samples + batches, key=lambda item: (t_of(item), item[0] == "rss"))
     offline = fuse(in_time_order)
     assert len(offline) == 17 and not any(stale for _, _, stale, _ in offline)
-    # Round 1 closes at t = 135: a's samples at 123 and 143 bracket it, b's at 134 and 154.
-    assert offline[0][0] == 135 and offline[0][3] == 143 - 135   # the host's, the nearer one
+    # Round 1 is at t = (130 + 135) // 2 = 132: a's samples at 123 and 143 bracket it, b's at
+    # 114 and 134.
+    assert offline[0][0] == 132 and offline[0][3] == 132 - 123   # the host's, the nearer one
     for seed in range(20):
         delays = np.random.default_rng(seed)
         arrivals = []
@@ -523,3 +525,47 @@ def test_the_gate_rejects_an_impossible_link_reading():
     report = joint_link_update(a, 0, b, 0, 1, -110.0, link, RobustUpdate("gate"))
     assert not report.used and report.nis > 100
     np.testing.assert_array_equal(a.engine.x, x)
+
+
+def test_step_many_is_step_bit_for_bit_whatever_else_is_stacked():
+    """Twenty formations of two nodes, each with its own offsets, model offsets, attitude and
+    times, advanced together in one stacked update per wave and one at a time: the same bits."""
+    rng = np.random.default_rng(11)
+    body = np.array([[0.0, 0.0], [0.0, -0.5]])
+
+    def trackers():
+        out = []
+        for k in range(20):
+            bias = rng.normal(0, 1.0, (2, 4))
+            out.append(FormationTracker(settings(), RN, body, MODEL, bias, formation=f"f{k}"))
+        return out
+
+    rng_state = rng.bit_generator.state
+    alone, together = trackers(), None
+    rng.bit_generator.state = rng_state
+    together = trackers()
+    plans = []
+    for step in range(15):
+        wave = []
+        for k in range(20):
+            if rng.random() < 0.2:
+                continue  # formations report at their own times
+            host = np.array([1.0 + 0.3 * step, 1.5 + 0.1 * k])
+            yaw = rng.normal(0, 0.5)
+            c, s = np.cos(yaw), np.sin(yaw)
+            offsets = body @ np.array([[c, s], [-s, c]])
+            z = readings(host, offsets, rng, 2.0) + alone[k].measurement.bias
+            z[rng.random(z.shape) < 0.2] = np.nan
+            t = 10**9 + step * 100_000_000 + int(rng.integers(0, 5_000_000))
+            wave.append((k, epoch(t, z, attitude=np.array([[0, 0, yaw]] * 2))))
+        plans.append(wave)
+    for wave in plans:
+        one = [alone[k].step(e) for k, e in wave]
+        many = step_many([(together[k], e) for k, e in wave])
+        assert len(one) == len(many)
+        for a, b in zip(one, many):
+            assert (a is None) == (b is None)
+            if a is not None:
+                assert a.position.tobytes() == b.position.tobytes()
+                assert a.covariance.tobytes() == b.covariance.tobytes()
+                assert a.start == b.start and a.nis == b.nis or (np.isnan(a.nis) and np.isnan(b.nis))
