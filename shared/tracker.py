@@ -353,6 +353,14 @@ class EpochAssembler:
         self._held.clear()
         return out
 
+    def close_idle(self, idle_ns: int) -> list[Epoch]:
+        """What `idle_ns` without a reading closes: a coordinator round, however incomplete;
+        the windows a reading `idle_ns` after the newest one would close. The epochs released."""
+        if isinstance(self.policy, WindowRounds) and self.policy.clock_ns is not None:
+            self._held.extend(self.policy.close_until(self.policy.clock_ns + idle_ns))
+            return self.release()
+        return self.close()
+
     def close(self) -> list[Epoch]:
         """Close the open round, if any, however incomplete; the epochs released."""
         if self.policy is not None:

@@ -86,6 +86,7 @@ class FormationFusion:
                                         formation.body_offsets, path_loss, bias,
                                         formation=formation.name, start=parts.start)
         self._idle_deadline: float | None = None
+        self._last_batch = 0.0
         self._reported = dict.fromkeys(formation_counts(self.assembler, self.tracker), 0)
         self.pending: deque[Epoch] = deque()
         """Epochs released and not yet fused, oldest first."""
@@ -96,6 +97,7 @@ class FormationFusion:
     def add(self, batch: RssBatch, now: float) -> None:
         """Take `batch`; `now` (monotonic seconds) starts the idle timer."""
         self._idle_deadline = now + self.epoch_timeout_s
+        self._last_batch = now
         self.pending.extend(self.assembler.add(batch))
 
     def release(self, clock_ns: int | None) -> None:
@@ -105,11 +107,14 @@ class FormationFusion:
             self.pending.extend(self.assembler.release(clock_ns))
 
     def close_if_idle(self, now: float) -> None:
-        """Close the open round, however incomplete, once no batch came for `epoch_timeout_s`."""
+        """Once no batch came for `epoch_timeout_s`: close an open coordinator round, however
+        incomplete, and the windows whose end plus lateness the reading clock would have passed
+        by now (windows wait for sparse scanners' next reports, however long the timeout)."""
         if self._idle_deadline is None or now < self._idle_deadline:
             return
-        self._idle_deadline = None
-        self.pending.extend(self.assembler.close())
+        idle_ns = round((now - self._last_batch) * 1e9)
+        self.pending.extend(self.assembler.close_idle(idle_ns))
+        self._idle_deadline = None if not self.assembler.is_open else now + self.epoch_timeout_s
 
     def release_all(self) -> None:
         if self.assembler.held:

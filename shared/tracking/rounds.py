@@ -237,6 +237,11 @@ class WindowRounds:
         # Every window whose end plus the lateness is at or before the clock is complete.
         return self._close_below((self.clock_ns - self.lateness_ns) // self.width_ns)
 
+    def close_until(self, clock_ns: int) -> list[Round]:
+        """Close the windows that a reading at `clock_ns` would close (the live fuser's reading
+        clock moved on by the wall time since the last reading, when none has come since)."""
+        return self._close_below((clock_ns - self.lateness_ns) // self.width_ns)
+
     def close(self) -> list[Round]:
         """Close every open window."""
         if not self._windows:
