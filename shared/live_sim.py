@@ -25,10 +25,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cofuse.shared.config import Formation, SiteConfig
 from cofuse.shared.pathloss import PAPER_IEEE, PAPER_LOG, PathLossModel
 from cofuse.shared.scenarios import Scenario, ScenarioError, Trajectory
 from cofuse.shared.simulate import Simulation, simulate
+from cofuse.shared.site import Formation, Site
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +37,7 @@ DEFAULT_PERIOD_S = 0.1
 NS = 1_000_000_000
 
 
-def site_scenario(scenario: Scenario, site: SiteConfig, formation: Formation) -> Scenario:
+def site_scenario(scenario: Scenario, site: Site, formation: Formation) -> Scenario:
     """`scenario` with the site's reference nodes and `formation`'s body offsets.
 
     Raises ScenarioError if the site does not fit the scenario (other dimension, an RN or a node
@@ -100,11 +100,15 @@ class BeaconTruth(NamedTuple):
 
 class BeaconSimulator:
     """RSS and truth of one formation at each beacon time (a multiple of the period after the
-    epoch), from `simulate()` one lap at a time. `loss` is the chance that an RN misses a beacon."""
+    epoch), from `simulate()` one lap at a time. `loss` is the chance that an RN misses a beacon;
+    `height_delta` (M, N), the node heights minus the RN heights of a site with heights
+    (`Site.height_delta`), makes the RSS that of the slant ranges."""
 
     def __init__(self, walk: FormationWalk, *, truth: PathLossModel, seed: int, index: int,
-                 loss: float = 0.0, nlos_fraction: float = 0.0) -> None:
+                 loss: float = 0.0, nlos_fraction: float = 0.0,
+                 height_delta: np.ndarray | None = None) -> None:
         self.walk = walk
+        self.height_delta = height_delta
         self.truth = truth
         self.seed = seed
         self.index = index
@@ -120,7 +124,8 @@ class BeaconSimulator:
             scenario = self.walk.scenario(lap)
             simulation = simulate(scenario, truth=self.truth, period=self.walk.period_ns / NS,
                                   runs=1, rng=rng, nodes=scenario.max_nodes,
-                                  nlos_fraction=self.nlos_fraction, duration=self.walk.lap_s)
+                                  nlos_fraction=self.nlos_fraction, duration=self.walk.lap_s,
+                                  height_delta=self.height_delta)
             if self.loss > 0:
                 missed = rng.random(simulation.rss.shape) < self.loss
                 simulation = dataclasses.replace(simulation,

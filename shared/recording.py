@@ -3,7 +3,7 @@ a recorder, and read strictly.
 
 A recording is a folder (docs/recording-format.md is the specification users write against):
 
-    site.toml            the site: reference nodes with positions, mobile nodes, formations
+    site.toml            the site (shared/site.py, the schema of the live site file too)
     rss.csv              t_ns,receiver,transmitter,rss_dbm[,beacon_seq]
     attitude.csv         optional: t_ns,node,roll,pitch,yaw
     truth.csv            optional: t_ns,target,x,y[,z]    (target = a formation or a mobile node)
@@ -13,8 +13,9 @@ A recording is a folder (docs/recording-format.md is the specification users wri
 
 Loading is strict because a tracker fed a silently misread file gives confident wrong answers:
 every problem raises RecordingError naming the file, the line and the column (CSV) or the key
-(TOML/JSON). The writer prints floats with `repr`, which round-trips float64 exactly, so a run
-recorded live and tracked offline sees bit-identical inputs.
+(TOML/JSON). The writer prints floats in a form that round-trips float64 exactly (`repr` in the
+CSV tables, msgspec's encoder in site.toml and the JSON files), so a run recorded live and
+tracked offline sees bit-identical inputs.
 """
 
 from __future__ import annotations
@@ -22,23 +23,19 @@ from __future__ import annotations
 import csv
 import heapq
 import io
-import json
 import math
 import re
 import tomllib
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Literal
 
 import msgspec
 import numpy as np
 
-from cofuse.shared.config import check_formations, check_point
 from cofuse.shared.messages import PathLossModelMsg, RssBatch
+from cofuse.shared.site import Site, write_site
 
-FORMAT_VERSION = 1
 SITE_FILE = "site.toml"
 RSS_FILE = "rss.csv"
 ATTITUDE_FILE = "attitude.csv"
@@ -49,10 +46,6 @@ MODEL_UPDATES_FILE = "model-updates.jsonl"
 # SPEC §3: an RSS of 0 dBm or above, or below -120 dBm, is not a reading.
 RSS_MIN_DBM = -120.0
 RSS_MAX_DBM = 0.0
-
-# Names appear in CSV cells, key expressions and shells: the same rule as the live site file.
-Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", max_length=64)]
-Address = Annotated[int, msgspec.Meta(ge=0x0001, le=0xFFF7)]
 
 
 class RecordingError(Exception):
@@ -77,189 +70,6 @@ class RecordingError(Exception):
 # site.toml
 
 
-class _Strict(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    pass
-
-
-class Units(_Strict):
-    """Units of the tables. Only SI-style units cofuse uses on the wire are accepted, except that
-    hand-written attitude may be in degrees."""
-
-    length: Literal["m"] = "m"
-    angle: Literal["rad", "deg"] = "rad"
-    rss: Literal["dBm"] = "dBm"
-    time: Literal["ns"] = "ns"
-
-
-class ReferenceNode(_Strict):
-    """An anchor at a surveyed position (metres, site frame). In a 2D site, `height` (metres) is
-    its height above the floor: when every node has one, distances are slant ranges."""
-
-    name: Name
-    position: list[float]
-    height: float | None = None
-    address: Address | None = None
-
-
-class MobileNode(_Strict):
-    """A node on a carrier. `height` as for reference nodes (2D sites only): a tag at a fixed
-    height, such as a robot's mast or a lanyard."""
-
-    name: Name
-    height: float | None = None
-    address: Address | None = None
-
-
-class Formation(_Strict):
-    """Mobile nodes rigidly mounted on one carrier; `nodes[0]` is the host, `body_offsets[i]` the
-    offset of node i from the host in the body frame (x forward, y left, z up)."""
-
-    name: Name
-    nodes: Annotated[list[Name], msgspec.Meta(min_length=1)]
-    body_offsets: list[list[float]]
-
-
-class Site(_Strict, dict=True):
-    """The site of a recording. The same layout as the live site file (shared/config.py), except
-    that radio addresses are optional, 2D sites may give heights, the floor outline may be
-    given, and the file states its units and where the data came from.
-
-    `outline`: the floor's outline as polygon vertices [x, y] (metres, site frame; closed
-    implicitly): where carriers can be. Trackers and baselines keep their fixes inside it.
-    """
-
-    site: Name
-    dim: Literal[2, 3]
-    reference_nodes: Annotated[list[ReferenceNode], msgspec.Meta(min_length=1)]
-    mobile_nodes: Annotated[list[MobileNode], msgspec.Meta(min_length=1)]
-    formations: Annotated[list[Formation], msgspec.Meta(min_length=1)]
-    format_version: int = FORMAT_VERSION
-    units: Units = Units()
-    outline: list[list[float]] | None = None
-    source: str | None = None
-    licence: str | None = None
-
-    def __post_init__(self) -> None:
-        if self.format_version != FORMAT_VERSION:
-            raise ValueError(f"`$.format_version` is {self.format_version}; this cofuse reads "
-                             f"version {FORMAT_VERSION}")
-        names: dict[str, str] = {}
-        for table, entries in (("reference_nodes", self.reference_nodes),
-                               ("mobile_nodes", self.mobile_nodes)):
-            for i, entry in enumerate(entries):
-                where = f"$.{table}[{i}].name"
-                if entry.name in names:
-                    raise ValueError(f"`{where}` {entry.name!r} is already used by "
-                                     f"`{names[entry.name]}`")
-                names[entry.name] = where
-        for i, rn in enumerate(self.reference_nodes):
-            check_point(f"$.reference_nodes[{i}].position", rn.position, self.dim)
-        if self.outline is not None:
-            if len(self.outline) < 3:
-                raise ValueError(f"`$.outline` has {len(self.outline)} vertices; a polygon "
-                                 "needs at least 3")
-            for i, vertex in enumerate(self.outline):
-                check_point(f"$.outline[{i}]", vertex, 2)
-        heights = [("reference_nodes", i, rn.height) for i, rn in enumerate(self.reference_nodes)]
-        heights += [("mobile_nodes", i, mn.height) for i, mn in enumerate(self.mobile_nodes)]
-        given = [h is not None for _, _, h in heights]
-        if any(given):
-            if self.dim == 3:
-                table, i, _ = heights[given.index(True)]
-                raise ValueError(f"`$.{table}[{i}].height` is only for 2D sites; in a 3D site "
-                                 "the height is the position's z")
-            if not all(given):
-                table, i, _ = heights[given.index(False)]
-                raise ValueError(f"`$.{table}[{i}].height` is missing: give a height to every "
-                                 "node of a 2D site or to none")
-            for table, i, h in heights:
-                if not math.isfinite(h):
-                    raise ValueError(f"`$.{table}[{i}].height` is {h}, not a finite number")
-        formation_names: set[str] = set()
-        for i, formation in enumerate(self.formations):
-            if formation.name in formation_names:
-                raise ValueError(f"`$.formations[{i}].name` {formation.name!r} is used twice")
-            formation_names.add(formation.name)
-        check_formations(self.formations, self.mobile_nodes, self.dim)
-        for name in formation_names & set(names):
-            raise ValueError(f"formation name {name!r} is also a node name; truth.csv could not "
-                             "tell them apart")
-
-    # Lookups, built once.
-
-    @cached_property
-    def rn_names(self) -> tuple[str, ...]:
-        return tuple(rn.name for rn in self.reference_nodes)
-
-    @cached_property
-    def mn_names(self) -> tuple[str, ...]:
-        return tuple(mn.name for mn in self.mobile_nodes)
-
-    @cached_property
-    def node_names(self) -> tuple[str, ...]:
-        """Every node: RNs first, then MNs; the index space of RssTable.receiver/transmitter."""
-        return self.rn_names + self.mn_names
-
-    @cached_property
-    def node_index(self) -> dict[str, int]:
-        return {name: i for i, name in enumerate(self.node_names)}
-
-    @cached_property
-    def rn_positions(self) -> np.ndarray:
-        """(N, dim) surveyed positions."""
-        return np.array([rn.position for rn in self.reference_nodes], dtype=float)
-
-    @property
-    def has_heights(self) -> bool:
-        """True for a 2D site whose nodes have heights (distances are then slant ranges)."""
-        return self.reference_nodes[0].height is not None
-
-    @cached_property
-    def rn_heights(self) -> np.ndarray | None:
-        if not self.has_heights:
-            return None
-        return np.array([rn.height for rn in self.reference_nodes], dtype=float)
-
-    @cached_property
-    def mn_heights(self) -> dict[str, float] | None:
-        if not self.has_heights:
-            return None
-        return {mn.name: float(mn.height) for mn in self.mobile_nodes}
-
-    @cached_property
-    def outline_vertices(self) -> np.ndarray | None:
-        """(V, 2) floor outline, or None."""
-        return None if self.outline is None else np.array(self.outline, dtype=float)
-
-    @cached_property
-    def formation_by_name(self) -> dict[str, Formation]:
-        return {f.name: f for f in self.formations}
-
-    @cached_property
-    def formation_of_node(self) -> dict[str, Formation]:
-        return {node: f for f in self.formations for node in f.nodes}
-
-    def body_offsets(self, formation: str) -> np.ndarray:
-        """(M, dim) body-frame offsets of a formation's nodes, host first."""
-        return np.array(self.formation_by_name[formation].body_offsets, dtype=float)
-
-    def node_heights(self, formation: str) -> np.ndarray | None:
-        """(M,) heights of a formation's nodes (2D sites with heights), else None."""
-        heights = self.mn_heights
-        if heights is None:
-            return None
-        return np.array([heights[n] for n in self.formation_by_name[formation].nodes])
-
-    def link_distance(self, rn: int, mn_position: np.ndarray, mn_name: str) -> np.ndarray:
-        """Distance from RN index `rn` to an MN at `mn_position` (..., dim): Euclidean, with the
-        height difference added in quadrature in a 2D site with heights."""
-        delta = np.asarray(mn_position, dtype=float) - self.rn_positions[rn]
-        squared = np.sum(delta ** 2, axis=-1)
-        if self.has_heights:
-            squared = squared + (self.mn_heights[mn_name] - self.rn_heights[rn]) ** 2
-        return np.sqrt(squared)
-
-
 def parse_site(text: str, file: Path | str = SITE_FILE) -> Site:
     """A site from TOML text; RecordingError names the file and the key (or the TOML line)."""
     try:
@@ -278,16 +88,17 @@ def parse_site(text: str, file: Path | str = SITE_FILE) -> Site:
 
 def _key_line(text: str, message: str) -> int | None:
     """The line a msgspec error path such as `$.reference_nodes[2].position` points to: the key's
-    line inside the (k+1)-th `[[reference_nodes]]` table, else that table's header; for a
-    top-level `$.key`, the key's line. None when it cannot be found."""
+    line inside the (k+1)-th `[[reference_nodes]]` table, else that table's header, or the
+    (k+1)-th `{ ... }` line of an inline `reference_nodes = [` array (msgspec's encoder writes
+    short tables so); for a top-level `$.key`, the key's line or its `[key]` header. None when
+    it cannot be found."""
     lines = text.splitlines()
     match = re.search(r"\$\.([A-Za-z_]+)(?:\[(\d+)\])?(?:\.([A-Za-z_]+))?", message)
     if not match:
         return None
     table, index, key = match[1], match[2], match[3]
     if index is None:
-        return next((n for n, line in enumerate(lines, start=1)
-                     if re.match(rf"\s*{table}\s*=", line)), None)
+        return _first_line(lines, rf"\s*({table}\s*=|\[{table}\]\s*$)")
     seen, header = -1, None
     for number, line in enumerate(lines, start=1):
         if header is None:
@@ -299,52 +110,22 @@ def _key_line(text: str, message: str) -> int | None:
             break
         elif key is not None and re.match(rf"\s*{key}\s*=", line):
             return number
-    return header
+    if header is not None:
+        return header
+    start = _first_line(lines, rf"\s*{table}\s*=\s*\[")
+    if start is None:
+        return None
+    entries = []
+    for number, line in enumerate(lines[start:], start=start + 1):
+        if line.strip() == "]":
+            break
+        if line.lstrip().startswith("{"):
+            entries.append(number)
+    return entries[int(index)] if int(index) < len(entries) else start
 
 
-def format_site(site: Site) -> str:
-    """site.toml text for `site`, floats in repr form (exact). Comments are not kept."""
-    out = io.StringIO()
-    out.write(f"format_version = {site.format_version}\n")
-    out.write(f"site = {_toml_str(site.site)}\n")
-    out.write(f"dim = {site.dim}\n")
-    if site.source is not None:
-        out.write(f"source = {_toml_str(site.source)}\n")
-    if site.licence is not None:
-        out.write(f"licence = {_toml_str(site.licence)}\n")
-    units = site.units
-    out.write(f"units = {{ length = \"{units.length}\", angle = \"{units.angle}\", "
-              f"rss = \"{units.rss}\", time = \"{units.time}\" }}\n")
-    if site.outline is not None:
-        vertices = ", ".join(_toml_floats(v) for v in site.outline)
-        out.write(f"outline = [{vertices}]\n")
-    for rn in site.reference_nodes:
-        out.write(f"\n[[reference_nodes]]\nname = {_toml_str(rn.name)}\n")
-        out.write(f"position = {_toml_floats(rn.position)}\n")
-        if rn.height is not None:
-            out.write(f"height = {float(rn.height)!r}\n")
-        if rn.address is not None:
-            out.write(f"address = 0x{rn.address:04X}\n")
-    for mn in site.mobile_nodes:
-        out.write(f"\n[[mobile_nodes]]\nname = {_toml_str(mn.name)}\n")
-        if mn.height is not None:
-            out.write(f"height = {float(mn.height)!r}\n")
-        if mn.address is not None:
-            out.write(f"address = 0x{mn.address:04X}\n")
-    for formation in site.formations:
-        out.write(f"\n[[formations]]\nname = {_toml_str(formation.name)}\n")
-        out.write(f"nodes = [{', '.join(_toml_str(n) for n in formation.nodes)}]\n")
-        offsets = ", ".join(_toml_floats(o) for o in formation.body_offsets)
-        out.write(f"body_offsets = [{offsets}]\n")
-    return out.getvalue()
-
-
-def _toml_str(value: str) -> str:
-    return json.dumps(value, ensure_ascii=False)  # a JSON string is a valid TOML basic string
-
-
-def _toml_floats(values: Iterable[float]) -> str:
-    return "[" + ", ".join(repr(float(v)) for v in values) + "]"
+def _first_line(lines: list[str], pattern: str) -> int | None:
+    return next((n for n, line in enumerate(lines, start=1) if re.match(pattern, line)), None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -912,7 +693,7 @@ class RecordingWriter:
         self.path.mkdir(parents=True, exist_ok=True)
         for stale in (RSS_FILE, ATTITUDE_FILE, TRUTH_FILE, MODEL_FILE, MODEL_UPDATES_FILE):
             (self.path / stale).unlink(missing_ok=True)
-        (self.path / SITE_FILE).write_text(format_site(site), encoding="utf-8")
+        write_site(site, self.path / SITE_FILE)
         self._nodes = set(site.node_names)
         self._mobile = set(site.mn_names)
         self._targets = self._mobile | set(site.formation_by_name)

@@ -78,10 +78,12 @@ class Simulation:
 def simulate(scenario: Scenario, *, truth: PathLossModel, period: float, runs: int,
              rng: np.random.Generator, nodes: int, nlos_fraction: float = 0.0,
              nlos_mean: float = DEFAULT_NLOS_MEAN_DB, nlos_std: float = DEFAULT_NLOS_STD_DB,
-             duration: float | None = None) -> Simulation:
+             duration: float | None = None, height_delta: np.ndarray | None = None) -> Simulation:
     """Simulate ``runs`` runs of ``scenario`` with its first ``nodes`` nodes.
 
     ``duration`` (seconds) cuts the walk short; by default the host walks the whole path.
+    ``height_delta`` (nodes, N): each node's height minus each RN's, for a 2D site whose nodes
+    sit at known heights (the RSS is then that of the slant range); None: planar distances.
     """
     if not 1 <= nodes <= scenario.max_nodes:
         raise ValueError(f"scenario {scenario.name!r} has {scenario.max_nodes} nodes; cannot simulate {nodes}")
@@ -96,6 +98,11 @@ def simulate(scenario: Scenario, *, truth: PathLossModel, period: float, runs: i
     positions = node_positions(trajectory.position, offsets)
     # (T, M, N) true distances, flattened node-major to the stacked index k = i·N + j.
     distance = np.linalg.norm(positions[:, :, None, :] - scenario.rn_positions[None, None], axis=-1)
+    if height_delta is not None:
+        height_delta = np.asarray(height_delta, dtype=float)
+        if height_delta.shape != distance.shape[1:]:
+            raise ValueError(f"height_delta must be {distance.shape[1:]}, not {height_delta.shape}")
+        distance = np.sqrt(distance ** 2 + height_delta ** 2)
     mean = truth.mean_rss(distance).reshape(len(trajectory.t), -1)
     noise = rng.normal(0.0, truth.sigma, size=(runs, *mean.shape))
     nlos_mask = rng.random(noise.shape) < nlos_fraction

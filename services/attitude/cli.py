@@ -25,7 +25,7 @@ from typing import Literal
 import msgspec
 
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.imu_formats import (
     WT901_ANGLE,
     Attitude,
@@ -47,6 +47,7 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import Site, load_site
 
 
 SERVICE = "attitude"
@@ -148,7 +149,7 @@ def build_config(args: argparse.Namespace) -> AttitudeConfig:
         raise ConfigError(f"--yaw-offset must be a finite number of degrees, not {args.yaw_offset}")
     if args.baudrate is not None and args.baudrate <= 0:
         raise ConfigError(f"--baudrate must be positive, not {args.baudrate}")
-    site: SiteConfig = load_site_config(args.site_config)
+    site: Site = load_site(args.site_config)
     formation = site.formation_of_node.get(args.node)
     if formation is None:
         raise ConfigError(f"{args.site_config}: node {args.node!r} (--node) is not one of "

@@ -36,7 +36,7 @@ import msgspec
 from cofuse.services.calibrate.samples import FitError, FitSettings, SampleStore
 from cofuse.services.calibrate.state import default_state_path, load_state, save_state
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, report_config_error
+from cofuse.shared.config import ConfigError, report_config_error
 from cofuse.shared.messages import (
     CalibrationSamples,
     MessageError,
@@ -55,6 +55,7 @@ from cofuse.shared.service import (
     setup_logging,
     zenoh_settings,
 )
+from cofuse.shared.site import Site, load_site
 
 log = logging.getLogger("cofuse.calibrate")
 
@@ -82,7 +83,7 @@ SAMPLES, RSS, QUERY = "samples", "rss", "query"
 
 class CalibrateConfig(msgspec.Struct, frozen=True):
     zenoh: ZenohSettings
-    site: SiteConfig
+    site: Site
     state: Path
     min_samples: int = DEFAULT_MIN_SAMPLES
     refit_every: int = DEFAULT_REFIT_EVERY
@@ -120,7 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> CalibrateConfig:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     for flag, value in (("--min-samples", args.min_samples), ("--refit-every", args.refit_every),
                         ("--per-link", args.per_link)):
         if value < 1:

@@ -4,10 +4,10 @@ them. No transport code: `cofuse calibrate` hands it decoded messages.
 Two kinds of link have a known length while the system runs:
 
 - reference node to reference node: CalibrationSamples (ClusterId 0xFC02, via `cofuse ingest`),
-  whose `distance_m` comes from the surveyed positions;
+  whose `distance_m` comes from the surveyed positions (and heights);
 - mobile node to mobile node of one formation: the `peer` readings of an RssBatch (what a node
-  heard from its buddies' beacons), at the rigid distance ‖b_i − b_k‖ between their body offsets,
-  whatever the carrier's attitude.
+  heard from its buddies' beacons), at the rigid distance ‖b_i − b_k‖ between their body offsets
+  (with their height difference in a site with heights), whatever the carrier's attitude.
 
 Each directed link (transmitter, receiver) keeps its newest `per_link` readings in a ring, so
 memory is bounded by the site's links and the fit follows a building whose furniture moves.
@@ -40,10 +40,10 @@ from typing import Literal
 
 import numpy as np
 
-from cofuse.shared.config import SiteConfig
 from cofuse.shared.messages import CalibrationSamples, MessageError, PathLossModelMsg, RssBatch
 from cofuse.shared.pathloss import fit_log_distance
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Site
 
 RSS_RANGE_DBM = (-120.0, 0.0)
 """SPEC §3: an RSS at or above 0 dBm, or below -120 dBm, is not a reading."""
@@ -72,9 +72,10 @@ class FitSettings:
 class SampleStore:
     """The newest `per_link` readings of every directed link of known length."""
 
-    def __init__(self, site: SiteConfig, per_link: int, counters: Counters) -> None:
+    def __init__(self, site: Site, per_link: int, counters: Counters) -> None:
         if per_link < 1:
             raise ValueError(f"per_link must be >= 1, got {per_link}")
+        self.site = site
         self.per_link = per_link
         self.counters = counters
         # Receivers in site order: RNs, then MNs. The index of a name is its rx offset's.
@@ -110,9 +111,8 @@ class SampleStore:
                 self.counters.drop("unknown_node", f"{batch.node} heard {peer}: not two nodes "
                                                    "of one formation in the site file")
                 continue
-            offsets = formation.body_offsets
-            distance = float(np.linalg.norm(np.subtract(offsets[formation.nodes.index(peer)],
-                                                        offsets[formation.nodes.index(batch.node)])))
+            distance = self.site.peer_distance(formation.name, formation.nodes.index(peer),
+                                               formation.nodes.index(batch.node))
             if distance <= 0:
                 self.counters.drop("coincident_nodes", f"{peer} and {batch.node} share a body "
                                                        "offset: the link has no length")

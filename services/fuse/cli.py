@@ -47,12 +47,7 @@ import msgspec
 from cofuse.services.fuse.current_model import CurrentModel
 from cofuse.services.fuse.settings import FuseSettings, load_settings
 from cofuse.shared import keys
-from cofuse.shared.config import (
-    ConfigError,
-    Formation,
-    SiteConfig,
-    load_site_config,
-)
+from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import PathLossModelMsg, encode
 from cofuse.shared.recording import RecordingError, load_model
 from cofuse.shared.service import (
@@ -64,6 +59,7 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import Formation, Site, load_site
 
 log = logging.getLogger("cofuse.fuse")
 
@@ -86,7 +82,7 @@ RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
 
 class FuseConfig(msgspec.Struct, frozen=True):
     zenoh: ZenohSettings
-    site: SiteConfig
+    site: Site
     formations: tuple[str, ...]
     """Formations this fuser runs (all of the site's when every one is listed)."""
     settings: FuseSettings
@@ -126,7 +122,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> FuseConfig:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     known = [f.name for f in site.formations]
     unknown = [name for name in args.formation if name not in known]
     if unknown:

@@ -42,10 +42,10 @@ from collections.abc import Iterable, Sequence
 import msgspec
 
 from cofuse.services.fuse.settings import FuseSettings
-from cofuse.shared.config import Formation, SiteConfig
 from cofuse.shared.ekf import FilterSettings, RobustUpdate
 from cofuse.shared.messages import AttitudeSample, Estimate, MessageError, PathLossModelMsg, RssBatch, decode
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Formation, Site
 from cofuse.shared.tracker import (
     AttitudeBuffer,
     Epoch,
@@ -58,7 +58,7 @@ from cofuse.shared.tracker import (
 log = logging.getLogger("cofuse.fuse")
 
 
-def filter_settings(site: SiteConfig, settings: FuseSettings) -> FilterSettings:
+def filter_settings(site: Site, settings: FuseSettings) -> FilterSettings:
     robust = RobustUpdate(kind=settings.robust, huber_k=settings.huber_k,
                           gate_probability=settings.gate_probability)
     return FilterSettings(D=site.dim, q=settings.q, robust=robust)
@@ -72,7 +72,7 @@ class FormationFusion:
     _DROPS = ("dropped_late", "future_timestamp", "diverged", "duplicate_batch", "unknown_node",
               "unknown_rn", "bad_reading", "silent_epochs")
 
-    def __init__(self, site: SiteConfig, formation: Formation, attitude: AttitudeBuffer,
+    def __init__(self, site: Site, formation: Formation, attitude: AttitudeBuffer,
                  settings: FilterSettings, models: ModelSchedule, first_model: PathLossModelMsg,
                  epoch_timeout_s: float, counters: Counters) -> None:
         self.name = formation.name
@@ -165,7 +165,7 @@ class Fuser:
     round, else from its `in_force_from_ns`; later ones come through `add_model`.
     """
 
-    def __init__(self, site: SiteConfig, formations: Sequence[Formation], settings: FuseSettings,
+    def __init__(self, site: Site, formations: Sequence[Formation], settings: FuseSettings,
                  model: PathLossModelMsg, counters: Counters, *, from_start: bool = False) -> None:
         self.counters = counters
         self.attitude = AttitudeBuffer(settings.max_attitude_age_ns)

@@ -37,13 +37,8 @@ from pathlib import Path
 from typing import Literal
 
 from cofuse.services.importers.source_csv import column, decimal, read_table
-from cofuse.shared.recording import (
-    Formation,
-    MobileNode,
-    RecordingWriter,
-    ReferenceNode,
-    Site,
-)
+from cofuse.shared.recording import RecordingWriter
+from cofuse.shared.site import Formation, MobileNode, ReferenceNode, Site
 
 TAG_HEIGHT_M = 1.3
 Geometry = Literal["2d-heights", "3d", "2d-flat"]

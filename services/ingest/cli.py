@@ -27,7 +27,7 @@ import msgspec
 
 from cofuse.services.ingest.translate import FrameTranslator
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import RssBatch, encode
 from cofuse.shared.mt import MtFramer
 from cofuse.shared.serial_io import ReconnectingSerial
@@ -40,6 +40,7 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import Site, load_site, require_addresses
 
 
 SERVICE = "ingest"
@@ -51,7 +52,7 @@ FRAME_TIMEOUT = 0.25
 
 class IngestConfig(msgspec.Struct, frozen=True):
     zenoh: ZenohSettings
-    site: SiteConfig
+    site: Site
     gateway: str
     port: str
     baudrate: int = DEFAULT_BAUDRATE
@@ -71,7 +72,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> IngestConfig:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
+    # A frame names its sender and the nodes it heard by address: every node needs one.
+    require_addresses(site, args.site_config, site.node_names, "cofuse ingest")
     try:
         gateway = site.gateway(args.gateway)
     except KeyError as exc:

@@ -17,16 +17,14 @@ Drop reasons (each a Health counter, logged once):
 
 from __future__ import annotations
 
-import math
-
 from cofuse.shared import mt
-from cofuse.shared.config import SiteConfig
 from cofuse.shared.messages import CalibrationSamples, RssBatch
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Site
 
 
 class FrameTranslator:
-    def __init__(self, site: SiteConfig, gateway: str, counters: Counters) -> None:
+    def __init__(self, site: Site, gateway: str, counters: Counters) -> None:
         self.site = site
         self.gateway = gateway
         self.counters = counters
@@ -97,6 +95,7 @@ class FrameTranslator:
         if not self._sender_known(src, site.rn_by_address, "reference node"):
             return None
         receiver = site.rn_by_address[src]
+        index = site.node_index
         tx, rx, distance, rss_dbm = [], [], [], []
         for address, rss in payload.readings:
             transmitter = site.rn_by_address.get(address)
@@ -104,7 +103,7 @@ class FrameTranslator:
                 self.counters.drop("unknown_address",
                                    f"reading of 0x{address:04X} from {receiver.name}")
                 continue
-            d = math.dist(transmitter.position, receiver.position)
+            d = site.rn_distance(index[transmitter.name], index[receiver.name])
             if d <= 0:
                 self.counters.drop("coincident_nodes", f"{transmitter.name} and {receiver.name}")
                 continue

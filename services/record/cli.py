@@ -51,8 +51,8 @@ from cofuse.services.record.recorder import (
 )
 from cofuse.services.record.sites import recording_site
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, load_site_config
-from cofuse.shared.recording import RSS_FILE, SITE_FILE, RecordingWriter, Site
+from cofuse.shared.config import ConfigError
+from cofuse.shared.recording import RSS_FILE, SITE_FILE, RecordingWriter
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
@@ -62,6 +62,7 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import Site, load_site
 
 log = logging.getLogger("cofuse.record")
 
@@ -115,7 +116,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> RecordConfig:
-    live = load_site_config(args.site_config)
+    live = load_site(args.site_config)
     site = recording_site(live, source=f"recorded by `cofuse record` from the live pipeline of "
                                        f"site {live.site!r} ({args.site_config})")
     out: Path = args.out

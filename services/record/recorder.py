@@ -39,7 +39,8 @@ from cofuse.shared.messages import (
     RssBatch,
     decode,
 )
-from cofuse.shared.recording import RSS_MAX_DBM, RSS_MIN_DBM, RecordingWriter, Site
+from cofuse.shared.recording import RSS_MAX_DBM, RSS_MIN_DBM, RecordingWriter
+from cofuse.shared.site import Site
 from cofuse.shared.service import Counters
 
 ESTIMATES_FILE = "estimates.csv"

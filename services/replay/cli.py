@@ -20,9 +20,9 @@ already running have it in time. Any recording in the open format works: one mad
 --loop, on SIGTERM/Ctrl-C).
 
 The site is the recording's own unless --site-config names a live site file, which must then have
-the recording's reference nodes (same positions) and formations (same nodes and body offsets);
-its site name is used. For a recording that did not come from a live pipeline, write a live site
-file for the fuser and viewer first with --export-site.
+the recording's reference nodes (same positions and heights) and formations (same nodes, body
+offsets and heights); its site name is used. A recording's site.toml is itself a site file that
+`cofuse fuse` and `cofuse viz` read; --export-site writes it with the replay's gateway.
 
 examples:
   cofuse replay runs/corridor                       # in real time, into the default router
@@ -44,7 +44,7 @@ from pathlib import Path
 
 import zenoh
 
-from cofuse.services.record.sites import check_compatible, live_site_text
+from cofuse.services.record.sites import check_compatible, replay_site
 from cofuse.services.replay.stream import (
     MODEL,
     Event,
@@ -53,7 +53,7 @@ from cofuse.services.replay.stream import (
     build_stream,
 )
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, load_site_config, report_config_error
+from cofuse.shared.config import ConfigError, report_config_error
 from cofuse.shared.messages import PathLossModelMsg, encode
 from cofuse.shared.recording import RecordingError, load_recording
 from cofuse.shared.service import (
@@ -65,6 +65,7 @@ from cofuse.shared.service import (
     setup_logging,
     zenoh_settings,
 )
+from cofuse.shared.site import load_site, write_site
 
 log = logging.getLogger("cofuse.replay")
 
@@ -137,8 +138,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="wall seconds between publishing the model and the first reading "
                              "(default: %(default)s)")
     parser.add_argument("--export-site", type=Path, default=None, metavar="FILE",
-                        help="write a live site file (the layout of configs/site.toml) for the "
-                             "recording's nodes, for `cofuse fuse/viz --site-config`, and exit "
+                        help="write the recording's site as a live site file with --gateway as "
+                             "its gateway, for `cofuse fuse/viz --site-config`, and exit "
                              "without replaying")
     add_service_arguments(parser, site_config=False, instance="replay")
 
@@ -147,7 +148,7 @@ def build_config(args: argparse.Namespace) -> ReplayConfig:
     recording = load_recording(args.recording)
     site = recording.site.site
     if args.site_config is not None:
-        live = load_site_config(args.site_config)
+        live = load_site(args.site_config)
         check_compatible(recording.site, live, args.site_config)
         site = live.site
     try:
@@ -177,9 +178,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def export_site(recording: Path, out: Path, gateway: str) -> int:
-    text = live_site_text(load_recording(recording).site, gateway)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text, encoding="utf-8")
+    site = replay_site(load_recording(recording).site, gateway)
+    write_site(site, out, comment=f"Live site file for the recording {recording}, written by "
+                                  "`cofuse replay --export-site`.")
     print(f"wrote the live site file {out} for {recording}")
     return 0
 

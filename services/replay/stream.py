@@ -26,7 +26,6 @@ is the finite difference of the recorded truth positions.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import msgspec
@@ -135,7 +134,6 @@ def _calibration_events(recording: Recording, site: str, gateway: str) -> list[E
     table = recording.rss
     n_rn = len(rec_site.reference_nodes)
     names = rec_site.node_names
-    heights = rec_site.rn_heights
     key = keys.calibration_samples(site, gateway)
     rows = np.nonzero((table.receiver < n_rn) & (table.transmitter < n_rn))[0]
     events: list[Event] = []
@@ -155,9 +153,7 @@ def _calibration_events(recording: Recording, site: str, gateway: str) -> list[E
             report = {"t_ns": t, "gateway": gateway, "beacon_seq": number, "tx": [], "rx": [],
                       "distance_m": [], "rss_dbm": []}
         tx, rx = int(table.transmitter[k]), int(table.receiver[k])
-        distance = math.dist(rec_site.rn_positions[tx], rec_site.rn_positions[rx])
-        if heights is not None:
-            distance = math.hypot(distance, heights[tx] - heights[rx])
+        distance = rec_site.rn_distance(tx, rx)
         report["tx"].append(names[tx])
         report["rx"].append(names[rx])
         report["distance_m"].append(distance)

@@ -18,7 +18,7 @@ import logging
 import msgspec
 import zenoh
 
-from cofuse.shared.config import ConfigError, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
@@ -27,6 +27,7 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import load_site
 
 log = logging.getLogger("cofuse.router")
 
@@ -45,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> RouterConfig:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     settings = zenoh_settings(args)
     if settings.mode != "router":
         raise ConfigError(f"--mode {settings.mode}: `cofuse router` only runs in router mode")

@@ -31,7 +31,7 @@ import msgspec
 import numpy as np
 
 from cofuse.shared import keys, mt
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.live_sim import (
     DEFAULT_PERIOD_S,
     NS,
@@ -53,6 +53,7 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import Site, load_site, require_addresses
 
 log = logging.getLogger("cofuse.sim-coordinator")
 
@@ -66,7 +67,7 @@ _LQI_SLOPE = 255 / 80
 
 class SimCoordinatorConfig(msgspec.Struct, frozen=True):
     zenoh: ZenohSettings
-    site: SiteConfig
+    site: Site
     scenario: str
     port: str
     gateway: str
@@ -125,7 +126,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> SimCoordinatorConfig:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     if args.gateway is None:
         if not site.gateways:
             raise ConfigError(f"{args.site_config}: `$.gateways` is empty and no --gateway given")
@@ -139,6 +140,10 @@ def build_config(args: argparse.Namespace) -> SimCoordinatorConfig:
     if not 1 <= count <= len(site.formations):
         raise ConfigError(f"{args.site_config}: --formations {count} but `$.formations` has "
                           f"{len(site.formations)}")
+    # The frames it writes carry the addresses of every RN and of the simulated formations' nodes.
+    simulated = [node for formation in site.formations[:count] for node in formation.nodes]
+    require_addresses(site, args.site_config, [*site.rn_names, *simulated],
+                      "cofuse sim-coordinator")
     if not (math.isfinite(args.period) and args.period > 0):
         raise ConfigError(f"--period must be positive, not {args.period}")
     if not args.calibration_period >= 0:
@@ -172,9 +177,10 @@ def build_simulators(config: SimCoordinatorConfig) -> list[BeaconSimulator]:
             walk = FormationWalk(site_scenario(scenario, config.site, formation),
                                  period_ns=round(config.period * NS), index=index,
                                  count=config.formations, epoch_ns=round(config.epoch * NS))
+            heights = config.site.height_delta(formation.name)
             simulators.append(BeaconSimulator(walk, truth=TRUTH_MODELS[config.truth],
                                               seed=config.seed, index=index, loss=config.loss,
-                                              nlos_fraction=config.nlos))
+                                              nlos_fraction=config.nlos, height_delta=heights))
     except ScenarioError as error:
         raise ConfigError(f"scenario {config.scenario!r} with this site file: {error}") from None
     return simulators
@@ -214,13 +220,13 @@ class FrameWriter:
         formation = self.site.formations[formation_index]
         rn_addresses = [rn.address for rn in self.site.reference_nodes]
         mn_by_name = {mn.name: mn for mn in self.site.mobile_nodes}
-        offsets = np.array(formation.body_offsets, dtype=float)
         frames = []
         for i, node in enumerate(formation.nodes):
             readings = self._readings(rn_addresses, beacon_rss[i])
             buddies = [k for k in range(len(formation.nodes)) if k != i]
             if buddies:
-                distance = np.linalg.norm(offsets[buddies] - offsets[i], axis=1)
+                distance = np.array([self.site.peer_distance(formation.name, i, k)
+                                     for k in buddies])
                 peer_rss = (self.truth.mean_rss(distance)
                             + self.rng.normal(0.0, self.truth.sigma, len(buddies)))
                 readings += self._readings([mn_by_name[formation.nodes[k]].address
@@ -232,9 +238,8 @@ class FrameWriter:
     def calibration_frame(self, rn_index: int, seq: int, t_ns: int) -> bytes:
         """RN `rn_index` reporting what it heard from every other RN."""
         rns = self.site.reference_nodes
-        receiver = np.array(rns[rn_index].position)
         others = [j for j in range(len(rns)) if j != rn_index]
-        distance = np.array([np.linalg.norm(np.array(rns[j].position) - receiver) for j in others])
+        distance = np.array([self.site.rn_distance(j, rn_index) for j in others])
         rss = self.truth.mean_rss(distance) + self.rng.normal(0.0, self.truth.sigma, len(others))
         readings = self._readings([rns[j].address for j in others], rss)
         return self.frame(mt.CLUSTER_RN_RSS, rns[rn_index].address, seq, readings, t_ns)

@@ -28,7 +28,7 @@ import msgspec
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cofuse.shared.config import ConfigError, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.imu_formats import (
     Attitude,
     RawImuSample,
@@ -49,6 +49,7 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import load_site
 
 log = logging.getLogger("cofuse.sim-imu")
 
@@ -98,7 +99,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build(args: argparse.Namespace) -> tuple[SimImuConfig, AttitudeWalk]:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     formation = site.formation_of_node.get(args.node)
     if formation is None:
         raise ConfigError(f"{args.site_config}: node {args.node!r} (--node) is not one of "

@@ -47,7 +47,7 @@ from cofuse.services.viz.sinks import (
     open_sink,
 )
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import Estimate, GroundTruth, MessageError, PathLossModelMsg, RssBatch, decode
 from cofuse.shared.service import (
     Counters,
@@ -59,6 +59,7 @@ from cofuse.shared.service import (
     setup_logging,
     zenoh_settings,
 )
+from cofuse.shared.site import Site, load_site
 
 log = logging.getLogger("cofuse.viz")
 
@@ -79,7 +80,7 @@ ROUTES = {"estimate": (Estimate, "estimates"), "truth": (GroundTruth, "truths"),
 
 class VizConfig(msgspec.Struct, frozen=True):
     zenoh: ZenohSettings
-    site: SiteConfig
+    site: Site
     sink: Sink
     trail_s: float = 10.0
     confidence: float = 0.95
@@ -120,7 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> VizConfig:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     if not (math.isfinite(args.trail) and args.trail >= 0):
         raise ConfigError(f"--trail must be >= 0 seconds, not {args.trail}")
     if not 0.0 < args.confidence < 1.0:

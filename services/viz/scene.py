@@ -32,8 +32,8 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from cofuse.services.viz.accuracy import NS, TruthHistory, position_error
-from cofuse.shared.config import SiteConfig
 from cofuse.shared.messages import Estimate, GroundTruth, PathLossModelMsg, RssBatch
+from cofuse.shared.site import Site
 
 TIMELINE = "time"
 ELLIPSE_VERTICES = 64
@@ -56,7 +56,7 @@ WIDE_SITE = 2.5
 drawn above the plots rather than beside them, so it gets the screen's width."""
 
 
-def blueprint(site: SiteConfig) -> rrb.Blueprint:
+def blueprint(site: Site) -> rrb.Blueprint:
     """The viewer layout: the site, beside (or, for a corridor, above) the error plot and the
     per-formation RSS plots."""
     view = rrb.Spatial2DView if site.dim == 2 else rrb.Spatial3DView
@@ -138,7 +138,7 @@ class SceneLogger:
     """Logs a site's messages to one Rerun recording. A message that does not fit the site
     raises SceneError before anything of it is logged (the caller counts and drops it)."""
 
-    def __init__(self, recording: rr.RecordingStream, site: SiteConfig, *, trail_s: float = 10.0,
+    def __init__(self, recording: rr.RecordingStream, site: Site, *, trail_s: float = 10.0,
                  confidence: float = 0.95, flush_period_s: float = 0.5) -> None:
         self.recording = recording
         self.site = site

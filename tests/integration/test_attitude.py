@@ -9,7 +9,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
 from cofuse.shared.imu_formats import (
     Attitude,
     RawImuSample,
@@ -19,12 +18,13 @@ from cofuse.shared.imu_formats import (
     format_raw_imu_line,
 )
 from cofuse.shared.messages import AttitudeSample
+from cofuse.shared.site import load_site
 
 from .conftest import SITE_FILE, Collector, poll, wait_alive, wait_health
 
 pytestmark = pytest.mark.integration
 
-SITE = load_site_config(SITE_FILE)
+SITE = load_site(SITE_FILE)
 NODE = SITE.formations[1].nodes[0]  # mn2a of cart2
 
 

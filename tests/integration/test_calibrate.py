@@ -11,16 +11,16 @@ import numpy as np
 import pytest
 
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
 from cofuse.shared.messages import CalibrationSamples, Health, MessageError, PathLossModelMsg, decode, encode
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import load_model
+from cofuse.shared.site import load_site
 
 from .conftest import SITE_FILE, Collector, poll, wait_alive
 
 pytestmark = pytest.mark.integration
 
-SITE = load_site_config(SITE_FILE)
+SITE = load_site(SITE_FILE)
 MODEL_KEY = keys.calibration_model(SITE.site)
 LATE_JOIN_S = 10.0  # issue 4: "a fuser started 10 s after the calibration service"
 MODEL_WITHIN_S = 1.0

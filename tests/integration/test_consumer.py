@@ -11,14 +11,14 @@ import time
 import pytest
 
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
 from cofuse.shared.messages import Estimate
+from cofuse.shared.site import load_site
 
 from .conftest import REPO, SITE_FILE, Collector, poll
 
 pytestmark = pytest.mark.integration
 
-SITE = load_site_config(SITE_FILE)
+SITE = load_site(SITE_FILE)
 CONSUMER = REPO / "examples" / "consumer.py"
 NUMBER = r"-?\d+\.\d\d"
 POINT = rf"\(({NUMBER}), ({NUMBER})\)"

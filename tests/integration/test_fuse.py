@@ -13,7 +13,6 @@ import pytest
 import zenoh
 
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
 from cofuse.shared.live_sim import site_scenario
 from cofuse.shared.messages import AttitudeSample, Estimate, PathLossModelMsg, RssBatch, encode
 from cofuse.shared.pathloss import PAPER_LOG
@@ -21,12 +20,13 @@ from cofuse.shared.recording import format_model
 from cofuse.shared.scenarios import load_scenario
 from cofuse.shared.service import now_ns
 from cofuse.shared.simulate import Simulation, simulate
+from cofuse.shared.site import load_site
 
 from .conftest import SITE_FILE, Collector, poll, wait_alive, wait_health
 
 pytestmark = pytest.mark.integration
 
-SITE = load_site_config(SITE_FILE)
+SITE = load_site(SITE_FILE)
 FORMATION = SITE.formation_by_name["cart1"]
 RN_NAMES = [rn.name for rn in SITE.reference_nodes]
 PERIOD_S = 0.1

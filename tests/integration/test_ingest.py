@@ -9,8 +9,8 @@ import pytest
 import zenoh
 
 from cofuse.shared import keys, mt
-from cofuse.shared.config import load_site_config
 from cofuse.shared.messages import CalibrationSamples, RssBatch
+from cofuse.shared.site import load_site
 
 from .conftest import (
     SITE_FILE,
@@ -25,7 +25,7 @@ from .conftest import (
 
 pytestmark = pytest.mark.integration
 
-SITE = load_site_config(SITE_FILE)
+SITE = load_site(SITE_FILE)
 MN = SITE.mobile_nodes[0]  # mn1a, host of cart1
 PEER = SITE.mobile_nodes[1]  # mn1b
 RN = SITE.reference_nodes

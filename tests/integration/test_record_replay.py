@@ -24,9 +24,9 @@ import pytest
 import zenoh
 
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
 from cofuse.services.replay.stream import LOOP_GAP_NS
 from cofuse.shared.messages import PathLossModelMsg, RssBatch, decode
+from cofuse.shared.site import load_site
 from cofuse.shared.tracker import seq_newer
 
 from .conftest import (
@@ -42,7 +42,7 @@ from .conftest import (
 
 pytestmark = pytest.mark.integration
 
-SITE = load_site_config(SITE_FILE)
+SITE = load_site(SITE_FILE)
 NAME = SITE.site
 TOLERANCE_M = 1e-9
 # Long enough for the calibration service's first refit (every 500 readings, ~10 s after the
@@ -98,7 +98,7 @@ def test_a_cofuse_up_run_replays_and_tracks_to_its_live_estimates(launch, tmp_pa
     assert poll(lambda: accepts(port), 20), router.output()
     fresh = ["--site-config", site_file, "--connect", f"tcp/127.0.0.1:{port}"]
     replay_rec = tmp_path / "replayed"
-    site = load_site_config(site_file).site
+    site = load_site(site_file).site
     with zenoh.open(client_config(f"tcp/127.0.0.1:{port}")) as session:
         fuse = launch("fuse", *fresh, "--health-period", "0.5")
         recorder = launch("record", "--out", replay_rec, *fresh, "--health-period", "0.5")

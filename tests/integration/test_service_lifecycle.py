@@ -11,14 +11,14 @@ from pathlib import Path
 import pytest
 
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
 from cofuse.shared.messages import AttitudeSample, GroundTruth, RssBatch
+from cofuse.shared.site import load_site
 
 from .conftest import SITE_FILE, Collector, wait_alive
 
 pytestmark = pytest.mark.integration
 
-SITE = load_site_config(SITE_FILE)
+SITE = load_site(SITE_FILE)
 GOOD = SITE_FILE.read_text()
 
 

@@ -15,12 +15,12 @@ from scipy.stats import chi2
 
 from cofuse.services.viz.scene import covariance_ellipse, covariance_ellipsoid
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
 from cofuse.shared.messages import Estimate, GroundTruth, PathLossModelMsg, RssBatch, encode
+from cofuse.shared.site import load_site
 
 from .conftest import COFUSE, REPO, SITE_FILE, poll, wait_alive, wait_health
 
-SITE = load_site_config(SITE_FILE)
+SITE = load_site(SITE_FILE)
 RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
 T0 = 1_800_000_000_000_000_000
 PERIOD = 100_000_000

@@ -8,13 +8,14 @@ import pytest
 
 from cofuse.services.calibrate import cli, state
 from cofuse.services.calibrate.samples import FitError, FitSettings, SampleStore
-from cofuse.shared.config import ConfigError, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import CalibrationSamples, PathLossModelMsg, RssBatch
 from cofuse.shared.pathloss import LogDistance
 from cofuse.shared.recording import load_model
 from cofuse.shared.service import Counters
+from cofuse.shared.site import load_site
 
-SITE = load_site_config("configs/site.toml")
+SITE = load_site("configs/site.toml")
 RNS = SITE.reference_nodes
 TRUTH = LogDistance(A=-40.0, n=2.2, sigma=2.0)
 # Receive gains of the RNs' radios (mean zero, as the fit reports them).

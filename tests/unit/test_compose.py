@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from cofuse.services.cli import COMMANDS
-from cofuse.shared.config import load_site_config
+from cofuse.shared.site import load_site
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = yaml.safe_load((REPO / "compose.yaml").read_text())
@@ -86,7 +86,7 @@ def test_every_command_is_a_cofuse_subcommand_its_parser_accepts(name):
     assert command[0] in COMMANDS, f"{name}: `cofuse {command[0]}` does not exist"
     args = parse(command)
     assert args.connect == ["tcp/zenoh:7447"], f"{name} does not join the compose router"
-    site = load_site_config(host_path(COFUSE_SERVICES[name], args.site_config))
+    site = load_site(host_path(COFUSE_SERVICES[name], args.site_config))
     if command[0] == "ingest":
         assert args.gateway in {g.name for g in site.gateways}
     if command[0] == "attitude":

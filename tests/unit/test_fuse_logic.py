@@ -10,13 +10,14 @@ from cofuse.services.fuse import cli
 from cofuse.services.fuse.current_model import CurrentModel
 from cofuse.services.fuse.fusion import Fuser
 from cofuse.services.fuse.settings import FuseSettings, load_settings
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import AttitudeSample, PathLossModelMsg, RssBatch, encode
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import format_model
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Site, load_site
 
-SITE = load_site_config("configs/site.toml")
+SITE = load_site("configs/site.toml")
 RN = [rn.name for rn in SITE.reference_nodes]
 RN_POSITIONS = np.array([rn.position for rn in SITE.reference_nodes])
 CART = SITE.formation_by_name["cart1"]
@@ -47,7 +48,7 @@ def attitude(node: str, t_ns: int, yaw: float) -> bytes:
                                  yaw=yaw))
 
 
-def make_fuser(settings: FuseSettings = FuseSettings(), site: SiteConfig = SITE,
+def make_fuser(settings: FuseSettings = FuseSettings(), site: Site = SITE,
                formations=None) -> tuple[Fuser, Counters]:
     counters = Counters(cli.COUNTERS)
     chosen = [site.formation_by_name["cart1"]] if formations is None else formations
@@ -213,7 +214,7 @@ def test_a_one_node_formation_is_never_stale():
     raw = msgspec.to_builtins(SITE)
     raw["formations"] = [{"name": "solo", "nodes": ["mn1a"], "body_offsets": [[0.0, 0.0]]}]
     raw["mobile_nodes"] = [{"name": "mn1a", "address": 0x0211}]
-    site = msgspec.convert(raw, SiteConfig)
+    site = msgspec.convert(raw, Site)
     fuser, counters = make_fuser(site=site, formations=site.formations)
     payload = msgspec.structs.replace(msgspec.msgpack.decode(beacon("mn1a", 0, np.array([4.0, 3.0])),
                                                              type=RssBatch), formation="solo")

@@ -6,11 +6,11 @@ import pytest
 
 from cofuse.services.ingest.translate import FrameTranslator
 from cofuse.shared import mt
-from cofuse.shared.config import load_site_config
 from cofuse.shared.messages import CalibrationSamples, RssBatch
 from cofuse.shared.service import Counters
+from cofuse.shared.site import load_site
 
-SITE = load_site_config(Path(__file__).resolve().parents[2] / "configs" / "site.toml")
+SITE = load_site(Path(__file__).resolve().parents[2] / "configs" / "site.toml")
 RN = SITE.reference_nodes
 MN1A, MN1B, MN2A = (SITE.mn_by_address[a] for a in (0x0211, 0x0212, 0x0221))
 

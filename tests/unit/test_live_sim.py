@@ -5,13 +5,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cofuse.shared.config import load_site_config
 from cofuse.shared.live_sim import (
     NS, TRUTH_MODELS, AttitudeWalk, BeaconSimulator, FormationWalk, site_scenario)
 from cofuse.shared.scenarios import ScenarioError, load_scenario
+from cofuse.shared.site import load_site
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-SITE = load_site_config(CONFIGS / "site.toml")
+SITE = load_site(CONFIGS / "site.toml")
 PERIOD = NS // 10
 EPOCH = 1_700_000_000 * NS
 
@@ -57,6 +57,6 @@ def test_attitude_walk_agrees_with_the_beacon_truth():
 
 
 def test_site_of_other_dimension_is_refused():
-    site3 = load_site_config(CONFIGS / "site-3d.toml")
+    site3 = load_site(CONFIGS / "site-3d.toml")
     with pytest.raises(ScenarioError, match="3-D"):
         site_scenario(load_scenario("paper-2d"), site3, site3.formations[0])

@@ -12,6 +12,7 @@ import msgspec
 import numpy as np
 import pytest
 
+from cofuse.services import cli
 from cofuse.services.fuse.fusion import Fuser
 from cofuse.services.fuse.settings import FuseSettings
 from cofuse.services.record.recorder import (
@@ -25,12 +26,12 @@ from cofuse.services.record.recorder import (
     EstimateLog,
     Recorder,
 )
-from cofuse.services.record.sites import check_compatible, live_site_text, recording_site
+from cofuse.services.record.sites import check_compatible, recording_site
 from cofuse.services.replay import stream as replay
 from cofuse.services.replay.cli import _speed
 from cofuse.services.track.offline import OfflineConfig, track_recording
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.ekf import FilterSettings, RobustUpdate
 from cofuse.shared.messages import (
     AttitudeSample,
@@ -44,17 +45,17 @@ from cofuse.shared.messages import (
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import (
     RecordingWriter,
-    Site,
     load_recording,
     parse_site,
     rss_batches,
 )
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Gateway, Site, load_site
 from cofuse.shared.tracker import seq_newer
 
 REPO = Path(__file__).resolve().parents[2]
 SITE_FILE = REPO / "configs" / "site.toml"
-LIVE = load_site_config(SITE_FILE)
+LIVE = load_site(SITE_FILE)
 SITE = recording_site(LIVE, source="unit test")
 T0 = 1_700_000_000_000_000_000
 PERIOD = 100_000_000
@@ -501,7 +502,6 @@ def test_without_model_json_track_starts_where_the_live_fuser_did_and_switches_w
 
 
 def test_track_cli_reports_the_rounds_before_the_first_model(tmp_path, capsys):
-    from cofuse.services import cli
 
     record(tmp_path / "rec", _schedule_traffic())
     assert cli.main(["track", str(tmp_path / "rec"), "--out", str(tmp_path / "e.csv")]) == 0
@@ -538,21 +538,38 @@ def test_a_live_site_that_differs_from_the_recording_is_refused(tmp_path, change
     path = tmp_path / "site.toml"
     path.write_text(text.replace(change[0], change[1], 1))
     with pytest.raises(ConfigError) as error:
-        check_compatible(SITE, load_site_config(path), path)
+        check_compatible(SITE, load_site(path), path)
     assert key in str(error.value) and str(path) in str(error.value)
 
 
-def test_exported_live_site_loads_and_describes_the_recording(tmp_path):
+def test_exported_live_site_is_the_recording_site_with_the_replay_gateway(tmp_path):
     site = msgspec.convert({
-        "site": "flat", "dim": 2,
-        "reference_nodes": [{"name": "a1", "position": [0.0, 0.0], "address": 0x0001},
-                            {"name": "a2", "position": [4.0, 0.1]}],
-        "mobile_nodes": [{"name": "tag"}],
+        "site": "flat", "dim": 2, "source": "imported",
+        "outline": [[0.0, 0.0], [4.0, 0.0], [4.0, 3.0]],
+        "reference_nodes": [{"name": "a1", "position": [0.0, 0.0], "address": 0x0001,
+                             "height": 2.5},
+                            {"name": "a2", "position": [4.0, 0.1], "height": 2.0}],
+        "mobile_nodes": [{"name": "tag", "height": 1.25}],
         "formations": [{"name": "robot", "nodes": ["tag"], "body_offsets": [[0.0, 0.0]]}]}, Site)
+    folder = tmp_path / "rec"
+    with RecordingWriter(folder, site) as writer:
+        writer.write_rss(T0, "a1", "tag", -50.0)
     path = tmp_path / "live.toml"
-    path.write_text(live_site_text(site, "replay"))
-    live = load_site_config(path)
-    assert [rn.address for rn in live.reference_nodes] == [0x0001, 0x0002]
-    assert live.mobile_nodes[0].address == 0x0003
-    assert [g.name for g in live.gateways] == ["replay"]
+    assert cli.main(["replay", str(folder), "--export-site", str(path), "--gateway", "gw7"]) == 0
+    live = load_site(path)
+    assert live == msgspec.structs.replace(site, gateways=[Gateway(name="gw7")])
+    assert path.read_text().startswith("# Live site file for the recording")
     check_compatible(site, live, path)
+
+
+def test_a_live_site_without_the_recording_heights_is_refused(tmp_path):
+    site = parse_site((REPO / "configs" / "site-heights.toml").read_text())
+    with pytest.raises(ConfigError, match=r"`\$\.reference_nodes\[0\]\.height`: the recording's "
+                                          r"site gives node heights"):
+        check_compatible(site, LIVE, SITE_FILE)
+    text = (REPO / "configs" / "site-heights.toml").read_text()
+    path = tmp_path / "site.toml"
+    path.write_text(text.replace('name = "mn2b"\naddress = 0x0222\nheight = 1.0',
+                                 'name = "mn2b"\naddress = 0x0222\nheight = 1.1'))
+    with pytest.raises(ConfigError, match=r"`\$\.mobile_nodes\[3\]\.height` of 'mn2b' is 1.1"):
+        check_compatible(site, load_site(path), path)

@@ -16,12 +16,12 @@ from cofuse.shared.recording import (
     RecordingError,
     RecordingWriter,
     Track,
-    format_site,
     inter_formation_links,
     load_recording,
     parse_site,
     rss_batches,
 )
+from cofuse.shared.site import format_site
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "recording-format.md"
 
@@ -171,7 +171,7 @@ def test_malformed_optional_tables_are_located_too(tmp_path, name, text, expecte
                          'body_offsets = [[0.1, 0.0], [0.0, -0.5]]'), "must be all zeros", None),
     (lambda s: s.replace('name = "rn1"', 'name = "rn1"\nheight = 2.0'), "give a height", None),
     (lambda s: s.replace("dim = 2", "dim = 2\noutline = [[0.0, 0.0], [1.0, 0.0]]"),
-     "at least 3", None),
+     "length >= 3", 4),
     (lambda s: s.replace("dim = 2", "dim = 2 2"), "not valid TOML", 3),
 ])
 def test_site_errors_name_the_file_and_the_key(tmp_path, edit, message, line):

@@ -22,12 +22,12 @@ from cofuse.services.up.plan import (
     RunOptions,
     generated_site,
     plan_processes,
-    write_site,
 )
 from cofuse.services.viz.accuracy import NS, WARMUP_NS, FormationAccuracy, TruthHistory, position_error
-from cofuse.shared.config import ConfigError, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import Estimate, GroundTruth
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, load_scenario
+from cofuse.shared.site import load_site, write_site
 
 T0 = 1_700_000_000 * NS
 
@@ -55,7 +55,7 @@ def parsed(args: tuple[str, ...]) -> argparse.Namespace:
 def test_the_generated_site_survives_the_strict_loader(tmp_path, scenario, formations):
     site = generated_site(load_scenario(scenario), formations)
     write_site(site, tmp_path / "site.toml")
-    loaded = load_site_config(tmp_path / "site.toml")
+    loaded = load_site(tmp_path / "site.toml")
     assert loaded == site
     assert [f.name for f in loaded.formations] == [f"cart{k}" for k in range(1, formations + 1)]
     assert len(loaded.reference_nodes) == len(load_scenario(scenario).rn_positions)
