@@ -28,7 +28,7 @@ def _broken(replace: str, by: str) -> str:
 
 
 MISTAKES = {
-    "unknown key": (_broken('dim = 2\n', 'dim = 2\nunits = "m"\n'), "unknown field `units`"),
+    "unknown key": (_broken('dim = 2\n', 'dim = 2\ncolour = "red"\n'), "unknown field `colour`"),
     "wrong type": (_broken('address = 0x0103', 'address = "0x0103"'),
                    "$.reference_nodes[2].address"),
     "missing RN position": (_broken('address = 0x0103\nposition = [8.0, 0.0]\n',
@@ -36,6 +36,9 @@ MISTAKES = {
                             "missing required field `position` - at `$.reference_nodes[2]`"),
     "duplicate address": (_broken('address = 0x0212', 'address = 0x0101'),
                           "$.mobile_nodes[1].address"),
+    "missing address": (_broken('address = 0x0212\n', ''),
+                        "`$.mobile_nodes[1].address` is missing: cofuse ingest needs the radio "
+                        "address of 'mn1b'"),
 }
 
 
@@ -69,6 +72,16 @@ def test_every_service_exits_2_on_a_malformed_site_file(launch, tmp_path, name):
     service = launch(*_service_args(name, site, tmp_path))
     assert service.wait(20) == 2, service.output()
     assert fragment in service.output()
+
+
+def test_sim_coordinator_exits_2_naming_a_simulated_node_without_an_address(launch, tmp_path):
+    site = tmp_path / "site.toml"
+    site.write_text(_broken('address = 0x0221\n', ''))  # mn2a, of cart2
+    service = launch("sim-coordinator", "--scenario", "paper-2d", "--port",
+                     f"pty:{tmp_path / 'port'}", "--formations", "2", "--site-config", str(site))
+    assert service.wait(20) == 2, service.output()
+    assert ("`$.mobile_nodes[2].address` is missing: cofuse sim-coordinator needs the radio "
+            "address of 'mn2a'") in service.output()
 
 
 def test_unknown_gateway_names_the_key(launch, tmp_path):

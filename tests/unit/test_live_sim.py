@@ -1,10 +1,14 @@
-"""The endless wall-clock walk shared by the coordinator and IMU simulators."""
+"""The endless wall-clock walk shared by the coordinator and IMU simulators, and the site they
+simulate."""
 
+import argparse
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from cofuse.services.sim_coordinator import cli
+from cofuse.shared.config import ConfigError
 from cofuse.shared.live_sim import (
     NS, TRUTH_MODELS, AttitudeWalk, BeaconSimulator, FormationWalk, site_scenario)
 from cofuse.shared.scenarios import ScenarioError, load_scenario
@@ -60,3 +64,43 @@ def test_site_of_other_dimension_is_refused():
     site3 = load_site(CONFIGS / "site-3d.toml")
     with pytest.raises(ScenarioError, match="3-D"):
         site_scenario(load_scenario("paper-2d"), site3, site3.formations[0])
+
+
+def test_a_site_with_heights_is_simulated_with_slant_ranges():
+    site = load_site(CONFIGS / "site-heights.toml")
+    formation = site.formations[0]
+    scenario = site_scenario(load_scenario("paper-2d"), site, formation)
+    w = FormationWalk(scenario, period_ns=PERIOD, index=0, count=1, epoch_ns=EPOCH)
+    truth = TRUTH_MODELS["log"]
+    slant = BeaconSimulator(w, truth=truth, seed=5, index=0,
+                            height_delta=site.height_delta(formation.name))
+    planar = BeaconSimulator(w, truth=truth, seed=5, index=0)
+    for k in (0, 77, 150):
+        beacon, flat = slant.at(EPOCH + k * PERIOD), planar.at(EPOCH + k * PERIOD)
+        distance = np.array([[site.link_distance(j, beacon.node_positions[i], node)
+                              for j in range(len(site.reference_nodes))]
+                             for i, node in enumerate(formation.nodes)])
+        horizontal = np.linalg.norm(beacon.node_positions[:, None] - site.rn_positions[None],
+                                    axis=-1)
+        assert np.all(distance > horizontal)  # RNs at 2.5 m, tags at 1.0 m
+        # Same noise draws: the difference is the model's, slant range against planar distance.
+        np.testing.assert_allclose(beacon.rss - flat.rss,
+                                   truth.mean_rss(distance) - truth.mean_rss(horizontal),
+                                   atol=1e-9)
+
+
+def test_sim_coordinator_needs_the_addresses_of_the_formations_it_simulates(tmp_path):
+    path = tmp_path / "site.toml"
+    path.write_text((CONFIGS / "site.toml").read_text().replace("address = 0x0221\n", "", 1))
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+
+    def config(formations: str):
+        return cli.build_config(parser.parse_args(
+            ["--site-config", str(path), "--scenario", "paper-2d", "--port", "pty:x",
+             "--formations", formations]))
+
+    assert config("1").formations == 1  # cart1 only: mn2a's address is not needed
+    with pytest.raises(ConfigError, match=r"`\$\.mobile_nodes\[2\]\.address` is missing: cofuse "
+                                          r"sim-coordinator needs the radio address of 'mn2a'"):
+        config("2")

@@ -323,3 +323,13 @@ def test_toml_syntax_error_names_file(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_site(tmp_path / "absent.toml")
+
+
+def test_every_site_in_the_format_document_loads():
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "recording-format.md").read_text()
+    blocks = doc.split("```toml\n")[1:]
+    assert len(blocks) == 3
+    sites = [parse_site(block[:block.index("```")]) for block in blocks]
+    full = sites[1]
+    assert full.has_heights and full.gateways[0].port == "/dev/ttyACM0"
+    assert full.mobile_nodes[0].espresense_id.startswith("iBeacon:")
