@@ -28,14 +28,8 @@ import numpy as np
 
 from cofuse.shared.messages import PathLossModelMsg
 from cofuse.shared.pathloss import LogDistance
-from cofuse.shared.recording import (
-    Formation,
-    MobileNode,
-    RecordingWriter,
-    ReferenceNode,
-    Site,
-    format_model,
-)
+from cofuse.shared.recording import RecordingWriter, format_model
+from cofuse.shared.site import Formation, MobileNode, ReferenceNode, Site
 
 Shape = Literal["async", "sequence", "rounds"]
 

@@ -56,11 +56,7 @@ from cofuse.shared.tracking.settings import (
     tracking_settings,
 )
 from cofuse.shared import keys
-from cofuse.shared.config import (
-    ConfigError,
-    SiteConfig,
-    load_site_config,
-)
+from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import PathLossModelMsg, encode
 from cofuse.shared.recording import RecordingError, load_model
 from cofuse.shared.service import (
@@ -72,6 +68,7 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import Site, load_site
 
 log = logging.getLogger("cofuse.fuse")
 
@@ -98,7 +95,7 @@ RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
 
 class FuseConfig(msgspec.Struct, frozen=True):
     zenoh: ZenohSettings
-    site: SiteConfig
+    site: Site
     formations: tuple[str, ...]
     """Formations this fuser runs (all of the site's when every one is listed)."""
     settings: TrackingSettings
@@ -121,7 +118,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> FuseConfig:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     known = [f.name for f in site.formations]
     unknown = [name for name in args.formation if name not in known]
     if unknown:

@@ -44,9 +44,9 @@ import msgspec
 import numpy as np
 
 from cofuse.shared.tracking.settings import TrackingSettings
-from cofuse.shared.config import Formation, SiteConfig
 from cofuse.shared.messages import AttitudeSample, Estimate, MessageError, PathLossModelMsg, RssBatch, decode
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Formation, Site
 from cofuse.shared.tracker import (
     DROPS,
     TrackEstimate,
@@ -65,11 +65,12 @@ from cofuse.shared.tracker import (
 log = logging.getLogger("cofuse.fuse")
 
 
+
 class FormationFusion:
     """One formation: its readings grouped into epochs and fused by its own track with the
     model the schedule has in force at each epoch's time."""
 
-    def __init__(self, site: SiteConfig, formation: Formation, attitude: AttitudeBuffer,
+    def __init__(self, site: Site, formation: Formation, attitude: AttitudeBuffer,
                  parts: TrackingParts, models: ModelSchedule, epoch_timeout_s: float,
                  counters: Counters, instance: str = "") -> None:
         self.name = formation.name
@@ -175,7 +176,7 @@ class Fuser:
     round, else from its `in_force_from_ns`; later ones come through `add_model`.
     """
 
-    def __init__(self, site: SiteConfig, formations: Sequence[Formation], settings: TrackingSettings,
+    def __init__(self, site: Site, formations: Sequence[Formation], settings: TrackingSettings,
                  model: PathLossModelMsg, counters: Counters, *, from_start: bool = False,
                  instance: str = "") -> None:
         self.site = site

@@ -53,7 +53,8 @@ from cofuse.services.ingest_espresense.translate import (
     check_prefix,
 )
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
+from cofuse.shared.config import ConfigError
+from cofuse.shared.site import Site, load_site
 from cofuse.shared.messages import encode
 from cofuse.shared.service import (
     Counters,
@@ -77,7 +78,7 @@ COUNTERS = ("mqtt_connects", "mqtt_disconnects", "mqtt_refused", "mqtt_messages"
 
 class EspresenseConfig(msgspec.Struct, frozen=True):
     zenoh: ZenohSettings
-    site: SiteConfig
+    site: Site
     mqtt: MqttSettings
     topic_prefix: str = DEFAULT_PREFIX
     gateway: str = DEFAULT_GATEWAY
@@ -120,7 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> EspresenseConfig:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     if not site.formations:
         raise ConfigError(f"{args.site_config}: `$.mobile_nodes` is empty: no ESPresense device "
                           "is mapped to a node, so nothing would be published")

@@ -53,7 +53,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from cofuse.shared.config import SiteConfig
+from cofuse.shared.site import Site
 from cofuse.shared.messages import RssBatch
 from cofuse.shared.service import Counters
 
@@ -94,7 +94,7 @@ def check_prefix(prefix: str) -> str:
 class DeviceReportTranslator:
     """Turns each ESPresense device report into a Reading (or None, counted by reason)."""
 
-    def __init__(self, site: SiteConfig, counters: Counters, prefix: str = DEFAULT_PREFIX) -> None:
+    def __init__(self, site: Site, counters: Counters, prefix: str = DEFAULT_PREFIX) -> None:
         self.counters = counters
         self.prefix = check_prefix(prefix)
         self._head = f"{self.prefix}/devices/"

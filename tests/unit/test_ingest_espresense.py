@@ -20,7 +20,8 @@ from cofuse.services.ingest_espresense.translate import (
     batches,
     too_large,
 )
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
+from cofuse.shared.config import ConfigError
+from cofuse.shared.site import Site, load_site
 from cofuse.shared.messages import RssBatch, decode, encode
 from cofuse.shared.service import Counters
 
@@ -38,8 +39,8 @@ def report(rssi: object = -67.5, **extra: object) -> bytes:
 
 
 @pytest.fixture
-def site() -> SiteConfig:
-    return load_site_config(SITE_FILE)
+def site() -> Site:
+    return load_site(SITE_FILE)
 
 
 @pytest.fixture
