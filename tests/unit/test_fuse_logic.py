@@ -295,7 +295,7 @@ def test_batches_of_formations_it_does_not_run_are_dropped():
 
 def test_a_newer_model_replaces_the_current_one_and_an_older_does_not():
     counters = Counters()
-    current = CurrentModel(counters)
+    current = CurrentModel(counters, clock=lambda: 100)  # these models' times are plausible
     assert current.offer(encode(model(fitted_at_ns=10))) is not None
     assert current.offer(encode(model(A=-30.0, fitted_at_ns=5))) is None
     assert current.offer(encode(model(A=-30.0, fitted_at_ns=10))) is None
