@@ -22,13 +22,13 @@ import numpy as np
 import psutil
 import pytest
 
-from cofuse.services.calibrate import state as calibration_state
 from cofuse.shared import keys
 from cofuse.shared.config import load_site_config
 from cofuse.shared.messages import CalibrationSamples, Health, PathLossModelMsg, RssBatch, encode
 from cofuse.shared.pathloss import PAPER_LOG, LogDistance
+from cofuse.shared.recording import load_model
 
-from .conftest import SITE_FILE, Collector, poll, wait_alive, wait_health
+from .conftest import SITE_FILE, Collector, poll, wait_alive
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
@@ -233,8 +233,8 @@ def test_a_restart_keeps_the_readings_and_the_better_model(launch, router, sessi
     assert reports.until(lambda: [m for m in models.snapshot() if m.n_samples >= 2000], 60), \
         first.output()
     stop(first)  # saves the readings held on the way out
-    kept = calibration_state.load_state(state, time.time_ns())
-    assert kept.model.n_samples >= 2000 and kept.samples is not None
+    kept = load_model(state)
+    assert kept.n_samples >= 2000
 
     health = health_of(session, "calibrate")
     second = start_calibration(launch, router, state, "--min-samples", "100",
@@ -245,12 +245,12 @@ def test_a_restart_keeps_the_readings_and_the_better_model(launch, router, sessi
     assert reports.until(lambda: latest(health).get("samples", 0) >= 200, 30), second.output()
     counters = latest(health)
     assert counters["fits"] == 0, counters
-    assert counters["samples_held"] >= kept.model.n_samples + 200, counters
+    assert counters["samples_held"] >= kept.n_samples + 200, counters
     # The next refit uses the readings from before the restart as well.
     before = len(models.snapshot())
     assert reports.until(lambda: len(models.snapshot()) > before, 30), second.output()
-    assert models.snapshot()[-1].n_samples >= kept.model.n_samples + 500
-    assert "put back" in second.output()
+    assert models.snapshot()[-1].n_samples >= kept.n_samples + 500
+    assert "put back" in second.output() and (tmp_path / "state.samples.json").exists()
     stop(second)
 
 
@@ -268,7 +268,7 @@ def test_a_corrupt_state_is_moved_aside_and_calibrate_starts_fresh(launch, route
     assert f"moved it to {aside.name}" in calibration.output()
     assert Reports(session).until(lambda: models.snapshot(), 30), calibration.output()
     assert poll(lambda: state.exists(), 5)
-    assert calibration_state.load_state(state, time.time_ns()).model is not None
+    assert load_model(state).kind == "log"
     stop(calibration)
 
 
@@ -285,9 +285,9 @@ def test_a_kill_mid_save_leaves_a_whole_state_and_no_temporary_file(launch, rout
     first.process.wait(10)
     # Whatever the kill interrupted, what is on disk is a whole model and whole readings.
     model_bytes = state.read_bytes()
-    assert msgspec.json.decode(model_bytes)["kind"] == "log"
-    samples = calibration_state.samples_path(state)
-    assert msgspec.json.decode(samples.read_bytes())["links"]
+    assert load_model(state).kind == "log"
+    samples = tmp_path / "state.samples.json"
+    samples_whole = samples.exists() and bool(msgspec.json.decode(samples.read_bytes())["links"])
     # And a stale temporary file, as a kill inside a write leaves one, is cleaned at start.
     stale = tmp_path / ".state.json.k1ll3d00.tmp"
     stale.write_bytes(model_bytes[: len(model_bytes) // 2])
@@ -297,6 +297,7 @@ def test_a_kill_mid_save_leaves_a_whole_state_and_no_temporary_file(launch, rout
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == [], \
         sorted(os.listdir(tmp_path))
     assert f"removed {stale}" in second.output()
+    assert samples_whole
     stop(second)
 
 

@@ -1,5 +1,7 @@
 """The fuser's current model against forged times (services/fuse/current_model.py, issue 9)."""
 
+import time
+
 import pytest
 
 from cofuse.services.fuse.current_model import CurrentModel
@@ -50,7 +52,6 @@ def test_a_model_within_the_tolerance_is_taken():
 
 
 def test_the_default_clock_is_this_hosts():
-    import time
     now = time.time_ns()
     current = CurrentModel(Counters())
     assert current.offer(model(t_ns=now, fitted_at_ns=now)) is not None
