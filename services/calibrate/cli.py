@@ -25,12 +25,12 @@ recent ones flags its receiving node in the log (`rss_jumps`, `jumping_nodes`). 
 fails keeps the last good model. samples.py has the details.
 
 State: the model is written atomically to --state FILE (the model JSON that `cofuse fuse
---model` and `cofuse track --model` read), and the readings held beside it (FILE with the suffix
-.samples.json) at every fit and on the way out. A restart publishes the saved model at once,
-puts the readings back and refits after --refit-every new ones, so the restarted service never
-replaces its model with one fitted on fewer readings. A state file that is empty, truncated or
-otherwise unusable is renamed FILE.corrupt-TIMESTAMP, logged, and the service starts without it;
-temporary files a killed write left behind are removed (state.py).
+--model` and `cofuse track --model` read), and the readings held beside it (calibration.json ->
+calibration.samples.json) at every fit and on the way out. A restart publishes the saved model
+at once, puts the readings back and refits after --refit-every new ones, so the restarted
+service never replaces its model with one fitted on fewer readings. A state file that is empty,
+truncated or otherwise unusable is renamed FILE.corrupt-TIMESTAMP, logged, and the service
+starts without it; temporary files a killed write left behind are removed (state.py).
 
 examples:
   cofuse calibrate --site-config configs/site.toml
@@ -128,9 +128,9 @@ class CalibrateConfig(msgspec.Struct, frozen=True):
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--state", metavar="FILE", type=Path, default=None,
                         help="where the current model is kept across restarts (JSON, written "
-                             "atomically; the readings go beside it, FILE with the suffix "
-                             ".samples.json; an unusable file is renamed FILE.corrupt-TIME and "
-                             "the service starts without it; default: "
+                             "atomically; the readings go beside it, NAME.json -> "
+                             "NAME.samples.json; an unusable file is renamed FILE.corrupt-TIME "
+                             "and the service starts without it; default: "
                              "$XDG_STATE_HOME/cofuse/calibration-SITE.json)")
     parser.add_argument("--min-samples", metavar="N", type=int, default=DEFAULT_MIN_SAMPLES,
                         help="readings needed before the first fit (default: %(default)s)")
