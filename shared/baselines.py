@@ -21,11 +21,10 @@ any state.
 from __future__ import annotations
 
 import numpy as np
+from cofuse.shared.geometry import FloorOutline
+from cofuse.shared.pathloss import PathLossModel
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
-
-from cofuse.shared.pathloss import PathLossModel
-from cofuse.shared.geometry import FloorOutline
 
 DEFAULT_MARGIN_M = 2.0
 

@@ -29,12 +29,11 @@ from enum import IntEnum
 from typing import Literal, Protocol
 
 import numpy as np
+from cofuse.shared.pathloss import D_MIN, PathLossModel
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2
-
-from cofuse.shared.pathloss import D_MIN, PathLossModel
 
 Array = NDArray[np.float64]
 

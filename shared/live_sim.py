@@ -24,7 +24,6 @@ import logging
 from typing import NamedTuple
 
 import numpy as np
-
 from cofuse.shared.pathloss import PAPER_IEEE, PAPER_LOG, PathLossModel
 from cofuse.shared.scenarios import Scenario, ScenarioError, Trajectory
 from cofuse.shared.simulate import Simulation, simulate

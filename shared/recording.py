@@ -28,12 +28,11 @@ import re
 import tomllib
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Literal
 from pathlib import Path
+from typing import Literal
 
 import msgspec
 import numpy as np
-
 from cofuse.shared.messages import PathLossModelMsg, RssBatch
 from cofuse.shared.site import Site, write_site
 

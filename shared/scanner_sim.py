@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-
 from cofuse.shared.messages import PathLossModelMsg
 from cofuse.shared.pathloss import LogDistance
 from cofuse.shared.recording import RecordingWriter, format_model

@@ -33,9 +33,8 @@ from typing import Literal
 
 import msgspec
 import numpy as np
-from scipy.interpolate import make_interp_spline
-
 from cofuse.shared.geometry import world_offsets
+from scipy.interpolate import make_interp_spline
 
 # Built-in curves and spline paths are stored as polylines this dense; at 0.5 m/s and 0.1 s a
 # sample then falls between vertices a few centimetres apart, so the chord error is negligible.

@@ -43,7 +43,6 @@ from typing import Literal, TypeVar
 
 import msgspec
 import zenoh
-
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, report_config_error
 from cofuse.shared.messages import Health, encode

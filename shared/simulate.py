@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-
 from cofuse.shared.geometry import node_positions, world_offsets
 from cofuse.shared.pathloss import LogDistance, PathLossModel, fit_log_distance
 from cofuse.shared.scenarios import Scenario

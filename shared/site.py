@@ -37,7 +37,6 @@ from typing import Annotated, Literal
 import msgspec
 import msgspec.toml
 import numpy as np
-
 from cofuse.shared.config import ConfigError, load_toml
 
 FORMAT_VERSION = 1

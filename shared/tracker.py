@@ -34,9 +34,6 @@ from typing import Protocol
 
 import msgspec
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
-
 from cofuse.shared import geometry, pathloss
 from cofuse.shared.ekf import (
     BatchedEngine,
@@ -45,16 +42,6 @@ from cofuse.shared.ekf import (
     RssMeasurementModel,
     position_slice,
     velocity_slice,
-)
-from cofuse.shared.tracking.settings import TrackingSettings
-from cofuse.shared.tracking.start import (
-    DEFAULT_CONSISTENCY_PROBABILITY,
-    DEFAULT_CONSISTENCY_WINDOW_NS,
-    DEFAULT_START_WINDOW_NS,
-    MIN_ANCHORS,
-    ConsistencyMonitor,
-    StartPool,
-    fix,
 )
 from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.messages import Estimate, PathLossModelMsg
@@ -67,6 +54,18 @@ from cofuse.shared.tracking.rounds import (
     WindowRounds,
     choose_grouping,
 )
+from cofuse.shared.tracking.settings import TrackingSettings
+from cofuse.shared.tracking.start import (
+    DEFAULT_CONSISTENCY_PROBABILITY,
+    DEFAULT_CONSISTENCY_WINDOW_NS,
+    DEFAULT_START_WINDOW_NS,
+    MIN_ANCHORS,
+    ConsistencyMonitor,
+    StartPool,
+    fix,
+)
+from numpy.typing import ArrayLike, NDArray
+from scipy.stats import chi2
 
 Array = NDArray[np.float64]
 

@@ -23,7 +23,6 @@ import math
 from typing import Literal
 
 import msgspec
-
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError
 from cofuse.shared.imu_formats import (
@@ -48,7 +47,6 @@ from cofuse.shared.service import (
     zenoh_settings,
 )
 from cofuse.shared.site import Site, load_site
-
 
 SERVICE = "attitude"
 ImuFormat = Literal["wt901", "raw-imu"]

@@ -47,14 +47,8 @@ from pathlib import Path
 
 import msgspec
 import zenoh
-
 from cofuse.services.fuse.current_model import CurrentModel
 from cofuse.services.fuse.shards import ShardMap
-from cofuse.shared.tracking.settings import (
-    TrackingSettings,
-    add_tracking_arguments,
-    tracking_settings,
-)
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import PathLossModelMsg, encode
@@ -69,6 +63,11 @@ from cofuse.shared.service import (
     zenoh_settings,
 )
 from cofuse.shared.site import Site, load_site
+from cofuse.shared.tracking.settings import (
+    TrackingSettings,
+    add_tracking_arguments,
+    tracking_settings,
+)
 
 log = logging.getLogger("cofuse.fuse")
 
@@ -294,7 +293,9 @@ def main(config: FuseConfig) -> int:
         if current.pinned:
             log.info("using the model given by --model: %s", _describe(current.model))
 
-        from cofuse.services.fuse.fusion import Fuser  # the numerical stack, see phase 1
+        from cofuse.services.fuse.fusion import (
+            Fuser,  # the numerical stack, see phase 1
+        )
 
         fuser = Fuser(site, [site.formation_by_name[n] for n in config.formations
                              if n in shards.owned],

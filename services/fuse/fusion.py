@@ -42,25 +42,31 @@ from collections.abc import Iterable, Sequence
 
 import msgspec
 import numpy as np
-
-from cofuse.shared.tracking.settings import TrackingSettings
-from cofuse.shared.messages import AttitudeSample, Estimate, MessageError, PathLossModelMsg, RssBatch, decode
+from cofuse.shared.messages import (
+    AttitudeSample,
+    Estimate,
+    MessageError,
+    PathLossModelMsg,
+    RssBatch,
+    decode,
+)
 from cofuse.shared.service import Counters
 from cofuse.shared.site import Formation, Site
 from cofuse.shared.tracker import (
     DROPS,
-    TrackEstimate,
-    TrackingParts,
     AttitudeBuffer,
     Epoch,
     EpochAssembler,
     FormationTracker,
     ModelSchedule,
+    TrackEstimate,
+    TrackingParts,
     formation_counts,
     model_for_formation,
     step_many,
     tracking_parts,
 )
+from cofuse.shared.tracking.settings import TrackingSettings
 
 log = logging.getLogger("cofuse.fuse")
 

@@ -24,7 +24,6 @@ import argparse
 import time
 
 import msgspec
-
 from cofuse.services.ingest.translate import FrameTranslator
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError
@@ -41,7 +40,6 @@ from cofuse.shared.service import (
     zenoh_settings,
 )
 from cofuse.shared.site import Site, load_site, require_addresses
-
 
 SERVICE = "ingest"
 DEFAULT_BAUDRATE = 115200

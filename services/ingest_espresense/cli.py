@@ -37,7 +37,6 @@ import os
 from pathlib import Path
 
 import msgspec
-
 from cofuse.services.ingest_espresense.mqtt import (
     DEFAULT_URL,
     Inbox,
@@ -54,7 +53,6 @@ from cofuse.services.ingest_espresense.translate import (
 )
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError
-from cofuse.shared.site import Site, load_site
 from cofuse.shared.messages import encode
 from cofuse.shared.service import (
     Counters,
@@ -65,6 +63,7 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import Site, load_site
 
 SERVICE = "ingest-espresense"
 DEFAULT_GATEWAY = "espresense"

@@ -17,7 +17,6 @@ from urllib.parse import unquote, urlsplit
 
 import msgspec
 import paho.mqtt.client as mqtt
-
 from cofuse.services.ingest_espresense.translate import too_large
 from cofuse.shared.service import Counters
 

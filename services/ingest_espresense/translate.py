@@ -53,9 +53,9 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from cofuse.shared.site import Site
 from cofuse.shared.messages import RssBatch
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Site
 
 DEFAULT_PREFIX = "espresense"
 MAX_PAYLOAD_BYTES = 4096

@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import msgspec
-
 from cofuse.services.montecarlo.study import (
     DEFAULT_P0_POSITION_STD_M,
     DEFAULT_P0_VELOCITY_STD_M_S,

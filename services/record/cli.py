@@ -36,7 +36,6 @@ import time
 from pathlib import Path
 
 import msgspec
-
 from cofuse.services.record.recorder import (
     ATTITUDE,
     CALIBRATION,

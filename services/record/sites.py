@@ -13,7 +13,6 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import msgspec
-
 from cofuse.shared.config import ConfigError
 from cofuse.shared.site import Gateway, Site
 

@@ -43,7 +43,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
-
 from cofuse.services.record.sites import check_compatible, replay_site
 from cofuse.services.replay.stream import (
     MODEL,

@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 
 import msgspec
 import numpy as np
-
 from cofuse.shared import keys
 from cofuse.shared.messages import (
     AttitudeSample,
@@ -38,7 +37,13 @@ from cofuse.shared.messages import (
     GroundTruth,
     PathLossModelMsg,
 )
-from cofuse.shared.recording import NO_SEQ, Recording, Track, inter_formation_links, rss_batches
+from cofuse.shared.recording import (
+    NO_SEQ,
+    Recording,
+    Track,
+    inter_formation_links,
+    rss_batches,
+)
 from cofuse.shared.tracker import DEFAULT_ATTITUDE_MAX_AGE_NS, DEFAULT_RESTART_AFTER_NS
 from cofuse.shared.tracking.rounds import SEQ_MODULUS
 

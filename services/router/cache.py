@@ -16,7 +16,6 @@ counted. Payloads are kept as received, unparsed: a consumer decodes (and valida
 from __future__ import annotations
 
 import zenoh
-
 from cofuse.shared.service import Counters
 
 KEY = "cofuse/*/estimate/*"

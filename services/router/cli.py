@@ -20,7 +20,6 @@ import time
 
 import msgspec
 import zenoh
-
 from cofuse.services.router.cache import EstimateCache
 from cofuse.shared.config import ConfigError
 from cofuse.shared.service import (

@@ -29,7 +29,6 @@ import math
 
 import msgspec
 import numpy as np
-
 from cofuse.shared import keys, mt
 from cofuse.shared.config import ConfigError
 from cofuse.shared.live_sim import (
@@ -43,7 +42,11 @@ from cofuse.shared.live_sim import (
 from cofuse.shared.messages import GroundTruth, encode
 from cofuse.shared.pathloss import PathLossModel
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
-from cofuse.shared.serial_io import SimulatedPort, check_simulated_port, open_simulated_port
+from cofuse.shared.serial_io import (
+    SimulatedPort,
+    check_simulated_port,
+    open_simulated_port,
+)
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,

@@ -26,8 +26,6 @@ import zlib
 
 import msgspec
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from cofuse.shared.config import ConfigError
 from cofuse.shared.imu_formats import (
     Attitude,
@@ -37,9 +35,19 @@ from cofuse.shared.imu_formats import (
     encode_wt901_angular_rate,
     format_raw_imu_line,
 )
-from cofuse.shared.live_sim import DEFAULT_PERIOD_S, NS, AttitudeWalk, FormationWalk, site_scenario
+from cofuse.shared.live_sim import (
+    DEFAULT_PERIOD_S,
+    NS,
+    AttitudeWalk,
+    FormationWalk,
+    site_scenario,
+)
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
-from cofuse.shared.serial_io import SimulatedPort, check_simulated_port, open_simulated_port
+from cofuse.shared.serial_io import (
+    SimulatedPort,
+    check_simulated_port,
+    open_simulated_port,
+)
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
@@ -50,6 +58,7 @@ from cofuse.shared.service import (
     zenoh_settings,
 )
 from cofuse.shared.site import load_site
+from scipy.spatial.transform import Rotation
 
 log = logging.getLogger("cofuse.sim-imu")
 

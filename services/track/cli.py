@@ -18,11 +18,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-
-import msgspec
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgspec
 from cofuse.services.track.offline import OfflineConfig, TrackingError, track_recording
 from cofuse.services.track.report import (
     format_behaviour,

@@ -15,9 +15,9 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from cofuse.shared import pathloss
 from cofuse.shared.ekf import RssMeasurementModel
+from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.messages import PathLossModelMsg
 from cofuse.shared.recording import (
     LinkModel,
@@ -25,7 +25,6 @@ from cofuse.shared.recording import (
     inter_formation_links,
     rss_batches,
 )
-from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.tracker import (
     AttitudeBuffer,
     Epoch,
@@ -33,8 +32,8 @@ from cofuse.shared.tracker import (
     FormationTracker,
     ModelSchedule,
     TrackEstimate,
-    joint_link_update,
     formation_counts,
+    joint_link_update,
     model_for_formation,
     tracking_parts,
 )

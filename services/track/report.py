@@ -25,7 +25,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-
 from cofuse.services.track.offline import OfflineRun, floor_outline
 from cofuse.shared import baselines, geometry
 from cofuse.shared.recording import Recording

@@ -50,15 +50,19 @@ from pathlib import Path
 
 import msgspec
 import zenoh
-
 from cofuse.services.up.monitor import Monitor, status_line, status_lines
-from cofuse.services.up.plan import STAGE_ROUTER, RunOptions, generated_site, plan_processes
+from cofuse.services.up.plan import (
+    STAGE_ROUTER,
+    RunOptions,
+    generated_site,
+    plan_processes,
+)
 from cofuse.services.up.supervisor import Child, Supervisor
 from cofuse.services.viz.sinks import RERUN_SCHEMES
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, report_config_error
-from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
 from cofuse.shared.live_sim import site_scenario
+from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
 from cofuse.shared.recording import RSS_FILE, SITE_FILE
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
 from cofuse.shared.service import (

@@ -16,7 +16,6 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from cofuse.shared.messages import Estimate, GroundTruth
 
 NS = 1_000_000_000

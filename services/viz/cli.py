@@ -36,7 +36,6 @@ from pathlib import Path
 
 import msgspec
 import rerun as rr
-
 from cofuse.services.viz.scene import SceneError, SceneLogger, blueprint
 from cofuse.services.viz.sinks import (
     DEFAULT_GRPC_PORT,
@@ -48,7 +47,14 @@ from cofuse.services.viz.sinks import (
 )
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError
-from cofuse.shared.messages import Estimate, GroundTruth, MessageError, PathLossModelMsg, RssBatch, decode
+from cofuse.shared.messages import (
+    Estimate,
+    GroundTruth,
+    MessageError,
+    PathLossModelMsg,
+    RssBatch,
+    decode,
+)
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,

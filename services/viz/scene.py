@@ -28,12 +28,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
-
 from cofuse.services.viz.accuracy import NS, TruthHistory, position_error
 from cofuse.shared.messages import Estimate, GroundTruth, PathLossModelMsg, RssBatch
 from cofuse.shared.site import Site
+from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 TIMELINE = "time"
 ELLIPSE_VERTICES = 64

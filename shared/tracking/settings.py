@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import msgspec
-
 from cofuse.shared.config import ConfigError, load_toml
 
 Positive = Annotated[float, msgspec.Meta(gt=0)]

@@ -22,12 +22,11 @@ from collections import deque
 from functools import lru_cache
 
 import numpy as np
-from numpy.typing import NDArray
-from scipy.stats import chi2
-
 from cofuse.shared.baselines import link_distances, multilaterate
 from cofuse.shared.ekf import RssMeasurementModel
 from cofuse.shared.geometry import FloorOutline
+from numpy.typing import NDArray
+from scipy.stats import chi2
 
 Array = NDArray[np.float64]
 

@@ -34,7 +34,6 @@ from pathlib import Path
 
 import pytest
 import zenoh
-
 from cofuse.shared import keys
 from cofuse.shared.messages import Health, MessageError, decode
 from cofuse.shared.serial_io import PtyPort

@@ -6,8 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-
 from cofuse.shared import keys
 from cofuse.shared.imu_formats import (
     Attitude,
@@ -19,6 +17,7 @@ from cofuse.shared.imu_formats import (
 )
 from cofuse.shared.messages import AttitudeSample
 from cofuse.shared.site import load_site
+from scipy.spatial.transform import Rotation
 
 from .conftest import SITE_FILE, Collector, poll, wait_alive, wait_health
 

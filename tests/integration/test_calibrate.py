@@ -9,9 +9,15 @@ import time
 
 import numpy as np
 import pytest
-
 from cofuse.shared import keys
-from cofuse.shared.messages import CalibrationSamples, Health, MessageError, PathLossModelMsg, decode, encode
+from cofuse.shared.messages import (
+    CalibrationSamples,
+    Health,
+    MessageError,
+    PathLossModelMsg,
+    decode,
+    encode,
+)
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import load_model
 from cofuse.shared.site import load_site

@@ -9,7 +9,6 @@ import sys
 import time
 
 import pytest
-
 from cofuse.shared import keys
 from cofuse.shared.messages import Estimate
 from cofuse.shared.site import load_site

@@ -11,10 +11,15 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
-
 from cofuse.shared import keys
 from cofuse.shared.live_sim import site_scenario
-from cofuse.shared.messages import AttitudeSample, Estimate, PathLossModelMsg, RssBatch, encode
+from cofuse.shared.messages import (
+    AttitudeSample,
+    Estimate,
+    PathLossModelMsg,
+    RssBatch,
+    encode,
+)
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import format_model
 from cofuse.shared.scenarios import load_scenario

@@ -7,7 +7,6 @@ import time
 
 import pytest
 import zenoh
-
 from cofuse.shared import keys, mt
 from cofuse.shared.messages import CalibrationSamples, RssBatch
 from cofuse.shared.site import load_site

@@ -19,12 +19,11 @@ import time
 
 import numpy as np
 import pytest
-
 from cofuse.services.record.sites import recording_site
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
 from cofuse.shared.messages import Estimate, Health, PathLossModelMsg, RssBatch
 from cofuse.shared.recording import RecordingWriter, format_model, load_recording
+from cofuse.shared.site import load_site
 
 from .conftest import REPO, Collector, free_port, poll, wait_alive, wait_health
 from .espresense_sim import EspresenseNodes, MqttBroker, Node, Walk
@@ -244,7 +243,7 @@ def test_fused_track_of_a_walking_device_is_as_good_as_offline_tracking(
 
     # The same readings as a recording (docs/recording-format.md), truth on the same clock.
     rec = tmp_path / "rec"
-    live_site = load_site_config(SITE_FILE)
+    live_site = load_site(SITE_FILE)
     batches = [b for b in rss.snapshot() if b.formation == "walker"]
     with RecordingWriter(rec, recording_site(live_site, "ingest-espresense test"),
                          model=model) as writer:

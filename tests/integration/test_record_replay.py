@@ -22,9 +22,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
-
-from cofuse.shared import keys
 from cofuse.services.replay.stream import LOOP_GAP_NS
+from cofuse.shared import keys
 from cofuse.shared.messages import PathLossModelMsg, RssBatch, decode
 from cofuse.shared.site import load_site
 from cofuse.shared.tracking.rounds import seq_newer

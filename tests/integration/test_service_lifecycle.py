@@ -9,7 +9,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from cofuse.shared import keys
 from cofuse.shared.messages import AttitudeSample, GroundTruth, RssBatch
 from cofuse.shared.site import load_site

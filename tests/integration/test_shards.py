@@ -11,11 +11,11 @@ from collections import defaultdict
 import msgspec
 import numpy as np
 import pytest
-
 from cofuse.services.fuse.shards import owner
 from cofuse.shared import keys
 from cofuse.shared.messages import Estimate, PathLossModelMsg, RssBatch, encode
 from cofuse.shared.pathloss import LogDistance
+
 from .conftest import Collector, poll, wait_alive, wait_health
 
 pytestmark = pytest.mark.integration

@@ -10,13 +10,18 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
-
 from cofuse.services.viz.scene import covariance_ellipse, covariance_ellipsoid
 from cofuse.shared import keys
-from cofuse.shared.messages import Estimate, GroundTruth, PathLossModelMsg, RssBatch, encode
+from cofuse.shared.messages import (
+    Estimate,
+    GroundTruth,
+    PathLossModelMsg,
+    RssBatch,
+    encode,
+)
 from cofuse.shared.site import load_site
+from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from .conftest import COFUSE, REPO, SITE_FILE, poll, wait_alive, wait_health
 
@@ -117,7 +122,6 @@ def test_viz_records_what_is_published_at_the_messages_time(launch, router, sess
 
 def test_the_error_series_is_the_distance_to_the_truth_at_the_estimate_time(tmp_path):
     import rerun as rr
-
     from cofuse.services.viz.scene import SceneLogger
 
     recording = rr.RecordingStream("cofuse-test")

@@ -5,7 +5,6 @@ import math
 from pathlib import Path
 
 import pytest
-
 from cofuse.services.attitude import cli
 from cofuse.shared.config import ConfigError
 from cofuse.shared.imu_formats import Attitude, RawImuSample, format_raw_imu_line

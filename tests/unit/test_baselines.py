@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
-
 from cofuse.shared import pathloss
-from cofuse.shared.baselines import link_distances, multilaterate, search_box, weighted_centroid
+from cofuse.shared.baselines import (
+    link_distances,
+    multilaterate,
+    search_box,
+    weighted_centroid,
+)
 from cofuse.shared.geometry import FloorOutline
 
 RN = np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0]])

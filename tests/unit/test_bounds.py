@@ -2,8 +2,12 @@
 
 import numpy as np
 import pytest
-
-from cofuse.shared.bounds import fisher_information, pcrb_position_rms, posterior_crb, static_crlb
+from cofuse.shared.bounds import (
+    fisher_information,
+    pcrb_position_rms,
+    posterior_crb,
+    static_crlb,
+)
 from cofuse.shared.ekf import RssMeasurementModel
 from cofuse.shared.pathloss import PAPER_LOG, LogDistance
 

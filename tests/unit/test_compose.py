@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from cofuse.services.cli import COMMANDS
 from cofuse.shared.site import load_site
 

@@ -2,9 +2,6 @@
 
 import numpy as np
 import pytest
-from filterpy.common import Q_continuous_white_noise
-from scipy.stats import chi2
-
 from cofuse.shared.ekf import (
     BatchedEngine,
     FilterpyEngine,
@@ -20,6 +17,8 @@ from cofuse.shared.ekf import (
 )
 from cofuse.shared.geometry import world_offsets
 from cofuse.shared.pathloss import PAPER_IEEE, PAPER_LOG, LogDistance
+from filterpy.common import Q_continuous_white_noise
+from scipy.stats import chi2
 
 ENGINES = [FilterpyEngine, BatchedEngine]
 RN_2D = np.array([(0, 0), (0, 5), (8, 0), (8, 5), (16, 0), (16, 5)], dtype=float)

@@ -5,17 +5,22 @@ import argparse
 import msgspec
 import numpy as np
 import pytest
-
 from cofuse.services.fuse import cli
 from cofuse.services.fuse.current_model import CurrentModel
 from cofuse.services.fuse.fusion import Fuser
-from cofuse.shared.tracking.settings import TrackingSettings, load_settings
 from cofuse.shared.config import ConfigError
-from cofuse.shared.messages import AttitudeSample, PathLossModelMsg, RssBatch, decode, encode
+from cofuse.shared.messages import (
+    AttitudeSample,
+    PathLossModelMsg,
+    RssBatch,
+    decode,
+    encode,
+)
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import format_model
 from cofuse.shared.service import Counters
 from cofuse.shared.site import Site, load_site
+from cofuse.shared.tracking.settings import TrackingSettings, load_settings
 
 SITE = load_site("configs/site.toml")
 RN = [rn.name for rn in SITE.reference_nodes]
@@ -298,7 +303,7 @@ def test_batches_of_formations_it_does_not_run_are_dropped():
 
 def test_a_newer_model_replaces_the_current_one_and_an_older_does_not():
     counters = Counters()
-    current = CurrentModel(counters)
+    current = CurrentModel(counters, clock=lambda: 100)  # these models' times are plausible
     assert current.offer(encode(model(fitted_at_ns=10))) is not None
     assert current.offer(encode(model(A=-30.0, fitted_at_ns=5))) is None
     assert current.offer(encode(model(A=-30.0, fitted_at_ns=10))) is None

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from cofuse.services import cli
 from cofuse.services.importers.kolakowski import import_kolakowski
 from cofuse.services.importers.yu import import_yu

@@ -4,9 +4,8 @@ import math
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-
 from cofuse.shared import imu_formats as imu
+from scipy.spatial.transform import Rotation
 
 
 def test_wt901_angle_round_trip_within_one_lsb():

@@ -4,7 +4,6 @@ import argparse
 from pathlib import Path
 
 import pytest
-
 from cofuse.services.ingest import cli
 from cofuse.shared.config import ConfigError
 

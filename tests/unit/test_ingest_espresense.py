@@ -9,7 +9,6 @@ from pathlib import Path
 
 import msgspec
 import pytest
-
 from cofuse.services.ingest_espresense import cli
 from cofuse.services.ingest_espresense.mqtt import Inbox, MqttSettings, parse_mqtt_url
 from cofuse.services.ingest_espresense.translate import (
@@ -21,9 +20,9 @@ from cofuse.services.ingest_espresense.translate import (
     too_large,
 )
 from cofuse.shared.config import ConfigError
-from cofuse.shared.site import Site, load_site
 from cofuse.shared.messages import RssBatch, decode, encode
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Site, load_site
 
 SITE_FILE = Path(__file__).resolve().parents[2] / "configs" / "site-espresense.toml"
 TAG = "irk:00112233445566778899aabbccddeeff"  # the tag's espresense_id; the badge goes by name

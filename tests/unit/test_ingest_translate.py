@@ -3,7 +3,6 @@
 from pathlib import Path
 
 import pytest
-
 from cofuse.services.ingest.translate import FrameTranslator
 from cofuse.shared import mt
 from cofuse.shared.messages import CalibrationSamples, RssBatch

@@ -2,7 +2,6 @@
 
 import pytest
 import zenoh
-
 from cofuse.shared import keys
 
 

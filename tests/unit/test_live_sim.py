@@ -6,11 +6,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from cofuse.services.sim_coordinator import cli
 from cofuse.shared.config import ConfigError
 from cofuse.shared.live_sim import (
-    NS, TRUTH_MODELS, AttitudeWalk, BeaconSimulator, FormationWalk, site_scenario)
+    NS,
+    TRUTH_MODELS,
+    AttitudeWalk,
+    BeaconSimulator,
+    FormationWalk,
+    site_scenario,
+)
 from cofuse.shared.scenarios import ScenarioError, load_scenario
 from cofuse.shared.site import load_site
 

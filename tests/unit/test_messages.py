@@ -4,7 +4,6 @@ import math
 
 import msgspec
 import pytest
-
 from cofuse.shared import messages as m
 
 

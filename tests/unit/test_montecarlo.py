@@ -9,9 +9,13 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-
 from cofuse.services.montecarlo import cli
-from cofuse.services.montecarlo.study import MonteCarloConfig, format_tables, run_study, write_json
+from cofuse.services.montecarlo.study import (
+    MonteCarloConfig,
+    format_tables,
+    run_study,
+    write_json,
+)
 from cofuse.shared.pathloss import PAPER_LOG
 
 REPO = Path(__file__).resolve().parents[2]
@@ -105,9 +109,9 @@ def test_command_line_rejects_an_unknown_filter_model(tmp_path):
 
 
 def _small_track_inputs():
+    from cofuse.services.montecarlo.study import initial_covariance
     from cofuse.shared.scenarios import load_scenario
     from cofuse.shared.simulate import simulate
-    from cofuse.services.montecarlo.study import initial_covariance
     simulation = simulate(load_scenario("paper-2d"), truth=PAPER_LOG, period=0.5, runs=4,
                           rng=np.random.default_rng(0), nodes=2, duration=5.0)
     P0 = initial_covariance(2, 1.0, 0.5)

@@ -3,7 +3,6 @@
 import random
 
 import pytest
-
 from cofuse.shared import mt
 
 

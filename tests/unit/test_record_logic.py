@@ -11,10 +11,8 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-
 from cofuse.services import cli
 from cofuse.services.fuse.fusion import Fuser
-from cofuse.shared.tracking.settings import TrackingSettings
 from cofuse.services.record.recorder import (
     ATTITUDE,
     CALIBRATION,
@@ -51,6 +49,7 @@ from cofuse.shared.recording import (
 from cofuse.shared.service import Counters
 from cofuse.shared.site import Gateway, Site, load_site
 from cofuse.shared.tracking.rounds import seq_newer
+from cofuse.shared.tracking.settings import TrackingSettings
 
 REPO = Path(__file__).resolve().parents[2]
 SITE_FILE = REPO / "configs" / "site.toml"

@@ -9,7 +9,6 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-
 from cofuse.services import cli
 from cofuse.shared.messages import PathLossModelMsg, RssBatch, decode, encode
 from cofuse.shared.recording import (
@@ -271,7 +270,12 @@ def test_truth_is_interpolated_inside_its_gaps_only():
 
 
 def test_model_json_is_a_path_loss_model_message():
-    from cofuse.shared.recording import ModelFile, format_model, model_file_from_message, parse_model
+    from cofuse.shared.recording import (
+        ModelFile,
+        format_model,
+        model_file_from_message,
+        parse_model,
+    )
     msg = PathLossModelMsg(t_ns=5, kind="log", A=-41.25, n=2.125, sigma=3.5, n_samples=9,
                            residual_sigma=3.5, fitted_at_ns=5, rx_offsets={"rn1": 0.1})
     text = format_model(model_file_from_message(msg))

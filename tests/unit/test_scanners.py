@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from cofuse.services.track.offline import OfflineConfig, track_recording
 from cofuse.services.track.report import score
 from cofuse.shared import scanner_sim

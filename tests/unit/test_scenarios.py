@@ -4,7 +4,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from cofuse.shared.geometry import world_offsets
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
 

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from cofuse.shared.pathloss import PAPER_IEEE, PAPER_LOG
 from cofuse.shared.scenarios import load_scenario
 from cofuse.shared.simulate import calibration_fit, simulate

@@ -9,7 +9,6 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-
 from cofuse.shared.config import ConfigError
 from cofuse.shared.recording import RecordingError, parse_site
 from cofuse.shared.site import (

@@ -12,14 +12,13 @@ from pathlib import Path
 
 import msgspec
 import pytest
-
 from cofuse.services import cli
 from cofuse.services.importers.kolakowski import import_kolakowski
 from cofuse.services.importers.yu import import_yu
 from cofuse.services.track.offline import OfflineConfig, track_recording
-from cofuse.shared.tracking.settings import TrackingSettings
 from cofuse.shared.messages import PathLossModelMsg
 from cofuse.shared.recording import load_model, load_recording
+from cofuse.shared.tracking.settings import TrackingSettings
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 RERUN = Path(sys.executable).with_name("rerun")

@@ -7,9 +7,9 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
 from cofuse.shared import ekf, pathloss
 from cofuse.shared.ekf import FilterSettings, RobustUpdate, RssMeasurementModel
+from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.messages import Estimate, PathLossModelMsg, RssBatch, decode, encode
 from cofuse.shared.tracker import (
     MAX_FORWARD_STEP_NS,
@@ -23,7 +23,6 @@ from cofuse.shared.tracker import (
     model_for_formation,
     step_many,
 )
-from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.tracking.rounds import GroupingSettings, seq_newer
 
 RN = np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0]])

@@ -10,10 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from cofuse.services.cli import COMMANDS
-from cofuse.services.up.cli import build_config
 from cofuse.services.up.cli import add_arguments as up_arguments
+from cofuse.services.up.cli import build_config
 from cofuse.services.up.monitor import Monitor, status_line, status_lines
 from cofuse.services.up.plan import (
     STAGE_READERS,
@@ -23,7 +22,13 @@ from cofuse.services.up.plan import (
     generated_site,
     plan_processes,
 )
-from cofuse.services.viz.accuracy import NS, WARMUP_NS, FormationAccuracy, TruthHistory, position_error
+from cofuse.services.viz.accuracy import (
+    NS,
+    WARMUP_NS,
+    FormationAccuracy,
+    TruthHistory,
+    position_error,
+)
 from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import Estimate, GroundTruth
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, load_scenario
