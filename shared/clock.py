@@ -29,6 +29,12 @@ MAX_AHEAD_NS = 60 * NS_PER_S
 """A time at most this far ahead of the receiver's clock is plausible (see the module text)."""
 MAX_BEHIND_NS = 366 * 24 * 3600 * NS_PER_S
 """A time at most this far behind the receiver's clock is plausible (see the module text)."""
+READING_MAX_AHEAD_NS = 2 * NS_PER_S
+"""Readings and attitude samples are stamped when they are measured, by hosts that NTP keeps
+within milliseconds of each other: one stamped more than 2 s ahead of the fuser's clock is a
+clock fault or a forgery. The bound is tighter than MAX_AHEAD_NS because such a sample would
+otherwise advance the fuser's attitude clock (and a round's reading clock) by as much, releasing
+rounds before their attitude came; 2 s still covers a host whose NTP is settling."""
 
 
 def check_time(t_ns: int, now_ns: int, *, max_ahead_ns: int = MAX_AHEAD_NS,

@@ -86,7 +86,7 @@ COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "att
             "dropped_late", "late_readings", "future_timestamp", "diverged", "malformed",
             "no_model_yet", "rounds_before_model", "models_late", "formations_owned", "resumed",
             "handed_over", "inbox_depth", "inbox_oldest_ms", "latency_p50_ms", "latency_p99_ms",
-            "estimates_per_s")
+            "estimates_per_s", "ahead_of_clock", "behind_clock")
 
 # Inbox item kinds.
 RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
@@ -102,6 +102,8 @@ class FuseConfig(msgspec.Struct, frozen=True):
     """A pinned model (--model FILE); None follows the calibration service."""
     instance: str = "main"
     health_period: float = 2.0
+    clock_check: bool = True
+    """Drop readings and attitude stamped too far from this host's clock (shared/clock.py)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -113,6 +115,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "writes and `cofuse calibrate --state` keeps) and ignore the "
                              "calibration service's")
     add_tracking_arguments(parser, live=True)
+    parser.add_argument("--clock-check", action=argparse.BooleanOptionalAction, default=True,
+                        help="drop readings and attitude stamped more than 2 s ahead of this "
+                             "host's clock or more than a year behind it (counted as "
+                             "ahead_of_clock / behind_clock); --no-clock-check for a replay of "
+                             "an old recording, which keeps its recorded times")
     add_service_arguments(parser, instance="fuser")
 
 
@@ -135,7 +142,7 @@ def build_config(args: argparse.Namespace) -> FuseConfig:
             raise ConfigError(str(exc)) from None
     return FuseConfig(zenoh=zenoh_settings(args), site=site, formations=formations,
                       settings=settings, model=model, instance=args.instance,
-                      health_period=args.health_period)
+                      health_period=args.health_period, clock_check=args.clock_check)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -300,7 +307,8 @@ def main(config: FuseConfig) -> int:
         fuser = Fuser(site, [site.formation_by_name[n] for n in config.formations
                              if n in shards.owned],
                       config.settings, current.model, counters, from_start=current.pinned,
-                      instance=config.instance)
+                      instance=config.instance,
+                      clock=time.time_ns if config.clock_check else None)
         gauges = LoadGauges(counters)
 
         def resume(names: set[str]) -> None:

@@ -38,10 +38,11 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import msgspec
 import numpy as np
+from cofuse.shared.clock import MAX_BEHIND_NS, READING_MAX_AHEAD_NS
 from cofuse.shared.messages import (
     AttitudeSample,
     Estimate,
@@ -184,8 +185,11 @@ class Fuser:
 
     def __init__(self, site: Site, formations: Sequence[Formation], settings: TrackingSettings,
                  model: PathLossModelMsg, counters: Counters, *, from_start: bool = False,
-                 instance: str = "") -> None:
+                 instance: str = "", clock: Callable[[], int] | None = None) -> None:
         self.site = site
+        self.clock = clock
+        """The receiver's clock (ns since the epoch) that input times are checked against
+        (shared/clock.py); None: no check (a library caller replaying old messages)."""
         self.counters = counters
         self.instance = instance
         self.parts = tracking_parts(settings, site.dim)
@@ -283,6 +287,10 @@ class Fuser:
         if formation is None:
             self.counters.drop("unknown_formation", f"RSS batch of {batch.formation!r}")
             return
+        times = batch.reading_times()
+        if not self._plausible(max(times, default=batch.t_ns), min(times, default=batch.t_ns),
+                               f"RSS batch of {batch.node!r}"):
+            return
         formation.add(batch, now)
         self._touched.add(formation)
 
@@ -298,10 +306,28 @@ class Fuser:
             self.counters.drop("unknown_formation",
                                f"attitude of {sample.node!r} in {sample.formation!r}")
             return
+        if not self._plausible(sample.t_ns, sample.t_ns, f"attitude of {sample.node!r}"):
+            return
         self.attitude.add(sample.node, sample.t_ns, sample.roll, sample.pitch, sample.yaw)
         self._tick_clock(sample.t_ns, now)
         formation.release(self.clock_ns)
         self._touched.add(formation)
+
+    def _plausible(self, newest_ns: int, oldest_ns: int, what: str) -> bool:
+        """Whether the times of an input are within the tolerance of the receiver's clock; an
+        input that is not is dropped whole (counted) before it reaches any round or clock."""
+        if self.clock is None:
+            return True
+        now_ns = self.clock()
+        if newest_ns - now_ns > READING_MAX_AHEAD_NS:
+            self.counters.drop("ahead_of_clock", f"{what} stamped "
+                               f"{(newest_ns - now_ns) * 1e-9:.3g} s ahead of this host's clock")
+            return False
+        if now_ns - oldest_ns > MAX_BEHIND_NS:
+            self.counters.drop("behind_clock", f"{what} stamped "
+                               f"{(now_ns - oldest_ns) * 1e-9:.3g} s behind this host's clock")
+            return False
+        return True
 
     def release_due(self, now: float) -> list[Estimate]:
         """What time alone releases: idle rounds closed, rounds whose attitude waited past the

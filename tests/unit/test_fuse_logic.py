@@ -404,3 +404,24 @@ def test_a_malformed_model_file_is_a_config_error(tmp_path):
     path.write_text('{"kind": "log", "A": -40}')
     with pytest.raises(ConfigError, match="model.json"):
         cli.build_config(args("--model", str(path)))
+
+
+def test_inputs_stamped_far_from_the_receivers_clock_are_dropped_before_any_round():
+    """Issue 9, defect 1: one batch with the next beacon_seq ten years ahead, and one attitude
+    sample as far ahead, against a fuser whose clock reads the traffic's time."""
+    counters = Counters(cli.COUNTERS)
+    now = [T0]
+    fuser = Fuser(SITE, [CART], TrackingSettings(), model(), counters, clock=lambda: now[0])
+    assert round_of(fuser, 0, [4.0, 3.0])
+    decade = 10 * 365 * 24 * 3600 * 10**9
+    for node in CART.nodes:
+        assert fuser.rss(beacon(node, 1, np.array([4.0, 3.0]), t_ns=T0 + decade), 0.0) == []
+    assert fuser.attitude_sample(attitude(CART.nodes[0], T0 + decade, 0.0), 0.0) == []
+    assert fuser.clock_ns is None  # the attitude clock never saw it
+    ancient = beacon(CART.nodes[0], 2, np.array([4.0, 3.0]), t_ns=T0 - 2 * decade // 10 * 5)
+    assert fuser.rss(ancient, 0.0) == []
+    assert counters["ahead_of_clock"] == 3 and counters["behind_clock"] == 1
+    for seq in range(2, 6):
+        now[0] = T0 + seq * PERIOD
+        assert len(round_of(fuser, seq, [4.0, 3.0])) == 1
+    assert counters["future_timestamp"] == 0 and counters["late_readings"] == 0
