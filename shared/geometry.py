@@ -59,6 +59,11 @@ class FloorOutline:
     corrects the mean, and the next readings are still weighted with the filter's uncertainty.
     """
 
+    @classmethod
+    def of(cls, vertices: ArrayLike | None) -> FloorOutline | None:
+        """The outline of a site's `outline_vertices`, None when it has none."""
+        return None if vertices is None else cls(vertices)
+
     def __init__(self, vertices: ArrayLike) -> None:
         v = np.array(vertices, dtype=np.float64)
         if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < 3 or not np.all(np.isfinite(v)):

@@ -43,6 +43,7 @@ from collections.abc import Callable, Iterable, Sequence
 import msgspec
 import numpy as np
 from cofuse.shared.clock import MAX_BEHIND_NS, READING_MAX_AHEAD_NS
+from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.messages import (
     AttitudeSample,
     Estimate,
@@ -90,9 +91,11 @@ class FormationFusion:
         self.assembler = EpochAssembler(formation.name, self.nodes, self.rn_names, attitude,
                                         parts.grouping)
         path_loss, bias = model_for_formation(models.first, self.rn_names, self.nodes)
-        self.tracker = FormationTracker(parts.filter, [rn.position for rn in site.reference_nodes],
-                                        formation.body_offsets, path_loss, bias,
-                                        formation=formation.name, start=parts.start)
+        self.tracker = FormationTracker(parts.filter, site.rn_positions, formation.body_offsets,
+                                        path_loss, bias,
+                                        height_delta=site.height_delta(formation.name),
+                                        formation=formation.name, start=parts.start,
+                                        outline=FloorOutline.of(site.outline_vertices))
         self._idle_deadline: float | None = None
         self._last_batch = 0.0
         self._reported = dict.fromkeys(formation_counts(self.assembler, self.tracker), 0)

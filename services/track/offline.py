@@ -14,7 +14,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
 from cofuse.shared import pathloss
 from cofuse.shared.ekf import RssMeasurementModel
 from cofuse.shared.geometry import FloorOutline
@@ -87,15 +86,8 @@ def link_path_loss(link: LinkModel) -> pathloss.LogDistance:
     return pathloss.LogDistance(A=link.A, n=link.n, sigma=link.sigma, d0=link.d0)
 
 
-def height_delta(recording: Recording, formation: str) -> np.ndarray | None:
-    site = recording.site
-    nodes = site.node_heights(formation)
-    return None if nodes is None else nodes[:, None] - site.rn_heights[None, :]
-
-
 def floor_outline(recording: Recording) -> FloorOutline | None:
-    vertices = recording.site.outline_vertices
-    return None if vertices is None else FloorOutline(vertices)
+    return FloorOutline.of(recording.site.outline_vertices)
 
 
 def model_schedule(model: PathLossModelMsg | None,
@@ -135,7 +127,7 @@ def track_recording(recording: Recording, model: PathLossModelMsg | None,
         path_loss, bias = model_for_formation(models.first, site.rn_names, formation.nodes)
         run.tracker = FormationTracker(parts.filter, site.rn_positions,
                                        site.body_offsets(formation.name), path_loss, bias,
-                                       height_delta=height_delta(recording, formation.name),
+                                       height_delta=site.height_delta(formation.name),
                                        formation=formation.name, outline=outline,
                                        start=parts.start)
         run.assembler = EpochAssembler(formation.name, formation.nodes, site.rn_names, buffer,

@@ -86,3 +86,28 @@ def test_several_readings_of_a_link_per_round_are_combined_not_dropped(runs):
         assert all(e.beacon_seq is not None for e in offline.formations["walker"].epochs)
     assert mean_error(runs, "sequence") <= 1.05 * mean_error(runs, "async")
 
+
+
+def test_the_live_fuser_groups_single_readings_as_cofuse_track_does(runs):
+    """Each reading published on its own, as a bridge from independent scanners does, in bursts
+    as the fuser drains its inbox: the fuser (the recording's site, outline included, as its site
+    file) gives back exactly the estimates of `cofuse track`."""
+    from cofuse.services.fuse.fusion import Fuser
+    from cofuse.services.replay import stream as replay
+    from cofuse.shared.messages import encode
+    from cofuse.shared.service import Counters
+
+    _, tracks = runs[SEEDS[0]]
+    recording, offline, _ = tracks["async"]
+    stream = replay.build_stream(recording, recording.site.site, "bridge")
+    payloads = [encode(e.message) for e in stream.events if e.kind == replay.RSS]
+    site = recording.site
+    assert site.outline is not None
+    fuser = Fuser(site, site.formations, TrackingSettings(), stream.initial_model, Counters())
+    live = []
+    for start in range(0, len(payloads), 37):
+        live += fuser.take([("rss", p) for p in payloads[start:start + 37]], now=0.0)
+    live += fuser.flush()
+    tracked = [(e.t_ns, e.position.tolist())
+               for e in offline.formations["walker"].estimates if e is not None]
+    assert [(e.t_ns, e.position) for e in live] == tracked and len(tracked) > 100
