@@ -72,6 +72,10 @@ from cofuse.shared.tracking.settings import (
 log = logging.getLogger("cofuse.fuse")
 
 SERVICE = "fuse"
+MAX_PAYLOAD_BYTES = 64 * 1024
+"""A coordinator round of 2 nodes heard by 1 000 RNs is about 20 KiB; a larger payload is dropped
+before it is copied or decoded (counted as `oversized`), so the inbox holds at most
+INBOX_CAPACITY × 64 KiB (640 MB) however large what arrives, and in practice 10 000 × < 1 KiB."""
 INBOX_CAPACITY = 10_000  # 10 s of 10 Hz beacons from 50 two-node formations
 POLL_S = 0.02  # the longest the loop sleeps: bounds the idle-flush and shutdown latency
 DRAIN_MAX = 1000
@@ -86,7 +90,7 @@ COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "att
             "dropped_late", "late_readings", "future_timestamp", "diverged", "malformed",
             "no_model_yet", "rounds_before_model", "models_late", "formations_owned", "resumed",
             "handed_over", "inbox_depth", "inbox_oldest_ms", "latency_p50_ms", "latency_p99_ms",
-            "estimates_per_s", "ahead_of_clock", "behind_clock")
+            "estimates_per_s", "ahead_of_clock", "behind_clock", "oversized")
 
 # Inbox item kinds.
 RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
@@ -213,8 +217,12 @@ def main(config: FuseConfig) -> int:
         inbox: queue.Queue = queue.Queue(maxsize=INBOX_CAPACITY)
 
         def enqueue(kind: str):
-            return lambda sample: offer(inbox, (kind, sample.payload.to_bytes(), time.monotonic()),
-                                        counters)
+            def receive(sample: zenoh.Sample) -> None:
+                if len(sample.payload) > MAX_PAYLOAD_BYTES:
+                    counters.drop("oversized", f"a {kind} payload over {MAX_PAYLOAD_BYTES} bytes")
+                else:
+                    offer(inbox, (kind, sample.payload.to_bytes(), time.monotonic()), counters)
+            return receive
 
         # Ownership: the formations that rendezvous hashing over the ready fusers gives this
         # one (services/fuse/shards.py), followed as fusers come and go.
