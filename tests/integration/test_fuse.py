@@ -60,7 +60,9 @@ class SimulatedFeed:
         simulation = simulate(scenario, truth=PAPER_LOG, period=PERIOD_S, runs=1,
                               rng=np.random.default_rng(seed), nodes=len(FORMATION.nodes),
                               duration=seconds)
-        return cls(simulation, now_ns())
+        # Stamped as if recorded just now: a feed sent faster than real time must not run ahead
+        # of the fuser's clock, which drops what is stamped more than 2 s ahead of it.
+        return cls(simulation, now_ns() - round(seconds * 1e9))
 
     @property
     def rounds(self) -> int:
