@@ -39,85 +39,25 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from types import FrameType
-from typing import Literal, TypeVar
+from typing import TypeVar
 
-import msgspec
 import zenoh
 
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, report_config_error
 from cofuse.shared.messages import Health, encode
+from cofuse.shared.zenoh_config import (  # noqa: F401 (services import these from here)
+    Mode,
+    ZenohSettings,
+    add_zenoh_arguments,
+    zenoh_settings,
+)
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
-# One attempt to reach the router; failed attempts are repeated until the service is stopped, so
-# a service started before the router waits instead of dying, yet still reacts to SIGTERM.
-CONNECT_ATTEMPT_MS = 500
-# Reconnect quickly after a router restart (NOTES: data flows again after about 0.3 s instead of
-# about 4 s with Zenoh's default backoff).
-CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 DEFAULT_HEALTH_PERIOD = 2.0
 
-Mode = Literal["client", "peer", "router"]
 T = TypeVar("T")
-
-
-class ZenohSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """How a service joins the Zenoh network. Empty `connect`/`listen` mean the defaults: a client
-    connects to DEFAULT_ROUTER, a router listens on it. `config_file` is a Zenoh json5 config
-    used as the base; explicit options override it."""
-
-    mode: Mode | None = None
-    connect: tuple[str, ...] = ()
-    listen: tuple[str, ...] = ()
-    config_file: str | None = None
-
-    def to_config(self) -> zenoh.Config:
-        if self.config_file is not None:
-            config = zenoh.Config.from_file(self.config_file)
-            mode = self.mode
-        else:
-            config = zenoh.Config()
-            config.insert_json5("scouting/multicast/enabled", "false")
-            mode = self.mode or "client"
-        if mode is not None:
-            config.insert_json5("mode", json.dumps(mode))
-        connect, listen = list(self.connect), list(self.listen)
-        if self.config_file is None:
-            if not connect and mode == "client":
-                connect = [DEFAULT_ROUTER]
-            if not listen and mode == "router":
-                listen = [DEFAULT_ROUTER]
-        if connect:
-            config.insert_json5("connect/endpoints", json.dumps(connect))
-        if listen:
-            config.insert_json5("listen/endpoints", json.dumps(listen))
-        config.insert_json5("connect/timeout_ms", str(CONNECT_ATTEMPT_MS))
-        config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
-        return config
-
-
-def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_mode: Mode | None = None) -> None:
-    """`--connect`, `--listen`, `--mode`, `--config`: how this process joins the Zenoh network.
-    `default_mode` None means client unless the --config file says otherwise."""
-    group = parser.add_argument_group("Zenoh network")
-    group.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
-                       help=f"Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
-                            f"a client with none connects to {DEFAULT_ROUTER})")
-    group.add_argument("--listen", metavar="ENDPOINT", action="append", default=[],
-                       help="Zenoh endpoint to listen on (repeatable; a router with none listens "
-                            f"on {DEFAULT_ROUTER})")
-    group.add_argument("--mode", choices=["client", "peer", "router"], default=default_mode,
-                       help=f"Zenoh session mode (default: {default_mode or 'client, or the mode of --config'})")
-    group.add_argument("--config", metavar="FILE", default=None,
-                       help="Zenoh json5 configuration file used as the base (TLS, access "
-                            "control, ...); the options above override it")
-
-
-def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
-    return ZenohSettings(mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen),
-                         config_file=args.config)
 
 
 def instance_name(value: str) -> str:

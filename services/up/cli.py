@@ -13,6 +13,11 @@ Starts, on 127.0.0.1 only:
   cofuse record                      with --record REC: the whole run, live estimates included,
                                      into the recording folder REC (for `cofuse replay`/`track`)
 
+With --secure the run is locked down as a deployment would be (docs/security.md): `cofuse certs`
+writes a CA, the router's certificate, a login per role and the Zenoh configs into RUN_DIR/secure;
+the router listens on TLS only with user/password logins and an access-control list limited to
+the run's site, and every service (and the status view) joins with its role's config.
+
 With --formations K, K formations walk the scenario's path, each its own k/K of a back-and-forth
 cycle ahead, so they are spread through the space. The site file of the run is generated from the
 scenario (its reference nodes; K formations of its body offsets) unless --site-config names one
@@ -31,6 +36,7 @@ examples:
   cofuse up --scenario paper-2d --formations 2 --duration 30 --rerun-save out/demo.rrd
   cofuse up --scenario paper-3d --duration 60 --summary-json out/summary.json
   cofuse up --scenario paper-2d --formations 2 --duration 30 --record runs/demo --no-viewer
+  cofuse up --scenario paper-2d --formations 2 --duration 30 --secure --no-viewer
 """
 
 from __future__ import annotations
@@ -51,6 +57,7 @@ from pathlib import Path
 import msgspec
 import zenoh
 
+from cofuse.services.certs.generate import CertsConfig, SecureFiles, generate
 from cofuse.services.up.monitor import Monitor, status_line, status_lines
 from cofuse.services.up.plan import STAGE_ROUTER, RunOptions, generated_site, plan_processes, write_site
 from cofuse.services.up.supervisor import Child, Supervisor
@@ -88,6 +95,7 @@ class UpConfig(msgspec.Struct, frozen=True):
     record: Path | None = None
     run_dir: Path | None = None
     router_port: int = 0
+    secure: bool = False
     seed: int = 0
     imu_rate_hz: float = 20.0
     start_timeout_s: float = 60.0
@@ -128,7 +136,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "process's log go (default: a temporary directory, removed after a "
                              "clean run and kept after a failed one)")
     parser.add_argument("--router-port", type=int, default=0, metavar="PORT",
-                        help="TCP port of the router on 127.0.0.1 (default: a free one)")
+                        help="port of the router on 127.0.0.1, TCP (TLS with --secure) "
+                             "(default: a free one)")
+    parser.add_argument("--secure", action="store_true",
+                        help="lock the run down: TLS only, a login per role and an access-control "
+                             "list (the files of `cofuse certs` in RUN_DIR/secure)")
     parser.add_argument("--seed", type=int, default=0,
                         help="random seed of the simulators (default: %(default)s)")
     parser.add_argument("--imu-rate", type=float, default=20.0, metavar="HZ",
@@ -177,7 +189,7 @@ def build_config(args: argparse.Namespace) -> UpConfig:
                     duration_s=args.duration, viz_args=viz_args,
                     site_config=args.site_config, summary_json=args.summary_json,
                     record=record, run_dir=args.run_dir, router_port=args.router_port,
-                    seed=args.seed,
+                    secure=args.secure, seed=args.seed,
                     imu_rate_hz=args.imu_rate, start_timeout_s=args.start_timeout,
                     stop_timeout_s=args.stop_timeout, status_period_s=args.status_period)
 
@@ -274,10 +286,15 @@ def main(config: UpConfig) -> int:
             shutil.rmtree(run_dir, ignore_errors=True)
         return report_config_error("cofuse up", error)
     port = config.router_port or _free_port()
+    secure = None
+    if config.secure:  # this run's own credentials, for its router's port and its site only
+        endpoint = f"tls/{LOCALHOST}:{port}"
+        secure = generate(CertsConfig(out=run_dir / "secure", connect=endpoint, listen=endpoint,
+                                      site=site.site, force=True))
     options = RunOptions(scenario=config.scenario, formations=config.formations, run_dir=run_dir,
                          site_file=site_file, router_port=port, epoch_s=time.time(),
                          seed=config.seed, imu_rate_hz=config.imu_rate_hz,
-                         viz_args=config.viz_args, record=config.record)
+                         viz_args=config.viz_args, record=config.record, secure=secure)
     specs = plan_processes(site, options)
     formations = [f.name for f in site.formations[: config.formations]]
     monitor = Monitor(formations, [spec.name for spec in specs])
@@ -286,7 +303,7 @@ def main(config: UpConfig) -> int:
     if config.viz_args is None:
         print("cofuse up: no Rerun viewer (--no-viewer, or no display); --rerun-save FILE "
               "records the run", file=sys.stderr)
-    failure = _run(config, site, specs, supervisor, monitor, shutdown, port)
+    failure = _run(config, site, specs, supervisor, monitor, shutdown, port, secure)
     unclean = [c for c in supervisor.children if c.exit_code != 0]
     if failure is None and unclean:
         failure = "did not stop cleanly: " + ", ".join(f"{c.name} (exit code {c.exit_code})"
@@ -298,6 +315,7 @@ def main(config: UpConfig) -> int:
                               else round(c.stop_seconds, 3)} for c in supervisor.children},
         "viz": None if config.viz_args is None else list(config.viz_args),
         "record": None if config.record is None else str(config.record),
+        "secure": None if secure is None else str(secure.out),
         "failure": failure, "run_dir": str(run_dir),
     }
     _print_summary(summary)
@@ -313,7 +331,7 @@ def main(config: UpConfig) -> int:
 
 
 def _run(config: UpConfig, site: SiteConfig, specs, supervisor: Supervisor, monitor: Monitor,
-         shutdown: Shutdown, port: int) -> str | None:
+         shutdown: Shutdown, port: int, secure: SecureFiles | None) -> str | None:
     """Start, watch and stop every process; the failure, or None if the run went well."""
     try:
         router = supervisor.start(specs[0])
@@ -337,7 +355,8 @@ def _run(config: UpConfig, site: SiteConfig, specs, supervisor: Supervisor, moni
                         f"{spec.name} cannot start: no {', '.join(map(str, spec.needs))}")
                 time.sleep(POLL_S)
             supervisor.start(spec)
-        zenoh_settings = ZenohSettings(mode="client", connect=(f"tcp/{LOCALHOST}:{port}",))
+        zenoh_settings = (ZenohSettings(connect=(f"tcp/{LOCALHOST}:{port}",)) if secure is None
+                          else ZenohSettings(config_file=str(secure.role_config("monitor"))))
         session = open_session(zenoh_settings, shutdown.event)
         if session is None:
             return None

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import msgspec
 
+from cofuse.services.certs.generate import SecureFiles
+from cofuse.services.certs.roles import ROLES
 from cofuse.shared.config import Formation, Gateway, MobileNode, ReferenceNode, SiteConfig
 from cofuse.shared.scenarios import Scenario
 
@@ -22,6 +24,8 @@ GATEWAY = "gw0"
 RN_ADDRESS_BASE = 0x0100
 MN_ADDRESS_BASE = 0x1000  # formation k's node i: 0x1000 + 16·k + i, room for 3000 formations
 MAX_NODES_PER_FORMATION = 15
+ROLE_OF_SERVICE = {service: role.name for role in ROLES for service in role.services}
+"""The role (services/certs/roles.py) each service logs in with under `cofuse up --secure`."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,9 @@ class RunOptions:
     """The sink arguments of `cofuse viz` (e.g. ("--save", "out.rrd")); None: no viewer."""
     record: Path | None = None
     """Where `cofuse record` writes the run (the recording folder); None: no recorder."""
+    secure: SecureFiles | None = None
+    """The files of `cofuse certs` for a locked-down run: the router takes its config, every
+    service its role's; None: plain TCP on 127.0.0.1."""
 
 
 def generated_site(scenario: Scenario, formations: int) -> SiteConfig:
@@ -119,7 +126,12 @@ def plan_processes(site: SiteConfig, options: RunOptions) -> list[ProcessSpec]:
     endpoint = f"tcp/127.0.0.1:{options.router_port}"
     common = ("--site-config", str(options.site_file), "--health-period",
               f"{options.health_period_s:g}")
-    client = (*common, "--connect", endpoint)
+    secure = options.secure
+
+    def client(service: str) -> tuple[str, ...]:
+        if secure is None:
+            return (*common, "--connect", endpoint)
+        return (*common, "--config", str(secure.role_config(ROLE_OF_SERVICE[service])))
     gateway = site.gateways[0].name
     formations = site.formations[: options.formations]
     nodes = [node for formation in formations for node in formation.nodes]
@@ -130,30 +142,35 @@ def plan_processes(site: SiteConfig, options: RunOptions) -> list[ProcessSpec]:
     def imu_link(node: str) -> Path:
         return options.run_dir / f"tty-imu-{node}"
 
-    specs = [ProcessSpec("router/main", ("router", "--listen", endpoint, *common), STAGE_ROUTER)]
+    router = ("--listen", endpoint) if secure is None else ("--config", str(secure.router_config))
+    specs = [ProcessSpec("router/main", ("router", *router, *common), STAGE_ROUTER)]
     if options.viz_args is not None:
-        specs.append(ProcessSpec("viz/main", ("viz", *options.viz_args, *client), STAGE_VIEWER))
+        specs.append(ProcessSpec("viz/main", ("viz", *options.viz_args, *client("viz")),
+                                 STAGE_VIEWER))
     specs += [
         ProcessSpec("calibrate/main", ("calibrate", "--state", str(options.run_dir / "calibration.json"),
-                                  *client), STAGE_PROCESSING),
+                                  *client("calibrate")), STAGE_PROCESSING),
         ProcessSpec("fuse/main", ("fuse", *[a for f in formations for a in ("--formation", f.name)],
-                             *client), STAGE_PROCESSING),
+                             *client("fuse")), STAGE_PROCESSING),
     ]
     if options.record is not None:
-        specs.append(ProcessSpec("record/main", ("record", "--out", str(options.record), *client),
-                                 STAGE_VIEWER))
+        specs.append(ProcessSpec("record/main", ("record", "--out", str(options.record),
+                                                 *client("record")), STAGE_VIEWER))
     specs.append(ProcessSpec(f"sim-coordinator/{gateway}",
                              ("sim-coordinator", *walk, "--gateway", gateway,
-                              "--port", f"pty:{coordinator_link}", *client), STAGE_SIMULATORS))
+                              "--port", f"pty:{coordinator_link}", *client("sim-coordinator")),
+                             STAGE_SIMULATORS))
     specs += [ProcessSpec(f"sim-imu/{node}",
                           ("sim-imu", "--node", node, *walk, "--rate", f"{options.imu_rate_hz:g}",
-                           "--port", f"pty:{imu_link(node)}", *client), STAGE_SIMULATORS)
+                           "--port", f"pty:{imu_link(node)}", *client("sim-imu")),
+                          STAGE_SIMULATORS)
               for node in nodes]
     specs.append(ProcessSpec(f"ingest/{gateway}",
                              ("ingest", "--gateway", gateway, "--port", str(coordinator_link),
-                              *client), STAGE_READERS, needs=(coordinator_link,)))
+                              *client("ingest")), STAGE_READERS, needs=(coordinator_link,)))
     specs += [ProcessSpec(f"attitude/{node}",
                           ("attitude", "--node", node, "--port", str(imu_link(node)),
-                           "--format", "wt901", *client), STAGE_READERS, needs=(imu_link(node),))
+                           "--format", "wt901", *client("attitude")), STAGE_READERS,
+                          needs=(imu_link(node),))
               for node in nodes]
     return specs
