@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import json5
 import pytest
 
 from .conftest import COFUSE, REPO, poll
@@ -98,12 +99,8 @@ def up(tmp_path):
         process.kill()
 
 
-@pytest.mark.parametrize("scenario, max_error", [("paper-2d", 0.5), ("paper-3d", 1.0)])
-def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scenario, max_error):
-    recording = tmp_path / "out.rrd"
-    duration = DURATION_S[scenario]
-    run = up("--scenario", scenario, "--formations", "2", "--duration", str(duration),
-             "--rerun-save", str(recording))
+def tracked_both_formations(run: Up, duration: float, max_error: float) -> dict:
+    """The summary of a finished two-formation run, checked against the acceptance figures."""
     code = run.wait(duration + 120)
     assert code == 0, run.output()
     summary = json.loads(run.summary.read_text())
@@ -115,6 +112,16 @@ def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scena
         assert figures["mean_error_m"] <= max_error, (name, figures)
     assert all(service["exit_code"] == 0 for service in summary["services"].values()), summary
     assert "summary:" in run.output() and "cart2" in run.output()
+    return summary
+
+
+@pytest.mark.parametrize("scenario, max_error", [("paper-2d", 0.5), ("paper-3d", 1.0)])
+def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scenario, max_error):
+    recording = tmp_path / "out.rrd"
+    duration = DURATION_S[scenario]
+    run = up("--scenario", scenario, "--formations", "2", "--duration", str(duration),
+             "--rerun-save", str(recording))
+    summary = tracked_both_formations(run, duration, max_error)
 
     verify = subprocess.run([RERUN, "rrd", "verify", str(recording)], capture_output=True,
                             text=True, timeout=60)
@@ -129,6 +136,31 @@ def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scena
         assert len(entities[f"/error/{formation}"]["times"]) >= 5 * duration
     shape = "Ellipsoids3D:half_sizes" if scenario == "paper-3d" else "LineStrips2D:strips"
     assert shape in entities["/world/cart1/covariance"]["columns"]
+
+
+def test_up_secure_runs_the_whole_demo_locked_down_and_still_tracks(up, tmp_path):
+    """Issue 9: every process joins a TLS-only router with its role's login and rights (the
+    recorder and the viewer included), and both formations are tracked as well as without."""
+    duration = 20
+    recording, rec = tmp_path / "out.rrd", tmp_path / "rec"
+    run = up("--secure", "--scenario", "paper-2d", "--formations", "2", "--duration",
+             str(duration), "--rerun-save", str(recording), "--record", str(rec))
+    summary = tracked_both_formations(run, duration, 0.5)
+    secure = Path(summary["secure"])
+    router = json5.loads((secure / "zenoh" / "router.json5").read_text())
+    assert router["transport"]["link"]["protocols"] == ["tls"]
+    assert router["access_control"]["default_permission"] == "deny"
+    logs = tmp_path / "run" / "logs"
+    assert "routing on [\"tls/127.0.0.1:" in (logs / "router-main.log").read_text()
+    entities = rrd_entities(recording)  # the viewer's role read estimates and truth
+    for formation in ("cart1", "cart2"):
+        estimates = summary["formations"][formation]["estimates"]
+        assert entities[f"/world/{formation}/estimate"]["rows"] >= estimates - 2
+        assert entities[f"/world/{formation}/truth"]["rows"] >= 10 * duration
+    # The recorder's role read every stream (a CSV has a header line, the model log none).
+    for name in ("rss.csv", "attitude.csv", "truth.csv", "estimates.csv"):
+        assert len((rec / name).read_text().splitlines()) > 1, name
+    assert (rec / "model-updates.jsonl").read_text().strip()
 
 
 def test_up_names_the_service_that_died_and_stops_the_others(up):

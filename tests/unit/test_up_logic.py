@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cofuse.services.certs.generate import SecureFiles
 from cofuse.services.cli import COMMANDS
 from cofuse.services.up.cli import build_config
 from cofuse.services.up.cli import add_arguments as up_arguments
@@ -75,6 +76,23 @@ def test_every_planned_process_is_a_subcommand_whose_parser_accepts_it(tmp_path)
     assert sorted(n for n in names if n.startswith("sim-imu/")) == [f"sim-imu/{n}" for n in nodes]
     assert sorted(n for n in names if n.startswith("attitude/")) == [f"attitude/{n}" for n in nodes]
     assert "viz/main" in names
+
+
+def test_secure_gives_the_router_its_config_and_every_service_its_roles(tmp_path):
+    site = generated_site(load_scenario("paper-2d"), 2)
+    secure = SecureFiles(tmp_path / "secure")
+    plan = dataclasses.replace(options(tmp_path, 2), secure=secure, record=tmp_path / "rec")
+    roles = {}
+    for spec in plan_processes(site, plan):
+        args = parsed(spec.args)
+        assert args.connect == [] and args.listen == [], spec.name
+        roles[spec.name.split("/")[0]] = Path(args.config).stem
+    assert roles.pop("router") == "router"
+    assert roles == {"viz": "viz", "calibrate": "calibrate", "fuse": "fuser", "record": "record",
+                     "sim-coordinator": "sim", "sim-imu": "sim", "ingest": "gateway",
+                     "attitude": "attitude"}
+    assert {Path(parsed(s.args).config).parent for s in plan_processes(site, plan)} == {
+        secure.out / "zenoh"}
 
 
 def test_simulators_share_the_walk_and_readers_wait_for_their_pty(tmp_path):
