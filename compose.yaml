@@ -11,8 +11,8 @@
 # Inside the compose network every service reaches the router as tcp/zenoh:7447; the router is
 # published on the host's loopback only (127.0.0.1:7447), where `cofuse viz`, a fuser on the host
 # or examples/consumer.py can join it. For services on other PCs of the building (an ingest
-# beside each coordinator), publish the port on the LAN address instead ("7447:7447", behind the
-# router's TLS and access control, docs/wire.md) and give them --connect tcp/ROUTER:7447.
+# beside each coordinator), lock the router down first (TLS, a login per role, access control:
+# configs/secure/compose.secure.yaml and its README), then publish the port on the LAN.
 
 x-cofuse: &cofuse
   build: .

@@ -2,6 +2,8 @@
 
 Needs only a Zenoh client and a msgpack decoder, no cofuse:
     python examples/consumer.py --connect tcp/127.0.0.1:7447 --site demo-2d
+On a locked-down router (docs/security.md), with the consumer's login from `cofuse certs`:
+    python examples/consumer.py --config secrets/zenoh/consumer.json5 --site demo-2d
 """
 
 import argparse
@@ -16,13 +18,18 @@ import zenoh
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh router endpoint")
 parser.add_argument("--site", default="demo-2d", help="site name, as in the site file")
+parser.add_argument("--config", help="a Zenoh JSON5 configuration to use instead of --connect "
+                                       "(TLS, user and password), e.g. consumer.json5")
 parser.add_argument("--duration", type=float, help="stop after this many seconds")
 args = parser.parse_args()
 
-config = zenoh.Config()
-config.insert_json5("mode", '"client"')
-config.insert_json5("connect/endpoints", json.dumps([args.connect]))
-config.insert_json5("scouting/multicast/enabled", "false")
+if args.config is not None:
+    config = zenoh.Config.from_file(args.config)
+else:
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([args.connect]))
+    config.insert_json5("scouting/multicast/enabled", "false")
 with zenoh.open(config) as session:
     inbox: queue.Queue = queue.Queue()  # the callback only hands samples over; work is below
     session.declare_subscriber(f"cofuse/{args.site}/estimate/*", inbox.put)

@@ -18,8 +18,8 @@ examples:
   cofuse certs --out secrets/
   cofuse router --config secrets/zenoh/router.json5
   cofuse fuse --config secrets/zenoh/fuser.json5
-  cofuse certs --out /srv/cofuse/secure --listen 'tls/[::]:7447' \\
-      --connect tls/gateway-pc.local:7447 --installed-at /etc/cofuse/secure
+  cofuse certs --out secrets --listen 'tls/[::]:7447' --connect tls/zenoh:7447 \\
+      --host gateway-pc.local --installed-at /etc/cofuse-secure      (compose, configs/secure/)
 """
 
 from __future__ import annotations

@@ -3,25 +3,12 @@ configurations that say so.
 
 Every process logs in to the router with its role's user name and password (Zenoh's `usrpwd`);
 the router's access-control list, default deny, lets each role do exactly what the services of
-that role declare (shared/service.py, each service's cli.py), on keys under `cofuse/{site}/`:
-
-| role      | run by                    | publishes                            | subscribes to / queries                   |
-|-----------|---------------------------|--------------------------------------|-------------------------------------------|
-| gateway   | ingest                    | rss/**, calibration/samples/**       | —                                         |
-| attitude  | attitude                  | attitude/**                          | —                                         |
-| calibrate | calibrate                 | calibration/model (+ answers queries) | calibration/samples/**, rss/**           |
-| fuser     | fuse                      | estimate/**                          | rss/**, attitude/**, calibration/model (+ query) |
-| consumer  | any reader of positions   | —                                    | estimate/**, health/**                    |
-| viz       | viz                       | —                                    | estimate/**, truth/**, rss/**, calibration/model (+ query) |
-| record    | record                    | —                                    | rss, attitude, calibration samples and model (+ query), truth, estimate |
-| sim       | sim-coordinator, sim-imu  | truth/** (simulated ground truth)    | —                                         |
-| monitor   | cofuse up, a status view  | —                                    | estimate/**, truth/**, health/**, liveliness alive/** |
-
-Besides, a role that runs cofuse services declares each service's liveliness token
-`alive/{service}/*` and publishes its Health on `health/{service}/*`, and nothing else under
-those keys. The router itself needs no login. Zenoh's ACL silently refuses a subscription wider
-than what is allowed (a `**` subscriber gets nothing), so every service subscribes to exactly its
-keys.
+that role declare (shared/service.py, each service's cli.py) on keys under `cofuse/{site}/`, and
+nothing else: ROLES below, tabulated in docs/security.md. A role that runs cofuse services also
+declares each service's liveliness token `alive/{service}/*` and publishes its Health on
+`health/{service}/*`. The router itself needs no login. Zenoh's ACL silently refuses a
+subscription wider than what is allowed (a `**` subscriber gets nothing), so every service
+subscribes to exactly its keys.
 """
 
 from __future__ import annotations

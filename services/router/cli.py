@@ -1,13 +1,16 @@
 """Embedded Zenoh router: the meeting point of every cofuse service, in a Python process.
 
-Listens on tcp/127.0.0.1:7447 unless --listen says otherwise, with multicast scouting off (so
-it never announces itself beyond the endpoints given). For a deployment, the official
-`eclipse/zenoh` router image does the same job; this one needs nothing beyond the Python
-package. It declares its liveliness token cofuse/{site}/alive/router/{instance} and publishes
+Listens on tcp/127.0.0.1:7447 unless --listen or a --config file says otherwise, with multicast
+scouting off (so it never announces itself beyond the endpoints given); a --config file is merged
+over these defaults, and anything that widens them is logged. `cofuse certs` writes the config of
+a locked-down router: TLS only, a login per role, access control by role (docs/security.md).
+For a deployment, the official `eclipse/zenoh` router image does the same job; this one needs
+nothing beyond the Python package. It declares its liveliness token cofuse/{site}/alive/router/{instance} and publishes
 Health (open transports, i.e. connected sessions) for the site of --site-config.
 
-example:
+examples:
   cofuse router --listen tcp/127.0.0.1:7447 --site-config configs/site.toml
+  cofuse router --config secrets/zenoh/router.json5
 """
 
 from __future__ import annotations

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import subprocess
+import sys
 import threading
 from collections import defaultdict
 from pathlib import Path
@@ -20,9 +22,10 @@ import zenoh
 from cofuse.services.certs.generate import SecureFiles
 from cofuse.shared import keys
 from cofuse.shared.config import load_site_config
+from cofuse.shared.messages import Estimate, encode
 from cofuse.shared.zenoh_config import ZenohSettings
 
-from .conftest import SITE_FILE, accepts, free_port, poll, wait_alive
+from .conftest import REPO, SITE_FILE, accepts, free_port, poll, wait_alive
 
 pytestmark = pytest.mark.integration
 
@@ -184,6 +187,28 @@ def test_a_role_declares_only_its_own_services_liveliness(secure):
     alive = {str(reply.ok.key_expr) for reply in
              monitor.liveliness().get(keys.alive(SITE), timeout=2.0) if reply.ok is not None}
     assert alive == {keys.alive(SITE, "router", "main"), keys.alive(SITE, "fuse", "main")}
+
+
+def test_the_consumer_example_reads_estimates_with_the_consumer_login(secure, tmp_path):
+    fuser = secure.open("fuser")
+    estimate = encode(Estimate(t_ns=1, formation="cart1", position=[1.0, 2.0],
+                               velocity=[0.0, 0.0], covariance=[0.0] * 16, covariance_dim=4,
+                               node=["mn1a"], node_position=[[1.0, 2.0]], readings_used=3,
+                               readings_rejected=0))
+    output = tmp_path / "consumer.out"
+    with open(output, "wb") as out:
+        consumer = subprocess.Popen(
+            [sys.executable, REPO / "examples" / "consumer.py", "--config",
+             secure.files.role_config("consumer"), "--site", SITE, "--duration", "60"],
+            stdout=out, stderr=subprocess.STDOUT)
+    try:
+        def printed() -> bool:
+            fuser.put(keys.estimate(SITE, "cart1"), estimate)
+            return output.read_text().count("cart1 host=(1.00, 2.00)") >= 3
+        assert poll(printed, DEADLINE_S, interval=0.05), output.read_text()
+    finally:
+        consumer.kill()
+        consumer.wait(10)
 
 
 def sockets(pid: int) -> tuple[set[tuple[str, int]], int]:

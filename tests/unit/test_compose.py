@@ -1,7 +1,8 @@
 """compose.yaml and the Dockerfile, checked statically (Docker is not available here): the YAML
 parses, every service runs a real `cofuse` subcommand whose own parser accepts its arguments and
 whose site file (through the mounted configs/) names its gateway or node, every image is pinned,
-serial devices are passed through to the services that read them."""
+serial devices are passed through to the services that read them; and configs/secure/'s override
+gives every service its role's --config and nothing else."""
 
 from __future__ import annotations
 
@@ -10,10 +11,15 @@ import importlib
 import re
 from pathlib import Path
 
+import json5
 import pytest
 import yaml
+from cryptography import x509
 
+from cofuse.services.certs import cli as certs
+from cofuse.services.certs.generate import generate
 from cofuse.services.cli import COMMANDS
+from cofuse.services.up.plan import ROLE_OF_SERVICE
 from cofuse.shared.config import load_site_config
 
 REPO = Path(__file__).resolve().parents[2]
@@ -105,3 +111,44 @@ def test_serial_readers_get_their_device_passed_through(name):
 def test_the_parser_check_is_not_vacuous():
     with pytest.raises(ParserExit):
         parse(["fuse", "--no-such-option"])
+
+
+SECURE = yaml.safe_load((REPO / "configs" / "secure" / "compose.secure.yaml").read_text())
+SECURE_DIR = "/etc/cofuse-secure"
+
+
+def test_the_secure_override_locks_down_every_service():
+    assert set(SECURE["services"]) == set(SERVICES)
+    for name, service in SECURE["services"].items():
+        assert "./secrets:/etc/cofuse-secure:ro" in service["volumes"], name
+    assert SECURE["services"]["zenoh"]["command"] == ["-c", f"{SECURE_DIR}/zenoh/router.json5"]
+
+
+@pytest.mark.parametrize("name", sorted(COFUSE_SERVICES))
+def test_the_secure_override_gives_each_service_its_roles_config_and_nothing_else(name):
+    command = SECURE["services"][name]["command"]
+    args = parse(command)
+    assert args.connect == [] and args.listen == [], name
+    assert args.config == f"{SECURE_DIR}/zenoh/{ROLE_OF_SERVICE[command[0]]}.json5"
+    base = COFUSE_SERVICES[name]["command"]
+    connect = base.index("--connect")
+    config = command.index("--config")
+    assert base[:connect] + base[connect + 2:] == command[:config] + command[config + 2:], \
+        f"{name}: the secure command differs from compose.yaml's beyond --connect/--config"
+
+
+def test_the_documented_certs_command_fits_the_override(tmp_path):
+    parser = argparse.ArgumentParser()
+    certs.add_arguments(parser)
+    comment = (REPO / "configs" / "secure" / "compose.secure.yaml").read_text()
+    assert "--listen 'tls/[::]:7447' --connect tls/zenoh:7447" in comment
+    assert f"--installed-at {SECURE_DIR}" in comment
+    files = generate(certs.build_config(parser.parse_args([
+        "--out", str(tmp_path), "--listen", "tls/[::]:7447", "--connect", "tls/zenoh:7447",
+        "--installed-at", SECURE_DIR])))
+    fuser = json5.loads(files.role_config("fuser").read_text())
+    assert fuser["connect"]["endpoints"] == ["tls/zenoh:7447"]
+    assert fuser["transport"]["link"]["tls"]["root_ca_certificate"] == f"{SECURE_DIR}/ca.pem"
+    router = x509.load_pem_x509_certificate((tmp_path / "router.pem").read_bytes())
+    names = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "zenoh" in names.get_values_for_type(x509.DNSName)
