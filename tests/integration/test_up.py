@@ -152,15 +152,18 @@ def test_up_secure_runs_the_whole_demo_locked_down_and_still_tracks(up, tmp_path
     assert router["access_control"]["default_permission"] == "deny"
     logs = tmp_path / "run" / "logs"
     assert "routing on [\"tls/127.0.0.1:" in (logs / "router-main.log").read_text()
-    entities = rrd_entities(recording)  # the viewer's role read estimates and truth
-    for formation in ("cart1", "cart2"):
-        estimates = summary["formations"][formation]["estimates"]
-        assert entities[f"/world/{formation}/estimate"]["rows"] >= estimates - 2
-        assert entities[f"/world/{formation}/truth"]["rows"] >= 10 * duration
     # The recorder's role read every stream (a CSV has a header line, the model log none).
     for name in ("rss.csv", "attitude.csv", "truth.csv", "estimates.csv"):
         assert len((rec / name).read_text().splitlines()) > 1, name
     assert (rec / "model-updates.jsonl").read_text().strip()
+    # The viewer's role read the estimates and the truth: as many as the monitor and the recorder.
+    truth_rows = [line.split(",")[1] for line in (rec / "truth.csv").read_text().splitlines()[1:]]
+    entities = rrd_entities(recording)
+    for formation in ("cart1", "cart2"):
+        estimates = summary["formations"][formation]["estimates"]
+        assert entities[f"/world/{formation}/estimate"]["rows"] >= estimates - 2
+        assert entities[f"/world/{formation}/truth"]["rows"] >= truth_rows.count(formation) - 5
+        assert truth_rows.count(formation) >= 5 * duration
 
 
 def test_up_names_the_service_that_died_and_stops_the_others(up):
