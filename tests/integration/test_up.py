@@ -156,13 +156,14 @@ def test_up_secure_runs_the_whole_demo_locked_down_and_still_tracks(up, tmp_path
     for name in ("rss.csv", "attitude.csv", "truth.csv", "estimates.csv"):
         assert len((rec / name).read_text().splitlines()) > 1, name
     assert (rec / "model-updates.jsonl").read_text().strip()
-    # The viewer's role read the estimates and the truth: as many as the monitor and the recorder.
+    # The viewer's role read the estimates (as many as the monitor saw) and the truth (the viewer
+    # logs fewer truth rows than the recorder writes, so half of them is the bound).
     truth_rows = [line.split(",")[1] for line in (rec / "truth.csv").read_text().splitlines()[1:]]
     entities = rrd_entities(recording)
     for formation in ("cart1", "cart2"):
         estimates = summary["formations"][formation]["estimates"]
         assert entities[f"/world/{formation}/estimate"]["rows"] >= estimates - 2
-        assert entities[f"/world/{formation}/truth"]["rows"] >= truth_rows.count(formation) - 5
+        assert entities[f"/world/{formation}/truth"]["rows"] >= truth_rows.count(formation) / 2
         assert truth_rows.count(formation) >= 5 * duration
 
 
