@@ -36,6 +36,8 @@ class Role:
     """cofuse services run with this role: their liveliness token and Health key."""
     watch_liveliness: tuple[str, ...] = ()
     """Liveliness keys it may subscribe to and query."""
+    tokens: tuple[str, ...] = ()
+    """Liveliness tokens it may declare besides its services' `alive/` ones."""
 
 
 MODEL = "calibration/model"
@@ -47,9 +49,11 @@ ROLES: tuple[Role, ...] = (
     Role("calibrate", "the calibration service: the path-loss model",
          publish=(MODEL,), serve=(MODEL,), subscribe=("calibration/samples/**", "rss/**"),
          services=("calibrate",)),
-    Role("fuser", "the fuser: readings, attitude and the model in, estimates out",
-         publish=("estimate/**",), subscribe=("rss/**", "attitude/**", MODEL), query=(MODEL,),
-         services=("fuse",)),
+    Role("fuser", "the fuser: readings, attitude and the model in, estimates out; the last "
+         "estimates (to continue a formation taken over) and the other fusers' shard tokens",
+         publish=("estimate/**",), subscribe=("rss/**", "attitude/**", MODEL),
+         query=(MODEL, "estimate/*"), services=("fuse",), watch_liveliness=("shard/fuse/*",),
+         tokens=("shard/fuse/*",)),
     Role("consumer", "a reader of the positions and the services' health",
          subscribe=("estimate/**", "health/**")),
     Role("viz", "the Rerun logger",
@@ -95,7 +99,7 @@ def role_rights(role: Role) -> dict[str, tuple[str, ...]]:
         "subscribe": role.subscribe,
         "query": role.query,
         "serve": role.serve,
-        "token": tuple(f"alive/{service}/*" for service in role.services),
+        "token": tuple(f"alive/{service}/*" for service in role.services) + role.tokens,
         "watch_liveliness": role.watch_liveliness,
     }
 
