@@ -32,6 +32,9 @@ class MessageError(ValueError):
 
 
 def _finite(name: str, values: Iterable[float]) -> None:
+    # The common case in one C-level pass: a fuser validates tens of thousands of these a second.
+    if all(map(math.isfinite, values)):
+        return
     for i, v in enumerate(values):
         if not math.isfinite(v):
             raise MessageError(f"`{name}[{i}]` is {v}, not a finite number")

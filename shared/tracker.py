@@ -301,19 +301,18 @@ class EpochAssembler:
 
     def _readings(self, batch: BeaconBatch) -> tuple[NDArray[np.int64], Array, NDArray[np.int64]]:
         """The batch's readings of known RNs within the physical range: (RN index, dBm, t_ns)."""
-        keep_rn, keep_rss, keep_t = [], [], []
-        for rn, rss, t in zip(batch.rn, batch.rss_dbm, batch.reading_times()):
-            j = self._rn_index.get(rn)
-            if j is None:
-                self.counters.unknown_rn += 1
-            elif not np.isfinite(rss) or not -120.0 <= rss < 0.0:
-                self.counters.bad_reading += 1
-            else:
-                keep_rn.append(j)
-                keep_rss.append(rss)
-                keep_t.append(t)
-        return (np.array(keep_rn, dtype=np.int64), np.array(keep_rss, dtype=np.float64),
-                np.array(keep_t, dtype=np.int64))
+        index = self._rn_index
+        rn = np.fromiter((index.get(name, -1) for name in batch.rn), dtype=np.int64,
+                         count=len(batch.rn))
+        rss = np.asarray(batch.rss_dbm, dtype=np.float64)
+        t_ns = np.asarray(batch.reading_times(), dtype=np.int64)
+        known = rn >= 0
+        valid = known & (rss >= -120.0) & (rss < 0.0)  # NaN compares False: not valid
+        if not valid.all():
+            self.counters.unknown_rn += int(np.count_nonzero(~known))
+            self.counters.bad_reading += int(np.count_nonzero(known & ~valid))
+            rn, rss, t_ns = rn[valid], rss[valid], t_ns[valid]
+        return rn, rss, t_ns
 
     def _policy_for(self, batch: BeaconBatch) -> SequenceRounds | WindowRounds | None:
         has_seq = batch.beacon_seq is not None

@@ -112,11 +112,17 @@ class _Accumulator:
 
     def add(self, node: int, rn: NDArray[np.int64], rss: Array, t_ns: NDArray[np.int64],
             counters: RoundCounters) -> None:
-        before = self.count[node].copy()
-        # np.add.at: one batch may repeat a link (a scanner reporting twice in one message).
-        np.add.at(self.total, (node, rn), rss)
-        np.add.at(self.count, (node, rn), 1)
-        started = np.count_nonzero((before == 0) & (self.count[node] > 0))
+        counts = self.count[node]
+        new_links = np.count_nonzero(counts[rn] == 0)
+        if len(set(rn.tolist())) == len(rn):
+            self.total[node, rn] += rss
+            counts[rn] += 1
+            started = new_links
+        else:  # one batch repeats a link (a scanner reporting twice in one message)
+            before = counts.copy()
+            np.add.at(self.total, (node, rn), rss)
+            np.add.at(counts, rn, 1)
+            started = np.count_nonzero((before == 0) & (counts > 0))
         counters.combined += len(rn) - int(started)
         counters.readings += len(rn)
         self.nodes.add(node)
