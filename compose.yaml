@@ -26,8 +26,15 @@ services:
   zenoh:
     image: eclipse/zenoh:1.10.2
     restart: unless-stopped
+    # A memory storage keeps the newest estimate of every formation, so that a fuser taking a
+    # formation over (another one left, or it restarted) continues its track.
+    command: ["-c", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./configs/zenoh:/etc/zenoh:ro
     ports:
       - "127.0.0.1:7447:7447"
+
+  # Across gateways, a router per gateway machine: compose.two-routers.yaml.
 
   ingest:
     <<: *cofuse

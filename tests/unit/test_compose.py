@@ -152,3 +152,21 @@ def test_the_documented_certs_command_fits_the_override(tmp_path):
     router = x509.load_pem_x509_certificate((tmp_path / "router.pem").read_bytes())
     names = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert "zenoh" in names.get_values_for_type(x509.DNSName)
+
+
+def test_the_two_router_override_puts_the_fusers_on_the_second_router():
+    override = yaml.safe_load((REPO / "compose.two-routers.yaml").read_text())["services"]
+    second = override["zenoh-fusers"]
+    assert second["image"] == SERVICES["zenoh"]["image"]
+    config = (REPO / "configs" / "zenoh" / second["command"][-1].rsplit("/", 1)[-1]).read_text()
+    assert '"tcp/zenoh:7447"' in config and '"tcp/[::]:7448"' in config
+    fusers = {name: s for name, s in override.items() if s.get("command", [None])[0] == "fuse"}
+    assert len(fusers) == 2
+    instances = set()
+    for name, service in fusers.items():
+        args = parse(service["command"])
+        assert args.connect == ["tcp/zenoh-fusers:7448"], name
+        instances.add(args.instance)
+    assert len(instances) == 2  # distinct instances share the formations
+    for name in ("ingest", "calibrate"):
+        assert parse(SERVICES[name]["command"]).connect == ["tcp/zenoh:7447"]
