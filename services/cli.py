@@ -34,12 +34,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("cofuse.services.up.cli", "run the whole pipeline on simulated hardware, one process per service, with a live status"),
     "record": ("cofuse.services.record.cli", "write a live pipeline's readings, attitude, model and truth to a recording"),
     "replay": ("cofuse.services.replay.cli", "publish a recording into a live pipeline, paced by its timestamps"),
+    "status": ("cofuse.services.status.cli", "every running service of a site with its health counters, in one table (from liveliness and Health)"),
     "certs": ("cofuse.services.certs.cli", "write a CA, the router's TLS certificate, a login per role and the Zenoh configs of a locked-down deployment"),
 }
 
 # Long-running services: they stop cleanly (exit 0) on SIGTERM or Ctrl-C from their first moment.
 SERVICES = frozenset({"router", "ingest", "ingest-espresense", "attitude", "sim-coordinator",
-                      "sim-imu", "calibrate", "fuse", "viz", "up", "record", "replay"})
+                      "sim-imu", "calibrate", "fuse", "viz", "up", "record", "replay",
+                      "status"})
 
 EXIT_USAGE = 2
 

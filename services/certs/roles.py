@@ -64,7 +64,8 @@ ROLES: tuple[Role, ...] = (
                     "estimate/**"), query=(MODEL,), services=("record",)),
     Role("sim", "the simulated coordinator and IMUs of `cofuse up`: ground truth",
          publish=("truth/**",), services=("sim-coordinator", "sim-imu")),
-    Role("monitor", "`cofuse up`'s status: estimates, truth, health and liveliness",
+    Role("monitor", "`cofuse up`'s status and `cofuse status`: estimates, truth, health and "
+         "liveliness",
          subscribe=("estimate/**", "truth/**", "health/**"), watch_liveliness=("alive/**",)),
 )
 ROLE_BY_NAME = {role.name: role for role in ROLES}

@@ -27,10 +27,23 @@ While it runs it shows, per formation, the estimate rate and the current and mea
 the simulators' ground truth (mean after each formation's first 3 s of estimates), and per service
 whether its liveliness token is up and its Health counters: redrawn in place on a terminal,
 as a plain line every few seconds otherwise. --duration counts from the moment every service is
-alive. At the end, or on Ctrl-C/SIGTERM, it stops the processes in order (simulators first, the
-router last: SIGTERM, then SIGKILL after --stop-timeout), prints a summary per formation
-(estimate rate, mean error) and writes it as JSON with --summary-json. It exits 1 naming the
-service if one dies, fails to start or does not stop cleanly; 2 for a bad option or site file.
+alive.
+
+A process that dies (the router and the simulators included) is started again with the same
+command line after a backoff: 0.5 s, doubling with each death of that process within
+--restart-window, at most 8 s. The other services reconnect to a restarted router by themselves,
+and a restarted fuser continues its tracks from the last estimates, which the router keeps. The
+live status and the summary show each process's restarts. The run gives up — and exits 1 naming
+the process — only when one keeps dying: more than --max-restarts deaths within --restart-window
+seconds (default 5 in 60 s: a process that dies at once every time is tried for about 15 s), or
+an exit with code 2 (its configuration is wrong; it would fail the same way again).
+--max-restarts 0 gives up on the first death.
+
+At the end, or on Ctrl-C/SIGTERM, it stops the processes in order (simulators first, the router
+last: SIGTERM, then SIGKILL after --stop-timeout), prints a summary per formation (estimate rate,
+mean error) and the restarts per process, and writes it as JSON with --summary-json. It exits 1
+naming the process if one keeps dying, fails to start or does not stop cleanly; 2 for a bad
+option or site file.
 
 examples:
   cofuse up --scenario paper-2d --formations 2 --duration 30 --rerun-save out/demo.rrd
@@ -65,10 +78,10 @@ from cofuse.services.up.plan import (
     generated_site,
     plan_processes,
 )
-from cofuse.services.up.supervisor import Child, Supervisor
+from cofuse.services.up.supervisor import Child, RestartPolicy, Supervisor
 from cofuse.services.viz.sinks import RERUN_SCHEMES
 from cofuse.shared import keys
-from cofuse.shared.config import ConfigError, report_config_error
+from cofuse.shared.config import EXIT_CONFIG, ConfigError, report_config_error
 from cofuse.shared.live_sim import site_scenario
 from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
 from cofuse.shared.recording import RSS_FILE, SITE_FILE
@@ -78,7 +91,6 @@ from cofuse.shared.service import (
     Shutdown,
     ZenohSettings,
     offer,
-    open_session,
     setup_logging,
 )
 from cofuse.shared.site import Site, load_site, write_site
@@ -107,6 +119,8 @@ class UpConfig(msgspec.Struct, frozen=True):
     start_timeout_s: float = 60.0
     stop_timeout_s: float = 10.0
     status_period_s: float = 5.0
+    max_restarts: int = RestartPolicy.max_restarts
+    restart_window_s: float = RestartPolicy.window_s
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -131,7 +145,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "into the run directory)")
     parser.add_argument("--summary-json", metavar="FILE", type=Path, default=None,
                         help="also write the final summary (per formation: estimates, rate, mean "
-                             "error; per service: exit code) as JSON to FILE")
+                             "error; per service: exit code and restarts) as JSON to FILE")
     parser.add_argument("--record", metavar="REC", type=Path, default=None,
                         help="also run `cofuse record --out REC`, started with the consumers "
                              "before the simulators and stopped after the fuser, so the "
@@ -157,6 +171,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stop-timeout", type=float, default=10.0, metavar="SECONDS",
                         help="how long each group of services may take to stop after SIGTERM "
                              "before it is killed (default: %(default)s)")
+    parser.add_argument("--max-restarts", type=int, default=RestartPolicy.max_restarts,
+                        metavar="N",
+                        help="give up (exit 1) on a process that dies more than N times within "
+                             "--restart-window; 0: on its first death (default: %(default)s)")
+    parser.add_argument("--restart-window", type=float, default=RestartPolicy.window_s,
+                        metavar="SECONDS",
+                        help="the window of --max-restarts, and of the backoff's doubling "
+                             "(default: %(default)s)")
     parser.add_argument("--status-period", type=float, default=5.0, metavar="SECONDS",
                         help="how often a status line is printed when stdout is not a terminal "
                              "(default: %(default)s)")
@@ -169,7 +191,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def build_config(args: argparse.Namespace) -> UpConfig:
     if args.formations < 1:
         raise ConfigError(f"--formations must be at least 1, not {args.formations}")
-    for name in ("duration", "imu_rate", "start_timeout", "stop_timeout", "status_period"):
+    if args.max_restarts < 0:
+        raise ConfigError(f"--max-restarts must be 0 or more, not {args.max_restarts}")
+    for name in ("duration", "imu_rate", "start_timeout", "stop_timeout", "status_period",
+                 "restart_window"):
         value = getattr(args, name)
         if not (math.isfinite(value) and value > 0):
             raise ConfigError(f"--{name.replace('_', '-')} must be a positive number, not {value}")
@@ -197,7 +222,8 @@ def build_config(args: argparse.Namespace) -> UpConfig:
                     record=record, run_dir=args.run_dir, router_port=args.router_port,
                     secure=args.secure, seed=args.seed,
                     imu_rate_hz=args.imu_rate, start_timeout_s=args.start_timeout,
-                    stop_timeout_s=args.stop_timeout, status_period_s=args.status_period)
+                    stop_timeout_s=args.stop_timeout, status_period_s=args.status_period,
+                    max_restarts=args.max_restarts, restart_window_s=args.restart_window)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -276,9 +302,17 @@ class _Screen:
         sys.stdout.flush()
 
 
-def _died(child: Child) -> str:
-    return (f"cofuse up: {child.name} (pid {child.process.pid}) exited with code "
-            f"{child.exit_code}; the end of its log {child.log_path}:\n{child.tail()}")
+def _gave_up(children: list[Child], policy: RestartPolicy) -> str:
+    """The failure of a run that gave up on `children`; what each one logged last goes to
+    stderr."""
+    for child in children:
+        print(f"cofuse up: {child.name} (pid {child.process.pid}) exited with code "
+              f"{child.exit_code} after {child.restarts} restart(s); the end of its log "
+              f"{child.log_path}:\n{child.tail()}", file=sys.stderr)
+    return "kept dying: " + ", ".join(
+        f"{c.name} (exit code {c.exit_code}: a configuration error)" if c.exit_code == EXIT_CONFIG
+        else f"{c.name} ({len(c.deaths)} deaths, {c.restarts} restart(s); more than "
+             f"{policy.max_restarts} within {policy.window_s:g} s)" for c in children)
 
 
 def main(config: UpConfig) -> int:
@@ -304,19 +338,24 @@ def main(config: UpConfig) -> int:
     specs = plan_processes(site, options)
     formations = [f.name for f in site.formations[: config.formations]]
     monitor = Monitor(formations, [spec.name for spec in specs])
-    supervisor = Supervisor(run_dir / "logs")
+    supervisor = Supervisor(run_dir / "logs", policy=RestartPolicy(
+        max_restarts=config.max_restarts, window_s=config.restart_window_s))
     shutdown = Shutdown()
     if config.viz_args is None:
         print("cofuse up: no Rerun viewer (--no-viewer, or no display); --rerun-save FILE "
               "records the run", file=sys.stderr)
     failure = _run(config, site, specs, supervisor, monitor, shutdown, port, secure)
-    unclean = [c for c in supervisor.children if c.exit_code != 0]
+    # A process waiting for its restart when the run ended was not running to be stopped: its
+    # death is in its restarts, its exit code in the summary.
+    unclean = [c for c in supervisor.children
+               if c.exit_code != 0 and not c.restarting and not c.given_up]
     if failure is None and unclean:
         failure = "did not stop cleanly: " + ", ".join(f"{c.name} (exit code {c.exit_code})"
                                                        for c in unclean)
     summary = {
         "scenario": config.scenario, "site": site.site, "formations": monitor.summary(),
-        "services": {c.name: {"exit_code": c.exit_code,
+        "services": {c.name: {"exit_code": c.exit_code, "restarts": c.restarts,
+                              "restarting": c.restarting, "given_up": c.given_up,
                               "stop_seconds": None if c.stop_seconds is None
                               else round(c.stop_seconds, 3)} for c in supervisor.children},
         "viz": None if config.viz_args is None else list(config.viz_args),
@@ -343,19 +382,18 @@ def _run(config: UpConfig, site: Site, specs, supervisor: Supervisor, monitor: M
         router = supervisor.start(specs[0])
         deadline = time.monotonic() + config.start_timeout_s
         while not _accepts(port):
-            if router.poll() is not None:
-                print(_died(router), file=sys.stderr)
-                return f"{router.name} exited at start"
+            if given_up := supervisor.tend():
+                return _gave_up(given_up, supervisor.policy)
             if time.monotonic() > deadline or shutdown.requested:
                 return None if shutdown.requested else f"{router.name} did not listen on {port}"
             time.sleep(POLL_S)
         for spec in specs[1:]:
             # A reader starts once its simulator's pty exists, so it opens it at the first try.
-            while not all(path.exists() for path in spec.needs):
-                dead = supervisor.dead()
-                if dead:
-                    print(_died(dead[0]), file=sys.stderr)
-                    return f"died at start: {dead[0].name}"
+            while True:
+                if given_up := supervisor.tend():
+                    return _gave_up(given_up, supervisor.policy)
+                if all(path.exists() for path in spec.needs):
+                    break
                 if time.monotonic() > deadline or shutdown.requested:
                     return None if shutdown.requested else (
                         f"{spec.name} cannot start: no {', '.join(map(str, spec.needs))}")
@@ -363,9 +401,19 @@ def _run(config: UpConfig, site: Site, specs, supervisor: Supervisor, monitor: M
             supervisor.start(spec)
         zenoh_settings = (ZenohSettings(connect=(f"tcp/{LOCALHOST}:{port}",)) if secure is None
                           else ZenohSettings(config_file=str(secure.role_config("monitor"))))
-        session = open_session(zenoh_settings, shutdown.event)
-        if session is None:
-            return None
+        # One attempt at a time (each gives up after half a second): a router that died since
+        # it started must be started again meanwhile, or no attempt would ever succeed.
+        zenoh_config = zenoh_settings.to_config()
+        session = None
+        while session is None:
+            if given_up := supervisor.tend():
+                return _gave_up(given_up, supervisor.policy)
+            if shutdown.requested:
+                return None
+            try:
+                session = zenoh.open(zenoh_config)
+            except zenoh.ZError:
+                time.sleep(POLL_S)
         try:
             return _watch(config, site, session, supervisor, monitor, shutdown)
         finally:
@@ -393,11 +441,10 @@ def _watch(config: UpConfig, site: Site, session, supervisor: Supervisor, monito
     started: float | None = None
     while not shutdown.requested:
         _drain(inbox, monitor)
-        dead = supervisor.dead()
-        if dead:
-            for child in dead:
-                print(_died(child), file=sys.stderr)
-            return "died: " + ", ".join(child.name for child in dead)
+        if given_up := supervisor.tend():
+            return _gave_up(given_up, supervisor.policy)
+        for child in supervisor.children:
+            monitor.restart_state(child.name, child.restarts, child.restarting)
         now = time.monotonic()
         if started is None:
             if monitor.all_alive():
@@ -445,6 +492,11 @@ def _print_summary(summary: dict) -> None:
             return "-" if value is None else format(value, fmt)
         print(f"{name:<12} {figures['estimates']:>9} {show(figures['duration_s'], '.1f'):>8} "
               f"{show(figures['rate_hz'], '.2f'):>8} {show(figures['mean_error_m'], '.3f'):>25}")
+    restarted = {name: s for name, s in summary["services"].items() if s["restarts"]
+                 or s["restarting"]}
+    print("restarts: " + (", ".join(
+        f"{name} {s['restarts']}" + (" (was waiting to start again)" if s["restarting"] else "")
+        for name, s in restarted.items()) or "none"))
     if summary["record"] is not None:
         print(f"recorded into {summary['record']} (`cofuse track` / `cofuse replay` it)")
     sys.stdout.flush()

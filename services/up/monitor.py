@@ -1,7 +1,8 @@
 """What `cofuse up` shows while it runs: per formation its estimate rate and error against the
-truth, per service whether it is alive and its Health counters.
+truth, per service whether it is alive, how often it was restarted, and its Health counters.
 
-`Monitor` is fed decoded messages and liveliness changes by the run's loop (no transport here),
+`Monitor` is fed decoded messages, liveliness changes and restarts by the run's loop (no
+transport here),
 `status_lines` renders one screen of it, `summary` the final figures.
 """
 
@@ -24,6 +25,9 @@ DROP_HINTS = ("malformed", "dropped", "late", "unknown", "bad", "stale", "lost",
 class ServiceStatus:
     alive: bool = False
     counters: dict[str, int] = field(default_factory=dict)
+    restarts: int = 0
+    restarting: bool = False
+    """Its process died and waits for its restart."""
 
 
 class Monitor:
@@ -54,6 +58,10 @@ class Monitor:
     def liveliness(self, service: str, instance: str, alive: bool) -> None:
         self.services.setdefault(f"{service}/{instance}", ServiceStatus()).alive = alive
 
+    def restart_state(self, name: str, restarts: int, restarting: bool) -> None:
+        status = self.services.setdefault(name, ServiceStatus())
+        status.restarts, status.restarting = restarts, restarting
+
     def all_alive(self) -> bool:
         return all(status.alive for status in self.services.values())
 
@@ -83,10 +91,11 @@ def status_lines(monitor: Monitor, *, title: str, elapsed_s: float, width: int =
     for name, accuracy in monitor.accuracy.items():
         lines.append(f"{name:<12} {accuracy.estimates:>9} {_hertz(accuracy.recent_rate_hz):>7} "
                      f"{_metres(accuracy.current_error):>8} {_metres(accuracy.mean_error):>7}")
-    lines += ["", f"{'service':<26} {'state':<6} counters"]
+    lines += ["", f"{'service':<26} {'state':<10} {'restarts':>8} counters"]
     for name, status in monitor.services.items():
-        state = "alive" if status.alive else "-"
-        lines.append(f"{name:<26} {state:<6} {_counters(status.counters)}"[:width])
+        state = "restarting" if status.restarting else "alive" if status.alive else "-"
+        lines.append(f"{name:<26} {state:<10} {status.restarts:>8} "
+                     f"{_counters(status.counters)}"[:width])
     return lines
 
 
@@ -97,4 +106,9 @@ def status_line(monitor: Monitor, *, elapsed_s: float) -> str:
         f"err {_metres(accuracy.current_error).strip()} m mean {_metres(accuracy.mean_error).strip()} m"
         for name, accuracy in monitor.accuracy.items())
     alive = sum(status.alive for status in monitor.services.values())
-    return f"[{elapsed_s:6.1f} s] {formations} | services alive {alive}/{len(monitor.services)}"
+    restarts = ", ".join(f"{name} {status.restarts}" + (" (restarting)" if status.restarting
+                                                         else "")
+                         for name, status in monitor.services.items()
+                         if status.restarts or status.restarting)
+    return (f"[{elapsed_s:6.1f} s] {formations} | services alive {alive}/{len(monitor.services)}"
+            + (f" | restarts: {restarts}" if restarts else ""))

@@ -1,10 +1,18 @@
-"""The processes of a `cofuse up` run: start each as `python -m cofuse.services.cli ...`, notice
-one that dies, stop them all in order.
+"""The processes of a `cofuse up` run: start each as `python -m cofuse.services.cli ...`, start
+one that dies again (with backoff), give up on one that keeps dying, stop them all in order.
 
 Children run in their own process group, so a Ctrl-C in the terminal reaches `cofuse up` alone
 and the children are stopped in order (data sources first, the router last) instead of all at
 once; each is also told by the kernel to stop (SIGTERM) if `cofuse up` itself dies, so no run
-leaves orphans. Each child's stdout and stderr go to `{run_dir}/logs/{name}.log`.
+leaves orphans. Each child's stdout and stderr go to `{run_dir}/logs/{name}.log`, every start of
+it appended, after a line that says why it was started again.
+
+A child that exits when nothing asked it to is started again with the same command line after a
+backoff (RestartPolicy: 0.5 s, doubling with each death within the window, at most 8 s); the
+services reconnect to a restarted router by themselves, and a restarted fuser continues its
+tracks from the router's last estimates. A child that dies more than `max_restarts` times within
+`window_s`, or exits with the configuration-error code (it would fail the same way again), is
+given up on, and the run with it.
 """
 
 from __future__ import annotations
@@ -17,10 +25,11 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from cofuse.services.up.plan import ProcessSpec
+from cofuse.shared.config import EXIT_CONFIG
 
 log = logging.getLogger("cofuse.up")
 
@@ -36,6 +45,29 @@ def _stop_with_parent() -> None:  # runs in the child between fork and exec: not
     _PRCTL(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
+@dataclass(frozen=True)
+class RestartPolicy:
+    """When a child that died is started again, and when the run gives up on it.
+
+    The k-th death within the last `window_s` seconds waits `first_delay_s · 2^(k-1)` (at most
+    `max_delay_s`) before the restart; death number `max_restarts + 1` within the window gives
+    up. With the defaults a child that dies at once every time is started 5 more times over
+    15.5 s, and a service that dies once an hour is restarted for ever."""
+
+    first_delay_s: float = 0.5
+    max_delay_s: float = 8.0
+    max_restarts: int = 5
+    window_s: float = 60.0
+
+    def delay(self, deaths: Iterable[float], now: float) -> float | None:
+        """Seconds to wait before restarting a child that died at the monotonic times `deaths`
+        (the last one now); None: it keeps dying, give up."""
+        recent = sum(1 for t in deaths if now - t < self.window_s)
+        if recent > self.max_restarts:
+            return None
+        return min(self.max_delay_s, self.first_delay_s * 2 ** max(recent - 1, 0))
+
+
 @dataclass
 class Child:
     spec: ProcessSpec
@@ -43,10 +75,21 @@ class Child:
     log_path: Path
     exit_code: int | None = None
     stop_seconds: float | None = None
+    restarts: int = 0
+    """How many times it was started again after dying."""
+    deaths: list[float] = field(default_factory=list)
+    """Monotonic times at which it exited on its own."""
+    restart_at: float | None = None
+    """While it waits to be started again: when (monotonic)."""
+    given_up: bool = False
 
     @property
     def name(self) -> str:
         return self.spec.name
+
+    @property
+    def restarting(self) -> bool:
+        return self.restart_at is not None
 
     def poll(self) -> int | None:
         if self.exit_code is None:
@@ -62,32 +105,65 @@ class Child:
 
 
 class Supervisor:
-    """Starts, watches and stops the children of one run."""
+    """Starts, watches, restarts and stops the children of one run."""
 
-    def __init__(self, log_dir: Path, *, cwd: Path | None = None) -> None:
+    def __init__(self, log_dir: Path, *, cwd: Path | None = None,
+                 policy: RestartPolicy = RestartPolicy()) -> None:
         self.log_dir = log_dir
         self.cwd = cwd
+        self.policy = policy
         self.children: list[Child] = []
         log_dir.mkdir(parents=True, exist_ok=True)
 
     def start(self, spec: ProcessSpec) -> Child:
         log_path = self.log_dir / (spec.name.replace("/", "-") + ".log")
-        with open(log_path, "wb") as output:
+        child = Child(spec, self._spawn(spec, log_path, "wb"), log_path)
+        self.children.append(child)
+        return child
+
+    def _spawn(self, spec: ProcessSpec, log_path: Path, mode: str) -> subprocess.Popen:
+        with open(log_path, mode) as output:
             process = subprocess.Popen([*COFUSE, *spec.args], stdin=subprocess.DEVNULL,
                                        stdout=output, stderr=subprocess.STDOUT, cwd=self.cwd,
                                        process_group=0, preexec_fn=_stop_with_parent)
-        child = Child(spec, process, log_path)
-        self.children.append(child)
         log.debug("started %s (pid %d): cofuse %s", spec.name, process.pid, " ".join(spec.args))
-        return child
+        return process
 
-    def dead(self) -> list[Child]:
-        """Children that have exited (on their own, when nothing asked them to)."""
-        return [child for child in self.children if child.poll() is not None]
+    def tend(self) -> list[Child]:
+        """Schedule the restart of each child that has died, start again those whose backoff
+        is over (and whose `needs` exist); the children given up on (call it from the run's
+        loop)."""
+        now = time.monotonic()
+        for child in self.children:
+            if child.given_up:
+                continue
+            if child.restart_at is None:
+                code = child.poll()
+                if code is None:
+                    continue
+                child.deaths.append(now)
+                delay = None if code == EXIT_CONFIG else self.policy.delay(child.deaths, now)
+                if delay is None:
+                    child.given_up = True
+                    continue
+                child.restart_at = now + delay
+                log.warning("%s (pid %d) exited with code %d; starting it again in %.1f s "
+                            "(restart %d)", child.name, child.process.pid, code, delay,
+                            child.restarts + 1)
+            elif now >= child.restart_at and all(p.exists() for p in child.spec.needs):
+                with open(child.log_path, "ab") as output:
+                    output.write(f"\n--- cofuse up: exited with code {child.exit_code}; "
+                                 f"started again (restart {child.restarts + 1}) ---\n".encode())
+                child.process = self._spawn(child.spec, child.log_path, "ab")
+                child.exit_code = None
+                child.restart_at = None
+                child.restarts += 1
+        return [child for child in self.children if child.given_up]
 
     def stop(self, timeout_s: float, stages: Iterable[int] | None = None) -> None:
         """SIGTERM each stage's children (sources first), wait up to `timeout_s` for the stage,
-        SIGKILL what is left. `stages`: only these (default: all)."""
+        SIGKILL what is left. `stages`: only these (default: all). A child waiting for its
+        restart is not started again."""
         present = {child.spec.stage for child in self.children}
         for stage in sorted(present if stages is None else present & set(stages)):
             self._stop_stage([c for c in self.children if c.spec.stage == stage], timeout_s)

@@ -1,8 +1,10 @@
 """`cofuse fuse` as a real process on a real router: simulated RSS batches and attitude in,
-estimates out; malformed payloads counted without harm; SIGTERM exits 0 within 2 s."""
+estimates out; malformed payloads counted without harm; SIGTERM exits 0 within 2 s; killed and
+started again, it continues its track from the router's last estimate."""
 
 from __future__ import annotations
 
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +20,7 @@ from cofuse.shared.messages import (
     Estimate,
     PathLossModelMsg,
     RssBatch,
+    decode,
     encode,
 )
 from cofuse.shared.pathloss import PAPER_LOG
@@ -189,3 +192,69 @@ def test_fuser_without_a_model_keeps_the_batches_for_it_and_stops_on_sigterm(lau
     assert poll(fed_and_counted, timeout=10), fuser.output()
     code, seconds = fuser.stop()
     assert code == 0 and seconds < 2.0, (code, seconds, fuser.output())
+
+
+def position_variance(estimate: Estimate) -> float:
+    """The trace of the position block of the estimate's covariance, m²."""
+    S, D = estimate.covariance_dim, len(estimate.position)
+    return float(np.trace(np.reshape(estimate.covariance, (S, S))[:D, :D]))
+
+
+def test_a_fuser_killed_and_started_again_continues_its_track_from_the_routers_last_estimate(
+        launch, router, session, tmp_path):
+    """Issue 9's acceptance: a fuser killed with SIGKILL and started again resumes its
+    formation from the last estimate (which the router keeps, services/router/cache.py): its
+    first estimate says `resumed`, lies within 0.5 m of the last one before the kill and is as
+    certain, where a fresh track would start from a multilateration fix (variance about 1.5 m²,
+    error up to 1 m). The formation stands still while its fuser is down (the feed pauses and
+    goes on with the next round), so the 0.5 m is the track's continuity, not the walk."""
+    model = write_model(tmp_path / "model.json")
+    estimates = Collector(session, keys.estimate(SITE.site, FORMATION.name), Estimate)
+    feed = SimulatedFeed.walk(seconds=12.0)
+    publisher = Publisher(session)
+
+    def ready_fuser():
+        fuser = start_fuser(launch, router, model)
+        # Its shard token is declared once it has resumed what the router keeps and can fuse.
+        assert wait_alive(session, keys.shard(SITE.site, "fuse", "main"), 30), fuser.output()
+        return fuser
+
+    def send(rounds: range) -> None:
+        for k in rounds:
+            for key, payload in feed.messages(k):
+                publisher.put(key, payload)
+            publisher.pace(PERIOD_S / 10)  # 10 times real time, as in the test above
+
+    killed = ready_fuser()
+    half = feed.rounds // 2
+    send(range(half))
+    last_ns = feed.t_ns(half - 1)
+    got = estimates.wait_for(lambda m: [e for e in m if e.t_ns == last_ns], 20)
+    assert got, f"no estimate of round {half - 1}\n{killed.output()}"
+    [last] = got
+    cached = [decode(Estimate, reply.ok.payload)
+              for reply in session.get(keys.estimate(SITE.site, FORMATION.name), timeout=2.0)
+              if reply.ok is not None]
+    assert [e.t_ns for e in cached] == [last_ns], "the router does not hold the last estimate"
+
+    killed.process.send_signal(signal.SIGKILL)
+    assert killed.wait(10) == -signal.SIGKILL
+    restarted = ready_fuser()
+    send(range(half, feed.rounds))
+    after = estimates.wait_for(lambda m: len([e for e in m if e.t_ns > last_ns])
+                               >= feed.rounds - half, 20)
+    assert after, f"{len(estimates.snapshot())} estimates of {feed.rounds}\n{restarted.output()}"
+    resumed = sorted((e for e in estimates.snapshot() if e.t_ns > last_ns), key=lambda e: e.t_ns)
+    first = resumed[0]
+    jump = float(np.linalg.norm(np.subtract(first.position, last.position)))
+    errors = feed.errors(resumed)
+    print(f"\nfirst estimate after the restart: {first.track_start!r}, {jump:.3f} m from the last "
+          f"before the kill; position variance {position_variance(last):.4f} -> "
+          f"{position_variance(first):.4f} m²; error after the restart mean {errors.mean():.3f} m, "
+          f"max {errors.max():.3f} m")
+    assert first.t_ns == feed.t_ns(half) and first.track_start == "resumed", first
+    assert jump < 0.5
+    assert position_variance(first) <= 2 * position_variance(last)
+    assert not any(e.track_start for e in resumed[1:])
+    assert errors.mean() < 0.5
+    assert wait_health(session, SITE.site, "fuse", "main", lambda c: c.get("resumed") == 1, 10)

@@ -1,21 +1,29 @@
 """`cofuse up`: the whole pipeline as separate processes on ptys, measured against issue 4's
 acceptance (estimates at >= 9 Hz from 10 Hz beacons; mean host error after 3 s <= 0.5 m in 2-D,
 <= 1.0 m in 3-D; a verified recording holding the RNs, estimates, covariances, truth and error),
-and its behaviour when a service dies or the user presses Ctrl-C."""
+and its behaviour when a service dies (it is restarted; one that keeps dying ends the run), when
+the router dies (issue 9's acceptance) or the user presses Ctrl-C."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import json5
+import numpy as np
 import pytest
+import zenoh
+from cofuse.shared import keys
+from cofuse.shared.messages import Estimate
+from cofuse.shared.service import ZenohSettings
 
-from .conftest import COFUSE, REPO, poll
+from .conftest import COFUSE, REPO, Collector, accepts, free_port, poll
 from .test_viz import rrd_entities
 
 pytestmark = pytest.mark.integration
@@ -167,19 +175,89 @@ def test_up_secure_runs_the_whole_demo_locked_down_and_still_tracks(up, tmp_path
         assert truth_rows.count(formation) >= 5 * duration
 
 
-def test_up_names_the_service_that_died_and_stops_the_others(up):
-    run = up("--scenario", "paper-2d", "--formations", "2", "--duration", "120", "--no-viewer")
-    assert poll(lambda: "services alive 13/13" in run.stdout.read_text(errors="replace")
+def pids_of(run: Up, command: str) -> list[int]:
+    """The children of `run` running `cofuse COMMAND`."""
+    return [pid for pid, line in run.children().items() if f" cofuse.services.cli {command} " in line]
+
+
+def estimates_shown(run: Up, formation: str = "cart1") -> int:
+    """The estimate count of `formation` in the newest status line."""
+    counts = re.findall(rf"{formation} (\d+) est", run.stdout.read_text(errors="replace"))
+    return int(counts[-1]) if counts else 0
+
+
+def test_up_restarts_a_service_that_dies_and_gives_up_on_one_that_keeps_dying(up):
+    """Issue 9: the simulated coordinator, killed, is started again and drives the pipeline
+    again; killed once more than --max-restarts allows, the run stops every process and exits 1
+    naming it."""
+    run = up("--scenario", "paper-2d", "--formations", "1", "--duration", "120", "--no-viewer",
+             "--max-restarts", "1")
+    assert poll(lambda: "services alive 9/9" in run.stdout.read_text(errors="replace")
                 or run.process.poll() is not None, 90), run.output()
     children = run.children()
-    fuser = [pid for pid, command in children.items() if " fuse " in command + " "]
-    assert len(fuser) == 1, children
-    os.kill(fuser[0], signal.SIGKILL)
-    assert run.wait(60) == 1
-    assert "fuse/main" in run.stderr.read_text(), run.output()
+    [first] = pids_of(run, "sim-coordinator")
+    os.kill(first, signal.SIGKILL)
+    second = poll(lambda: [pid for pid in pids_of(run, "sim-coordinator") if pid != first], 30)
+    assert second, run.output()
+    assert poll(lambda: "restarts: sim-coordinator/gw0 1" in run.stdout.read_text(), 30), \
+        run.output()
+    # The new simulator's pty is read by the same ingest, so estimates flow on.
+    shown = estimates_shown(run)
+    assert poll(lambda: estimates_shown(run) >= shown + 10, 60), run.output()
+    children.update(run.children())
+
+    os.kill(second[0], signal.SIGKILL)
+    assert run.wait(60) == 1, run.output()
+    assert "sim-coordinator/gw0" in run.stderr.read_text(), run.output()
     summary = json.loads(run.summary.read_text())
-    assert "fuse/main" in summary["failure"]
+    assert summary["failure"].startswith("kept dying: sim-coordinator/gw0"), summary["failure"]
+    coordinator = summary["services"]["sim-coordinator/gw0"]
+    assert coordinator["restarts"] == 1 and coordinator["given_up"], coordinator
+    assert all(s["restarts"] == 0 for name, s in summary["services"].items()
+               if name != "sim-coordinator/gw0"), summary["services"]
     assert not [pid for pid in children if _alive(pid)], "children outlived cofuse up"
+
+
+def test_router_killed_under_up_is_restarted_and_estimates_resume_within_2_s(up):
+    """Issue 9's acceptance: the router killed by PID during a run; `cofuse up` starts it
+    again, every service reconnects by itself, estimates resume within 2 s of the router being
+    back and the run completes with exit 0. Measured in message time: the first estimate's
+    round is stamped within 2 s of the moment the router accepted connections again, however
+    late a loaded machine delivers it."""
+    port = free_port()
+    run = up("--scenario", "paper-2d", "--formations", "1", "--duration", "30", "--no-viewer",
+             "--router-port", str(port))
+    assert poll(lambda: "services alive 9/9" in run.stdout.read_text(errors="replace")
+                or run.process.poll() is not None, 90), run.output()
+    # cofuse's own client settings: it reconnects to a restarted router within about 0.3 s.
+    with zenoh.open(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)).to_config()) as session:
+        estimates = Collector(session, keys.estimate("sim-paper-2d"), Estimate)
+        assert estimates.wait_for(lambda m: len(m) >= 10, 60), run.output()
+        [router] = pids_of(run, "router")
+        os.kill(router, signal.SIGKILL)
+        killed_ns = time.time_ns()
+        assert poll(lambda: not accepts(port), 10)
+        assert poll(lambda: accepts(port), 60), run.output()
+        back_ns = time.time_ns()
+        assert pids_of(run, "router") and pids_of(run, "router") != [router]
+        after = estimates.wait_for(lambda m: [e for e in m if e.t_ns > back_ns], 30)
+        assert after, f"no estimate after the router came back\n{run.output()}"
+        first = min(e.t_ns for e in after)
+        before = max(e.t_ns for e in estimates.snapshot() if e.t_ns < killed_ns)
+        print(f"\nrouter down {(back_ns - killed_ns) / 1e9:.2f} s; first estimate "
+              f"{(first - back_ns) / 1e9:.2f} s (message time) after it was back; gap "
+              f"{(first - before) / 1e9:.2f} s")
+        assert first - back_ns < 2_000_000_000, (first - back_ns) / 1e9
+        # And every beacon is fused again from then on (10 Hz beacons: no gap of a second).
+        assert estimates.wait_for(lambda m: max(e.t_ns for e in m) > first + 5_000_000_000, 30)
+        resumed = sorted(e.t_ns for e in estimates.snapshot() if e.t_ns >= first)
+        assert max(np.diff(resumed)) < 1_000_000_000
+    assert run.wait(150) == 0, run.output()
+    summary = json.loads(run.summary.read_text())
+    assert summary["failure"] is None
+    assert summary["services"]["router/main"]["restarts"] == 1
+    assert all(s["exit_code"] == 0 for s in summary["services"].values()), summary["services"]
+    assert "restarts: router/main 1" in run.stdout.read_text()
 
 
 def test_ctrl_c_stops_every_process_cleanly_and_prints_the_summary(up):

@@ -24,6 +24,7 @@ from cofuse.services.up.plan import (
     generated_site,
     plan_processes,
 )
+from cofuse.services.up.supervisor import RestartPolicy
 from cofuse.services.viz.accuracy import (
     NS,
     WARMUP_NS,
@@ -233,6 +234,48 @@ def test_the_status_shows_formations_and_services():
     assert "fuse/main" in screen and "alive" in screen and "estimates=7 malformed=2" in screen
     line = status_line(monitor, elapsed_s=1.0)
     assert "cart1 1 est" in line and "services alive 1/2" in line
+
+
+def test_a_restarted_service_shows_its_restarts_in_the_status():
+    monitor = Monitor(["cart1"], ["router/main", "fuse/main"])
+    monitor.restart_state("router/main", 0, True)
+    screen = status_lines(monitor, title="run", elapsed_s=1.0)
+    assert next(line for line in screen if line.startswith("router/main")).split()[1:3] == \
+        ["restarting", "0"]
+    assert status_line(monitor, elapsed_s=1.0).endswith("| restarts: router/main 0 (restarting)")
+    monitor.restart_state("router/main", 1, False)
+    monitor.liveliness("router", "main", True)
+    screen = status_lines(monitor, title="run", elapsed_s=2.0)
+    assert next(line for line in screen if line.startswith("router/main")).split()[1:3] == \
+        ["alive", "1"]
+    assert status_line(monitor, elapsed_s=2.0).endswith("| restarts: router/main 1")
+    assert "restarts" not in status_line(Monitor(["cart1"], ["fuse/main"]), elapsed_s=1.0)
+
+
+def test_restarts_back_off_from_half_a_second_to_eight_and_give_up_on_a_service_that_keeps_dying():
+    policy = RestartPolicy()  # 0.5 s doubling to 8 s; more than 5 deaths in 60 s gives up
+    deaths: list[float] = []
+    delays = []
+    for now in (0.0, 1.0, 3.0, 6.0, 11.0):
+        deaths.append(now)
+        delays.append(policy.delay(deaths, now))
+    assert delays == [0.5, 1.0, 2.0, 4.0, 8.0]
+    assert policy.delay([*deaths, 20.0], 20.0) is None
+    # Deaths older than the window are forgotten: one death an hour is restarted for ever, at once.
+    assert policy.delay([0.0, 3600.0], 3600.0) == 0.5
+    assert policy.delay([0.0, 50.0, 70.0], 70.0) == 1.0
+    assert RestartPolicy(max_restarts=10).delay([float(t) for t in range(8)], 7.0) == 8.0
+    assert RestartPolicy(max_restarts=0).delay([0.0], 0.0) is None
+
+
+def test_the_restart_options_reach_the_configuration():
+    config = build_config(up_args("--scenario", "paper-2d", "--max-restarts", "2",
+                                  "--restart-window", "30"))
+    assert (config.max_restarts, config.restart_window_s) == (2, 30.0)
+    with pytest.raises(ConfigError, match="--max-restarts"):
+        build_config(up_args("--scenario", "paper-2d", "--max-restarts", "-1"))
+    with pytest.raises(ConfigError, match="--restart-window"):
+        build_config(up_args("--scenario", "paper-2d", "--restart-window", "0"))
 
 
 REPO = Path(__file__).resolve().parents[2]

@@ -1,0 +1,1 @@
+"""cofuse status: every running service of a site with its health counters, in one table."""
