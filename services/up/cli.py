@@ -37,7 +37,9 @@ live status and the summary show each process's restarts. The run gives up — a
 the process — only when one keeps dying: more than --max-restarts deaths within --restart-window
 seconds (default 5 in 60 s: a process that dies at once every time is tried for about 15 s), or
 an exit with code 2 (its configuration is wrong; it would fail the same way again).
---max-restarts 0 gives up on the first death.
+--max-restarts 0 gives up on the first death. The recorder (--record) and a viewer writing a
+file (--rerun-save) are not restarted, since a second start would begin their output again:
+their death ends the run, and what they wrote is kept.
 
 At the end, or on Ctrl-C/SIGTERM, it stops the processes in order (simulators first, the router
 last: SIGTERM, then SIGKILL after --stop-timeout), prints a summary per formation (estimate rate,
@@ -309,10 +311,15 @@ def _gave_up(children: list[Child], policy: RestartPolicy) -> str:
         print(f"cofuse up: {child.name} (pid {child.process.pid}) exited with code "
               f"{child.exit_code} after {child.restarts} restart(s); the end of its log "
               f"{child.log_path}:\n{child.tail()}", file=sys.stderr)
-    return "kept dying: " + ", ".join(
-        f"{c.name} (exit code {c.exit_code}: a configuration error)" if c.exit_code == EXIT_CONFIG
-        else f"{c.name} ({len(c.deaths)} deaths, {c.restarts} restart(s); more than "
-             f"{policy.max_restarts} within {policy.window_s:g} s)" for c in children)
+    def why(child: Child) -> str:
+        if not child.spec.restart:
+            return (f"{child.name} (exit code {child.exit_code}; not restarted: it would write "
+                    "its output from the start)")
+        if child.exit_code == EXIT_CONFIG:
+            return f"{child.name} (exit code {child.exit_code}: a configuration error)"
+        return (f"{child.name} ({len(child.deaths)} deaths, {child.restarts} restart(s); more "
+                f"than {policy.max_restarts} within {policy.window_s:g} s)")
+    return "gave up on " + ", ".join(map(why, children))
 
 
 def main(config: UpConfig) -> int:

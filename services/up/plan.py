@@ -37,6 +37,10 @@ class ProcessSpec:
     stage: int
     needs: tuple[Path, ...] = ()
     """Paths that must exist before it starts (a reader waits for its simulator's pty link)."""
+    restart: bool = True
+    """Whether to start it again if it dies; False for a process whose output a second start
+    would begin again (the recorder refuses a folder that holds a recording, `viz --save`
+    would write its .rrd from scratch): its death ends the run, and what it wrote is kept."""
 
 
 # Stop order: what produces data stops before what consumes it, so consumers see the last of it.
@@ -111,7 +115,7 @@ def plan_processes(site: Site, options: RunOptions) -> list[ProcessSpec]:
     specs = [ProcessSpec("router/main", ("router", *router, *common), STAGE_ROUTER)]
     if options.viz_args is not None:
         specs.append(ProcessSpec("viz/main", ("viz", *options.viz_args, *client("viz")),
-                                 STAGE_VIEWER))
+                                 STAGE_VIEWER, restart="--save" not in options.viz_args))
     specs += [
         ProcessSpec("calibrate/main", ("calibrate", "--state", str(options.run_dir / "calibration.json"),
                                   *client("calibrate")), STAGE_PROCESSING),
@@ -120,7 +124,8 @@ def plan_processes(site: Site, options: RunOptions) -> list[ProcessSpec]:
     ]
     if options.record is not None:
         specs.append(ProcessSpec("record/main", ("record", "--out", str(options.record),
-                                                 *client("record")), STAGE_VIEWER))
+                                                 *client("record")), STAGE_VIEWER,
+                                 restart=False))
     specs.append(ProcessSpec(f"sim-coordinator/{gateway}",
                              ("sim-coordinator", *walk, "--gateway", gateway,
                               "--port", f"pty:{coordinator_link}", *client("sim-coordinator")),

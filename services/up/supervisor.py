@@ -11,8 +11,9 @@ A child that exits when nothing asked it to is started again with the same comma
 backoff (RestartPolicy: 0.5 s, doubling with each death within the window, at most 8 s); the
 services reconnect to a restarted router by themselves, and a restarted fuser continues its
 tracks from the router's last estimates. A child that dies more than `max_restarts` times within
-`window_s`, or exits with the configuration-error code (it would fail the same way again), is
-given up on, and the run with it.
+`window_s`, exits with the configuration-error code (it would fail the same way again) or may
+not be restarted (ProcessSpec.restart: the recorder, `viz --save`) is given up on, and the run
+with it.
 """
 
 from __future__ import annotations
@@ -142,7 +143,8 @@ class Supervisor:
                 if code is None:
                     continue
                 child.deaths.append(now)
-                delay = None if code == EXIT_CONFIG else self.policy.delay(child.deaths, now)
+                delay = (self.policy.delay(child.deaths, now)
+                         if child.spec.restart and code != EXIT_CONFIG else None)
                 if delay is None:
                     child.given_up = True
                     continue

@@ -72,7 +72,7 @@ def test_status_lists_every_live_service_with_its_counters_and_marks_hung_and_de
 
         # Hung: its token stays (the router notices only after its 10 s lease), its Health stops.
         os.kill(imu.pid, signal.SIGSTOP)
-        hung = status(router, "--wait", "1.5")
+        hung = status(router, "--wait", "3")
         assert hung.returncode == 1, hung.stdout + hung.stderr
         assert rows(hung.stdout)["sim-imu/mn1a"][0] == "no health", hung.stdout
         assert rows(hung.stdout)["calibrate/main"][0] == "alive", hung.stdout

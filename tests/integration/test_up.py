@@ -210,7 +210,8 @@ def test_up_restarts_a_service_that_dies_and_gives_up_on_one_that_keeps_dying(up
     assert run.wait(60) == 1, run.output()
     assert "sim-coordinator/gw0" in run.stderr.read_text(), run.output()
     summary = json.loads(run.summary.read_text())
-    assert summary["failure"].startswith("kept dying: sim-coordinator/gw0"), summary["failure"]
+    assert summary["failure"].startswith("gave up on sim-coordinator/gw0 (2 deaths, 1 restart"), \
+        summary["failure"]
     coordinator = summary["services"]["sim-coordinator/gw0"]
     assert coordinator["restarts"] == 1 and coordinator["given_up"], coordinator
     assert all(s["restarts"] == 0 for name, s in summary["services"].items()

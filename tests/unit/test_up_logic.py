@@ -126,6 +126,17 @@ def test_only_the_run_formations_are_fused(tmp_path):
     assert parsed(fuse.args).formation == ["cart1", "cart2"]
 
 
+def test_every_process_is_restarted_but_those_whose_output_a_restart_would_begin_again(
+        tmp_path):
+    site = generated_site(load_scenario("paper-2d"), 1)
+    plan = dataclasses.replace(options(tmp_path, 1), record=tmp_path / "rec")
+    restart = {s.name: s.restart for s in plan_processes(site, plan)}
+    assert not restart.pop("record/main") and not restart.pop("viz/main")  # viz --save out.rrd
+    assert all(restart.values()) and "router/main" in restart
+    streaming = dataclasses.replace(plan, viz_args=("--connect", "rerun+http://127.0.0.1:9/proxy"))
+    assert next(s for s in plan_processes(site, streaming) if s.name == "viz/main").restart
+
+
 def test_no_viewer_means_no_viz_process(tmp_path):
     site = generated_site(load_scenario("paper-2d"), 1)
     names = [s.name for s in plan_processes(site, options(tmp_path, 1, viz_args=None))]
