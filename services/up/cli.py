@@ -311,6 +311,7 @@ def _gave_up(children: list[Child], policy: RestartPolicy) -> str:
         print(f"cofuse up: {child.name} (pid {child.process.pid}) exited with code "
               f"{child.exit_code} after {child.restarts} restart(s); the end of its log "
               f"{child.log_path}:\n{child.tail()}", file=sys.stderr)
+
     def why(child: Child) -> str:
         if not child.spec.restart:
             return (f"{child.name} (exit code {child.exit_code}; not restarted: it would write "
@@ -352,8 +353,8 @@ def main(config: UpConfig) -> int:
         print("cofuse up: no Rerun viewer (--no-viewer, or no display); --rerun-save FILE "
               "records the run", file=sys.stderr)
     failure = _run(config, site, specs, supervisor, monitor, shutdown, port, secure)
-    # A process waiting for its restart when the run ended was not running to be stopped: its
-    # death is in its restarts, its exit code in the summary.
+    # A process waiting for its restart when the run ended was not running to be stopped (the
+    # summary says `restarting`, with the exit code of its death); one given up on is the failure.
     unclean = [c for c in supervisor.children
                if c.exit_code != 0 and not c.restarting and not c.given_up]
     if failure is None and unclean:
