@@ -6,6 +6,7 @@ the router dies (issue 9's acceptance) or the user presses Ctrl-C."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import re
@@ -20,8 +21,10 @@ import numpy as np
 import pytest
 import zenoh
 from cofuse.shared import keys
+from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.messages import Estimate
 from cofuse.shared.service import ZenohSettings
+from cofuse.shared.site import load_site
 
 from .conftest import COFUSE, REPO, Collector, accepts, free_port, poll
 from .test_viz import rrd_entities
@@ -144,6 +147,27 @@ def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scena
         assert len(entities[f"/error/{formation}"]["times"]) >= 5 * duration
     shape = "Ellipsoids3D:half_sizes" if scenario == "paper-3d" else "LineStrips2D:strips"
     assert shape in entities["/world/cart1/covariance"]["columns"]
+
+
+def test_the_live_fuser_runs_a_site_with_heights_and_an_outline(up, tmp_path):
+    """Issue 8: one site schema. configs/site-heights.toml gives every node a height (the
+    simulator and the fuser both use slant ranges) and the corridor's floor outline, which keeps
+    every estimate on the floor. 0.5 m is the paper-2d bound; the slant ranges carry less
+    horizontal information (the nodes are 1-2 m below the anchors): 0.51-0.54 m were seen, so
+    the bound here is 0.8 m."""
+    site_file = REPO / "configs" / "site-heights.toml"
+    duration = DURATION_S["paper-2d"]
+    run = up("--scenario", "paper-2d", "--formations", "2", "--duration", str(duration),
+             "--site-config", str(site_file), "--record", str(tmp_path / "rec"))
+    tracked_both_formations(run, duration, 0.8)
+    outline = FloorOutline(load_site(site_file).outline_vertices)
+    with (tmp_path / "rec" / "estimates.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) >= 2 * 9 * (duration - 5)
+    points = np.array([[float(row["x"]), float(row["y"])] for row in rows])
+    # On the floor: inside the outline or on it (a projected estimate lies on its edge).
+    off_floor = [p for p in points if np.linalg.norm(outline.project(p)[0] - p) > 1e-6]
+    assert off_floor == []
 
 
 def test_up_secure_runs_the_whole_demo_locked_down_and_still_tracks(up, tmp_path):
