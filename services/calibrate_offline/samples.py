@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from cofuse.shared import geometry
 from cofuse.shared.recording import Recording
-from cofuse.shared.tracker import DEFAULT_ATTITUDE_MAX_AGE_NS, AttitudeBuffer
+from cofuse.shared.tracking.attitude import DEFAULT_ATTITUDE_MAX_AGE_NS, AttitudeBuffer
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,9 @@
 """The fuser's work without any transport: decoded RSS batches, attitude samples and models in,
-Estimates out, one `FormationFusion` (EpochAssembler + FormationTracker of shared/tracker.py) per
+Estimates out, one `FormationFusion` (EpochAssembler + FormationTracker of shared/tracking/) per
 formation and one `ModelSchedule` for all.
 
 `cofuse fuse` feeds it payloads in arrival order from its Zenoh inbox; the unit tests feed it
-bytes. What it decides depends on message time only (shared/tracker.py): a beacon round waits
+bytes. What it decides depends on message time only (shared/tracking/): a beacon round waits
 until every IMU of its formation has reported at or after the round's time, and a model applies
 to the rounds from its `valid_from_ns` on. A round whose IMU went quiet stops waiting when the
 attitude clock (the newest attitude sample time from any node) is `max_attitude_age` past it.
@@ -54,20 +54,17 @@ from cofuse.shared.messages import (
 )
 from cofuse.shared.service import Counters
 from cofuse.shared.site import Formation, Site
-from cofuse.shared.tracker import (
+from cofuse.shared.tracking.assembler import Epoch, EpochAssembler
+from cofuse.shared.tracking.attitude import AttitudeBuffer
+from cofuse.shared.tracking.formation import FormationTracker, TrackEstimate, step_many
+from cofuse.shared.tracking.measurement import model_for_formation
+from cofuse.shared.tracking.pipeline import (
     DROPS,
-    AttitudeBuffer,
-    Epoch,
-    EpochAssembler,
-    FormationTracker,
-    ModelSchedule,
-    TrackEstimate,
     TrackingParts,
     formation_counts,
-    model_for_formation,
-    step_many,
     tracking_parts,
 )
+from cofuse.shared.tracking.schedule import ModelSchedule
 from cofuse.shared.tracking.settings import TrackingSettings
 
 log = logging.getLogger("cofuse.fuse")

@@ -44,7 +44,8 @@ from cofuse.shared.recording import (
     inter_formation_links,
     rss_batches,
 )
-from cofuse.shared.tracker import DEFAULT_ATTITUDE_MAX_AGE_NS, DEFAULT_RESTART_AFTER_NS
+from cofuse.shared.tracking.attitude import DEFAULT_ATTITUDE_MAX_AGE_NS
+from cofuse.shared.tracking.formation import DEFAULT_RESTART_AFTER_NS
 from cofuse.shared.tracking.rounds import SEQ_MODULUS
 
 RSS, CALIBRATION, ATTITUDE, TRUTH, MODEL = "rss", "calibration", "attitude", "truth", "model"

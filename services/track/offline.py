@@ -1,9 +1,9 @@
-"""Run the per-formation trackers of shared/tracker.py over a recording, in message-time order,
+"""Run the per-formation trackers of shared/tracking/ over a recording, in message-time order,
 exactly as the live fuser would have received the same messages.
 
 Events are merged by time; at equal times attitude comes before the readings, and file order
 breaks the remaining ties, so a run is deterministic. A round waits for its attitude exactly as
-shared/tracker.EpochAssembler says, the attitude clock being the latest attitude sample's time.
+shared/tracking/assembler.EpochAssembler says, the attitude clock being the latest attitude sample's time.
 Models follow a ModelSchedule as in the live fuser: model.json (or --model) for every round,
 each update from its `valid_from_ns` on (its `t_ns` when it has none); rounds before the first
 model comes into force are not tracked, as the live fuser drops them.
@@ -24,18 +24,13 @@ from cofuse.shared.recording import (
     inter_formation_links,
     rss_batches,
 )
-from cofuse.shared.tracker import (
-    AttitudeBuffer,
-    Epoch,
-    EpochAssembler,
-    FormationTracker,
-    ModelSchedule,
-    TrackEstimate,
-    formation_counts,
-    joint_link_update,
-    model_for_formation,
-    tracking_parts,
-)
+from cofuse.shared.tracking.assembler import Epoch, EpochAssembler
+from cofuse.shared.tracking.attitude import AttitudeBuffer
+from cofuse.shared.tracking.formation import FormationTracker, TrackEstimate
+from cofuse.shared.tracking.links import joint_link_update
+from cofuse.shared.tracking.measurement import model_for_formation
+from cofuse.shared.tracking.pipeline import formation_counts, tracking_parts
+from cofuse.shared.tracking.schedule import ModelSchedule
 from cofuse.shared.tracking.settings import TrackingSettings
 
 _ATTITUDE, _RSS, _LINK = range(3)
@@ -69,7 +64,7 @@ class FormationRun:
 
     @property
     def counts(self) -> dict[str, int]:
-        """Readings grouped, combined and dropped by reason (shared/tracker.formation_counts)."""
+        """Readings grouped, combined and dropped by reason (shared/tracking/pipeline.formation_counts)."""
         return formation_counts(self.assembler, self.tracker)
 
 

@@ -28,7 +28,7 @@ import numpy as np
 from cofuse.services.track.offline import OfflineRun, floor_outline
 from cofuse.shared import baselines, geometry
 from cofuse.shared.recording import Recording
-from cofuse.shared.tracker import DROPS
+from cofuse.shared.tracking.pipeline import DROPS
 from cofuse.shared.tracking.start import MIN_ANCHORS
 
 METHODS = ("tracker", "nls", "centroid")

@@ -29,7 +29,7 @@ width late for most of them).
 windows; `--grouping` overrides it.
 
 Each policy only groups: unknown names and out-of-range values are filtered by the caller
-(shared/tracker.EpochAssembler), and the clock checks against far-future times live in the
+(shared/tracking/assembler.EpochAssembler), and the clock checks against far-future times live in the
 tracker and the fuser.
 """
 

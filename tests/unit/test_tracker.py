@@ -1,4 +1,4 @@
-"""shared/tracker.py: epoch assembly, attitude lookups, the per-formation tracker and the joint
+"""shared/tracking/ (assembler, attitude, formation, links): epoch assembly, attitude lookups, the per-formation tracker and the joint
 link update between formations."""
 
 from __future__ import annotations
@@ -11,19 +11,20 @@ from cofuse.shared import ekf, pathloss
 from cofuse.shared.ekf import FilterSettings, RobustUpdate, RssMeasurementModel
 from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.messages import Estimate, PathLossModelMsg, RssBatch, decode, encode
-from cofuse.shared.tracker import (
+from cofuse.shared.tracking.assembler import Epoch, EpochAssembler
+from cofuse.shared.tracking.attitude import AttitudeBuffer
+from cofuse.shared.tracking.formation import (
     MAX_FORWARD_STEP_NS,
-    AttitudeBuffer,
-    Epoch,
-    EpochAssembler,
     FormationTracker,
-    ModelSchedule,
-    SlantRangeMeasurementModel,
-    joint_link_update,
-    model_for_formation,
     step_many,
 )
+from cofuse.shared.tracking.links import joint_link_update
+from cofuse.shared.tracking.measurement import (
+    SlantRangeMeasurementModel,
+    model_for_formation,
+)
 from cofuse.shared.tracking.rounds import GroupingSettings, seq_newer
+from cofuse.shared.tracking.schedule import ModelSchedule
 
 RN = np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0]])
 RN_NAMES = ("r0", "r1", "r2", "r3")

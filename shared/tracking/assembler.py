@@ -1,0 +1,273 @@
+"""One formation's readings into Epochs: the round-grouping policy (shared/tracking/rounds.py)
+and the wait for each epoch's attitude, all in message time."""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from cofuse.shared.tracking.attitude import (
+    AttitudeBuffer,
+)
+from cofuse.shared.tracking.rounds import (
+    GroupingSettings,
+    Round,
+    RoundCounters,
+    SequenceRounds,
+    WindowRounds,
+    choose_grouping,
+)
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Epoch:
+    """One formation's readings for one update: a coordinator round or a window of readings
+    (shared/tracking/rounds.py), with the attitude at its time.
+
+    `z` (M, N) dBm, the mean of `count` (M, N) readings per link, NaN = not heard. `beacon_seq`
+    is the coordinator's counter, None for a window. `attitude` (M, 3) roll/pitch/yaw in radians
+    per node, row 0 being the carrier's attitude used for the geometry (see `EpochAssembler`), or
+    None when the formation never had one. `attitude_stale` is True when no sample was within the
+    maximum age (the last known or zero attitude was used, or none exists); `attitude_age_ns` is
+    |t − t_sample| of the carrier attitude, -1 when none.
+    """
+
+    formation: str
+    t_ns: int
+    beacon_seq: int | None
+    z: Array
+    attitude: Array | None
+    attitude_stale: bool
+    attitude_age_ns: int
+    count: NDArray[np.int64] | None = None
+
+    @property
+    def carrier_attitude(self) -> Array:
+        return np.zeros(3) if self.attitude is None else self.attitude[0]
+
+    @property
+    def readings(self) -> int:
+        """Readings this epoch combines."""
+        if self.count is None:
+            return int(np.count_nonzero(np.isfinite(self.z)))
+        return int(self.count.sum())
+
+    @property
+    def anchors(self) -> int:
+        """Distinct reference nodes heard by any node of the formation."""
+        return int(np.count_nonzero(np.isfinite(self.z).any(axis=0)))
+
+class BeaconBatch(Protocol):
+    """What the assembler reads from an RSS batch; messages.RssBatch has these fields."""
+
+    t_ns: int
+    formation: str
+    node: str
+    beacon_seq: int | None
+    rn: list[str]
+    rss_dbm: list[float]
+
+    def reading_times(self) -> list[int]: ...
+
+@dataclass
+class AssemblerCounters:
+    """Inputs the assembler dropped or merged, by reason (readings unless said otherwise)."""
+
+    unknown_node: int = 0
+    """Batches of a node that is not in the formation."""
+    unknown_rn: int = 0
+    bad_reading: int = 0
+    """Readings outside [-120, 0) dBm."""
+    no_beacon_seq: int = 0
+    """Readings without a beacon_seq under `--grouping sequence`."""
+    grouping_switched: int = 0
+    """Formations that saw a batch without a beacon_seq after rounds and moved to windows."""
+
+class EpochAssembler:
+    """Groups one formation's readings into Epochs with the policy of shared/tracking/rounds.py
+    (rounds by `beacon_seq`, else windows of message time; `grouping` chooses, "auto" from the
+    first batch: with a `beacon_seq`, rounds; without, windows — and a formation fed rounds that
+    then gets a batch without one moves to windows for good, counted in `grouping_switched`).
+
+    A closed round waits for its attitude before it is released as an Epoch: until every node
+    of the formation that has an IMU (has ever delivered a sample) has delivered one at or after
+    t. Each node's samples arrive in time order, so the two samples bracketing t are then known,
+    and the choice below is a function of message time only: the same for a live fuser, whose
+    RSS and attitude arrive on separate threads in any interleaving, and for `cofuse track`,
+    which reads them sorted. A round also stops waiting (a node's IMU went quiet) once the
+    attitude clock — `release`'s `clock_ns`, the newest attitude sample time seen from any node
+    — is past t + the buffer's maximum age: a sample of the quiet node arriving later could only
+    be fresh if it was delayed that much behind the other IMUs' samples. And it stops waiting on
+    `release_all()` / `flush()` (the live fuser's bounded wall-clock wait when no IMU reports at
+    all, and the end of a stream). These two are the only paths on which a live fuser can differ
+    from an offline run: a sample still in flight then is missed. Rounds are released in the
+    order they closed.
+
+    Attitude rule, at release: each node gets the sample nearest to the epoch time among the two
+    bracketing it, within the buffer's maximum age. The carrier attitude (row 0, which the
+    geometry uses) is the host's, else the first node's in formation order that has one — the
+    carrier is rigid, so every node's IMU sees the same attitude. When no node has a fresh
+    sample the epoch is flagged stale and uses the formation's last carrier attitude, else zeros
+    (level, facing +x); nodes without a fresh sample of their own get the carrier attitude.
+    Without any attitude ever seen for the formation, `attitude` is None (a one-node formation
+    needs none).
+    """
+
+    def __init__(self, formation: str, nodes: Sequence[str], rn_names: Sequence[str],
+                 attitude: AttitudeBuffer | None = None,
+                 grouping: GroupingSettings = GroupingSettings()) -> None:
+        self.formation = formation
+        self.nodes = tuple(nodes)
+        self.rn_names = tuple(rn_names)
+        self._node_index = {name: i for i, name in enumerate(self.nodes)}
+        self._rn_index = {name: j for j, name in enumerate(self.rn_names)}
+        self.attitude = attitude
+        self.grouping = grouping
+        self.counters = AssemblerCounters()
+        self.policy: SequenceRounds | WindowRounds | None = None
+        self._retired = RoundCounters()
+        """Counters of a sequence policy the formation moved away from."""
+        self._held: deque[Round] = deque()
+        """Closed rounds waiting for their attitude, oldest first."""
+        self._last_carrier: Array | None = None
+
+    @property
+    def held(self) -> int:
+        """Closed rounds waiting for their attitude."""
+        return len(self._held)
+
+    @property
+    def round_counters(self) -> RoundCounters:
+        """What the grouping did, over the assembler's life."""
+        current = self.policy.counters if self.policy is not None else RoundCounters()
+        return RoundCounters(**{name: getattr(current, name) + getattr(self._retired, name)
+                                for name in RoundCounters.__dataclass_fields__})
+
+    @property
+    def is_open(self) -> bool:
+        """Whether a round is still collecting readings."""
+        return self.policy is not None and self.policy.is_open
+
+    def add(self, batch: BeaconBatch) -> list[Epoch]:
+        """Take one batch; the epochs released (rounds it closed whose attitude is known)."""
+        node = self._node_index.get(batch.node)
+        if node is None or batch.formation != self.formation:
+            self.counters.unknown_node += 1
+            return []
+        rn, rss, times = self._readings(batch)
+        policy = self._policy_for(batch)
+        if policy is None:
+            self.counters.no_beacon_seq += len(rn)
+            return []
+        if isinstance(policy, SequenceRounds):
+            rounds = policy.add(node, int(batch.beacon_seq), rn, rss, times, int(batch.t_ns))
+        else:
+            rounds = policy.add(node, rn, rss, times)
+        self._held.extend(rounds)
+        return self.release()
+
+    def _readings(self, batch: BeaconBatch) -> tuple[NDArray[np.int64], Array, NDArray[np.int64]]:
+        """The batch's readings of known RNs within the physical range: (RN index, dBm, t_ns)."""
+        index = self._rn_index
+        rn = np.fromiter((index.get(name, -1) for name in batch.rn), dtype=np.int64,
+                         count=len(batch.rn))
+        rss = np.asarray(batch.rss_dbm, dtype=np.float64)
+        t_ns = np.asarray(batch.reading_times(), dtype=np.int64)
+        known = rn >= 0
+        valid = known & (rss >= -120.0) & (rss < 0.0)  # NaN compares False: not valid
+        if not valid.all():
+            self.counters.unknown_rn += int(np.count_nonzero(~known))
+            self.counters.bad_reading += int(np.count_nonzero(known & ~valid))
+            rn, rss, t_ns = rn[valid], rss[valid], t_ns[valid]
+        return rn, rss, t_ns
+
+    def _policy_for(self, batch: BeaconBatch) -> SequenceRounds | WindowRounds | None:
+        has_seq = batch.beacon_seq is not None
+        M, N = len(self.nodes), len(self.rn_names)
+        if self.policy is None:
+            if self.grouping.grouping == "sequence" and not has_seq:
+                return None
+            if choose_grouping(self.grouping.grouping, has_seq) == "sequence":
+                self.policy = SequenceRounds(M, N)
+            else:
+                self.policy = WindowRounds(M, N, self.grouping.window_ns,
+                                           self.grouping.lateness_ns)
+        elif isinstance(self.policy, SequenceRounds) and not has_seq:
+            if self.grouping.grouping == "sequence":
+                return None
+            # Auto: readings without a round joined a formation fed rounds (say, a scanner
+            # beside a coordinator); windows group both shapes, rounds only one.
+            self.counters.grouping_switched += 1
+            self._held.extend(self.policy.close())
+            self._retired = self.round_counters
+            self.policy = WindowRounds(M, N, self.grouping.window_ns, self.grouping.lateness_ns)
+        return self.policy
+
+    def release(self, clock_ns: int | None = None) -> list[Epoch]:
+        """The held rounds whose attitude is now known, or — with the attitude clock `clock_ns`
+        (the newest attitude sample time) past their time by more than the maximum attitude age
+        — that waited long enough."""
+        out = []
+        while self._held and self._settled(self._held[0].t_ns, clock_ns):
+            out.append(self._epoch(self._held.popleft()))
+        return out
+
+    def release_all(self) -> list[Epoch]:
+        """Every held round, with whatever attitude has arrived."""
+        out = [self._epoch(held) for held in self._held]
+        self._held.clear()
+        return out
+
+    def close_idle(self, idle_ns: int) -> list[Epoch]:
+        """What `idle_ns` without a reading closes: a coordinator round, however incomplete;
+        the windows a reading `idle_ns` after the newest one would close. The epochs released."""
+        if isinstance(self.policy, WindowRounds) and self.policy.clock_ns is not None:
+            self._held.extend(self.policy.close_until(self.policy.clock_ns + idle_ns))
+            return self.release()
+        return self.close()
+
+    def close(self) -> list[Epoch]:
+        """Close the open round, if any, however incomplete; the epochs released."""
+        if self.policy is not None:
+            self._held.extend(self.policy.close())
+        return self.release()
+
+    def flush(self) -> list[Epoch]:
+        """Close the open round and release every round (the end of a stream)."""
+        if self.policy is not None:
+            self._held.extend(self.policy.close())
+        return self.release_all()
+
+    def _settled(self, t_ns: int, clock_ns: int | None) -> bool:
+        buffer = self.attitude
+        if buffer is None:
+            return True
+        if clock_ns is not None and clock_ns > t_ns + buffer.max_age_ns:
+            return True
+        return all(buffer.has_sample_from(n, t_ns) for n in self.nodes if buffer.knows(n))
+
+    def _epoch(self, held: Round) -> Epoch:
+        attitude, stale, age = self._attitude_at(held.t_ns)
+        return Epoch(self.formation, held.t_ns, held.beacon_seq, held.z, attitude, stale, age,
+                     held.count)
+
+    def _attitude_at(self, t_ns: int) -> tuple[Array | None, bool, int]:
+        buffer = self.attitude
+        if buffer is None or not any(buffer.knows(n) for n in self.nodes):
+            return None, True, -1
+        fresh = [buffer.nearest(n, t_ns) for n in self.nodes]
+        carrier = next((f for f in fresh if f is not None), None)
+        if carrier is None:
+            last = self._last_carrier
+            fallback = np.zeros(3) if last is None else last
+            return np.tile(fallback, (len(self.nodes), 1)), True, -1
+        self._last_carrier = carrier[0]
+        rows = np.array([f[0] if f is not None else carrier[0] for f in fresh])
+        rows[0] = carrier[0]
+        return rows, False, int(carrier[1])

@@ -1,0 +1,396 @@
+"""One formation's EKF track (FormationTracker), and many formations advanced in one stacked
+update (step_many)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from cofuse.shared import geometry
+from cofuse.shared.ekf import (
+    BatchedEngine,
+    FilterSettings,
+    position_slice,
+    velocity_slice,
+)
+from cofuse.shared.geometry import FloorOutline
+from cofuse.shared.messages import Estimate, PathLossModelMsg
+from cofuse.shared.pathloss import PathLossModel
+from cofuse.shared.tracking.assembler import (
+    Epoch,
+)
+from cofuse.shared.tracking.measurement import (
+    measurement_model,
+    model_for_formation,
+)
+from cofuse.shared.tracking.start import (
+    DEFAULT_CONSISTENCY_PROBABILITY,
+    DEFAULT_CONSISTENCY_WINDOW_NS,
+    DEFAULT_START_WINDOW_NS,
+    MIN_ANCHORS,
+    ConsistencyMonitor,
+    StartPool,
+    fix,
+)
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+
+DEFAULT_RESTART_AFTER_NS = 5_000_000_000
+"""A formation silent for longer than 5 s starts a new track: in that time a walker may have
+gone 3-5 m anywhere, so its old velocity only misleads, and a constant-velocity prediction over
+minutes leaves a covariance so large that the first update is numerically meaningless."""
+
+MAX_FORWARD_STEP_NS = 60_000_000_000
+"""A round more than 60 s after the formation's last update is a clock outlier (a gateway stamping
+one frame far in the future) until the next round confirms the new time base: fusing it would
+move the track's time there and drop every genuine round after it as older. Longer than any
+restart gap worth bridging, far shorter than a clock error that would freeze a track."""
+
+@dataclass(frozen=True)
+class TrackEstimate:
+    """The state of one formation after fusing one epoch. `start` is why this estimate begins a
+    track ("first", "silence", "diverged", "inconsistent"), "" when it continues one."""
+
+    formation: str
+    t_ns: int
+    position: Array
+    velocity: Array
+    covariance: Array
+    node_positions: Array
+    used: int
+    rejected: int
+    nis: float
+    attitude_stale: bool
+    attitude_age_ns: int
+    start: str = ""
+
+    def to_message(self, nodes: Sequence[str], fuser: str = "") -> Estimate:
+        """The wire Estimate the live fuser (instance `fuser`) publishes."""
+        return Estimate(t_ns=self.t_ns, formation=self.formation,
+                        position=self.position.tolist(), velocity=self.velocity.tolist(),
+                        covariance=self.covariance.ravel().tolist(),
+                        covariance_dim=self.covariance.shape[0], node=list(nodes),
+                        node_position=self.node_positions.tolist(), readings_used=self.used,
+                        readings_rejected=self.rejected, attitude_age_ns=self.attitude_age_ns,
+                        attitude_stale=self.attitude_stale, track_start=self.start,
+                        fuser=fuser)
+
+@dataclass
+class TrackerCounters:
+    epochs: int = 0
+    """Epochs fused (a track's start included)."""
+    dropped_old: int = 0
+    """Epochs older than the last update, dropped (time only moves forward in a filter)."""
+    silent: int = 0
+    """Epochs without a single usable reading (nothing to fuse)."""
+    pooled: int = 0
+    """Epochs whose readings were kept for a start's fix (too few anchors yet), not fused."""
+    starts: int = 0
+    """Tracks started from a fix: the first one and every restart below."""
+    restarts: int = 0
+    """Tracks started afresh after a silence longer than `restart_after_ns`."""
+    reinitialised: int = 0
+    """Tracks re-initialised because their innovations stayed inconsistent."""
+    future_timestamp: int = 0
+    """Epochs more than `max_forward_step_ns` after the last update, not fused (see `step`)."""
+    diverged: int = 0
+    """Updates whose state or covariance came out non-finite: not reported, track restarted."""
+    projected: int = 0
+    """Updates whose estimate left the floor outline and was moved back onto it."""
+    link_updates: int = 0
+    links_dropped: int = 0
+
+@dataclass(frozen=True)
+class UpdatePlan:
+    """An epoch that is an ordinary EKF update of a running track: its readings (1, M·N)."""
+
+    z: Array
+
+@dataclass(frozen=True)
+class StartSettings:
+    """How a track starts and when it re-initialises (shared/tracking/start.py)."""
+
+    window_ns: int = DEFAULT_START_WINDOW_NS
+    min_anchors: int = MIN_ANCHORS
+    consistency_window_ns: int = DEFAULT_CONSISTENCY_WINDOW_NS
+    consistency_probability: float | None = DEFAULT_CONSISTENCY_PROBABILITY
+
+class FormationTracker:
+    """One formation's EKF track: started from a multilateration fix on at least three distinct
+    anchors (shared/tracking/start.py; the readings of epochs with fewer are pooled over a short
+    window), advanced by the time between epochs from their timestamps, updated by the
+    BatchedEngine with the attitude's world offsets. Deterministic: the same epochs give
+    bit-identical estimates.
+
+    `height_delta` (M, N): node heights minus RN heights, for a 2D site with heights (slant
+    ranges). After a silence longer than `restart_after_ns`, after a diverged update, and when the
+    innovations stay inconsistent (ConsistencyMonitor), the track starts afresh from a new fix;
+    the first estimate of every track says why (`TrackEstimate.start`). With an `outline`, the
+    host estimate is kept on the floor (FloorOutline). The engine is a one-formation
+    BatchedEngine (K = 1): formations report at their own times and with their own per-node
+    offsets, which one shared measurement model cannot hold.
+
+    Two guards keep one bad input from ending a track. An epoch more than `max_forward_step_ns`
+    after the last update is not fused but held as a candidate time base: if the next epoch is
+    within that bound of it, the clock really moved (a long outage) and that epoch is fused,
+    restarting the track; otherwise the candidate was an outlier. Either way the candidate is
+    counted in `future_timestamp`. An update whose state or covariance is not finite is counted
+    in `diverged`, not reported, and the next epochs start a fresh track.
+    """
+
+    def __init__(self, settings: FilterSettings, rn_positions: ArrayLike, body_offsets: ArrayLike,
+                 path_loss: PathLossModel, bias: ArrayLike | None = None, *,
+                 height_delta: ArrayLike | None = None, formation: str = "",
+                 restart_after_ns: int = DEFAULT_RESTART_AFTER_NS,
+                 max_forward_step_ns: int = MAX_FORWARD_STEP_NS,
+                 outline: FloorOutline | None = None,
+                 start: StartSettings = StartSettings()) -> None:
+        self.settings = settings
+        self.max_forward_step_ns = int(max_forward_step_ns)
+        self._candidate_t_ns: int | None = None
+        """The time of the last epoch held back as too far ahead, until the next epoch."""
+        self.outline = outline
+        self.restart_after_ns = int(restart_after_ns)
+        self.formation = formation
+        self.rn_positions = np.array(rn_positions, dtype=np.float64)
+        self.body_offsets = np.array(body_offsets, dtype=np.float64)
+        if self.body_offsets.ndim != 2 or self.body_offsets.shape[1] != settings.D:
+            raise ValueError(f"body_offsets must be (M, {settings.D}), got "
+                             f"{self.body_offsets.shape}")
+        self.height_delta = None if height_delta is None else np.array(height_delta, float)
+        self.measurement = measurement_model(self.rn_positions, path_loss, bias,
+                                             self.height_delta)
+        self.engine: BatchedEngine | None = None
+        self.last_t_ns: int | None = None
+        self.offsets_world = np.zeros_like(self.body_offsets)
+        self.counters = TrackerCounters()
+        self.model: PathLossModelMsg | None = None
+        """The model message `use_model` last switched to (None: the constructor's path loss)."""
+        self.pool = StartPool(start.window_ns, start.min_anchors)
+        self.consistency = ConsistencyMonitor(start.consistency_window_ns,
+                                              start.consistency_probability)
+        self._start_reason = "first"
+        """Why the next track starts (while `engine` is None)."""
+        self._resumed = False
+        """The next estimate continues a resumed track (flagged "resumed")."""
+
+    @property
+    def M(self) -> int:
+        return self.body_offsets.shape[0]
+
+    @property
+    def N(self) -> int:
+        return self.rn_positions.shape[0]
+
+    @property
+    def started(self) -> bool:
+        return self.engine is not None
+
+    def set_path_loss(self, path_loss: PathLossModel, bias: ArrayLike | None = None) -> None:
+        """Use a new model from the next update on (a calibration refit); the track continues."""
+        self.measurement = measurement_model(self.rn_positions, path_loss, bias,
+                                             self.height_delta)
+        if self.engine is not None:
+            self.engine = BatchedEngine(self.settings, self.measurement, self.engine.x,
+                                        self.engine.P)
+
+    def use_model(self, model: PathLossModelMsg, rn_names: Sequence[str],
+                  nodes: Sequence[str]) -> None:
+        """Fuse with `model` (its offsets for these RNs and nodes) from the next update on; a
+        no-op when it is already the one in use."""
+        if model is not self.model:
+            self.set_path_loss(*model_for_formation(model, rn_names, nodes))
+            self.model = model
+
+    def resume(self, t_ns: int, x: ArrayLike, P: ArrayLike) -> bool:
+        """Continue the track that an estimate published at t_ns describes (state x (S,) =
+        [position, velocity], covariance P (S, S)): a formation taken over from another fuser,
+        or this fuser's own before a restart. Its next estimate is flagged "resumed"; a silence
+        longer than the restart gap still starts afresh. False (nothing changes) when the track
+        has started already or the state does not fit."""
+        x = np.asarray(x, dtype=np.float64)
+        P = np.asarray(P, dtype=np.float64)
+        S = self.settings.S
+        if (self.engine is not None or x.shape != (S,) or P.shape != (S, S)
+                or not (np.isfinite(x).all() and np.isfinite(P).all())):
+            return False
+        self.engine = BatchedEngine(self.settings, self.measurement, x[None].copy(),
+                                    P[None].copy())
+        self.last_t_ns = int(t_ns)
+        self._resumed = True
+        self.consistency.reset()
+        return True
+
+    def advance(self, t_ns: int) -> bool:
+        """Predict the track to t_ns; False (and nothing changes) when t_ns is in its past or
+        the track has not started."""
+        if self.engine is None or t_ns < self.last_t_ns:
+            return False
+        self.engine.predict(np.array([(t_ns - self.last_t_ns) * 1e-9]))
+        self.last_t_ns = t_ns
+        return True
+
+    def step(self, epoch: Epoch) -> TrackEstimate | None:
+        """Fuse one epoch; None when it is older than the last update, too far ahead of it
+        (unless confirming a candidate time base), has no reading, is pooled for a start's fix,
+        or diverged. `step_many` does the same for many trackers at once."""
+        plan = self.prepare(epoch)
+        if not isinstance(plan, UpdatePlan):
+            return plan
+        self.advance(epoch.t_ns)
+        with np.errstate(all="ignore"):  # a diverging update is caught in finish()
+            report = self.engine.update(plan.z, self.offsets_world[None])
+        return self.finish(epoch, int(report.used[0]), int(report.rejected[0]),
+                           float(report.nis[0]))
+
+    def prepare(self, epoch: Epoch) -> UpdatePlan | TrackEstimate | None:
+        """Everything of `step` before the EKF update: the guards, and a track's (re)start. An
+        UpdatePlan when the epoch is an ordinary update of a running track, else what `step`
+        returns for it."""
+        if self.last_t_ns is not None and epoch.t_ns < self.last_t_ns:
+            self.counters.dropped_old += 1
+            return None
+        candidate, self._candidate_t_ns = self._candidate_t_ns, None
+        if (self.last_t_ns is not None
+                and epoch.t_ns - self.last_t_ns > self.max_forward_step_ns
+                and (candidate is None
+                     or abs(epoch.t_ns - candidate) > self.max_forward_step_ns)):
+            self.counters.future_timestamp += 1
+            self._candidate_t_ns = epoch.t_ns
+            return None
+        z = np.asarray(epoch.z, dtype=np.float64).reshape(1, self.M * self.N)
+        if not np.isfinite(z).any():
+            self.counters.silent += 1
+            return None
+        self.offsets_world = geometry.world_offsets(self.body_offsets, epoch.carrier_attitude)
+        if self.engine is not None and epoch.t_ns - self.last_t_ns > self.restart_after_ns:
+            self.counters.restarts += 1
+            self._stop_track("silence")
+        if self.engine is None:
+            return self._start(epoch)
+        return UpdatePlan(z)
+
+    def finish(self, epoch: Epoch, used: int, rejected: int, nis: float
+               ) -> TrackEstimate | None:
+        """Everything of `step` after the EKF update of an UpdatePlan."""
+        if not (np.isfinite(self.engine.x).all() and np.isfinite(self.engine.P).all()):
+            self.counters.diverged += 1
+            self._stop_track("diverged")
+            return None
+        if self.consistency.add(epoch.t_ns, nis, used):
+            self.counters.reinitialised += 1
+            self._stop_track("inconsistent")
+            return self._start(epoch)
+        self.keep_on_floor()
+        self.counters.epochs += 1
+        start, self._resumed = ("resumed" if self._resumed else ""), False
+        return self.estimate(epoch, used, rejected, nis, start=start)
+
+    def _stop_track(self, reason: str) -> None:
+        self.engine = None
+        self._resumed = False
+        self._start_reason = reason
+        self.pool.clear()
+        self.consistency.reset()
+
+    def _start(self, epoch: Epoch) -> TrackEstimate | None:
+        """Pool the epoch's readings; once they hold enough anchors, start the track at their
+        fix (the estimate of this epoch, flagged with why the track starts)."""
+        self.pool.add(epoch.t_ns, epoch.z, epoch.count)
+        if not self.pool.ready:
+            self.counters.pooled += 1
+            return None
+        x0, P0 = fix(self.pool.pooled(), self.offsets_world, self.measurement, self.outline)
+        if not (np.isfinite(x0).all() and np.isfinite(P0).all()):
+            self.counters.pooled += 1
+            return None
+        self.engine = BatchedEngine(self.settings, self.measurement, x0[None], P0[None])
+        self.last_t_ns = epoch.t_ns
+        readings = self.pool.readings
+        self.pool.clear()
+        self.counters.starts += 1
+        self.counters.epochs += 1
+        reason, self._start_reason = self._start_reason, ""
+        return self.estimate(epoch, readings, 0, float("nan"), start=reason)
+
+    def keep_on_floor(self) -> None:
+        """Move the host estimate back onto the floor outline if it left it."""
+        if self.outline is None:
+            return
+        x = self.engine.x[0]
+        projected, outward = self.outline.project(x[:2])
+        if outward is None:
+            return
+        self.counters.projected += 1
+        x[:2] = projected
+        v = x[self.settings.D:self.settings.D + 2]
+        speed_out = float(v @ outward)
+        if speed_out > 0:
+            v -= speed_out * outward
+
+    def estimate(self, epoch: Epoch, used: int, rejected: int, nis: float, start: str = ""
+                 ) -> TrackEstimate:
+        D = self.settings.D
+        x, P = self.engine.x[0], self.engine.P[0]
+        position = x[position_slice(D)].copy()
+        return TrackEstimate(self.formation, epoch.t_ns, position, x[velocity_slice(D)].copy(),
+                             P.copy(), geometry.node_positions(position, self.offsets_world),
+                             used, rejected, nis, epoch.attitude_stale, epoch.attitude_age_ns,
+                             start)
+
+    def node_position(self, node: int) -> Array:
+        """Current position of node `node` (0 = host) with the last attitude's offsets."""
+        return self.engine.x[0, :self.settings.D] + self.offsets_world[node]
+
+def step_many(work: Sequence[tuple[FormationTracker, Epoch]]) -> list[TrackEstimate | None]:
+    """`tracker.step(epoch)` for each (tracker, epoch) pair — each tracker at most once — with
+    the EKF predict and update of every ordinary update done in one BatchedEngine call per
+    stack of alike formations: the same filter settings, model in force and shape (M, N, slant
+    ranges or not). Formations are stacked with their own state, covariance, time step, attitude
+    offsets, per-node model offsets and heights, so the estimates are those of `step`, bit for
+    bit (tests/unit/test_tracker.py), at a fraction of the cost per formation."""
+    out: list[TrackEstimate | None] = [None] * len(work)
+    stacks: dict[tuple, list[int]] = {}
+    plans: dict[int, UpdatePlan] = {}
+    for k, (tracker, epoch) in enumerate(work):
+        plan = tracker.prepare(epoch)
+        if isinstance(plan, UpdatePlan) and not (np.isfinite(tracker.engine.x).all()
+                                                 and np.isfinite(tracker.engine.P).all()):
+            out[k] = tracker.finish(epoch, 0, 0, float("nan"))  # counted as diverged
+        elif isinstance(plan, UpdatePlan):
+            plans[k] = plan
+            m = tracker.measurement
+            key = (id(tracker.settings), id(tracker.model) if tracker.model is not None
+                   else id(m.path_loss), tracker.M, tracker.N, type(m), m.bias is None)
+            stacks.setdefault(key, []).append(k)
+        else:
+            out[k] = plan
+    for members in stacks.values():
+        trackers = [work[k][0] for k in members]
+        epochs = [work[k][1] for k in members]
+        first = trackers[0]
+        m = first.measurement
+        T = np.array([(e.t_ns - t.last_t_ns) * 1e-9 for t, e in zip(trackers, epochs)])
+        x = np.concatenate([t.engine.x for t in trackers])
+        P = np.concatenate([t.engine.P for t in trackers])
+        bias = None if m.bias is None else np.stack([t.measurement.bias for t in trackers])
+        heights = getattr(m, "height_delta", None)
+        if heights is not None:
+            heights = np.stack([t.measurement.height_delta for t in trackers])
+        stacked = measurement_model(first.rn_positions, m.path_loss, bias, heights)
+        engine = BatchedEngine(first.settings, stacked, x, P)
+        engine.predict(T)
+        z = np.concatenate([plans[k].z for k in members])
+        offsets = np.stack([t.offsets_world for t in trackers])
+        with np.errstate(all="ignore"):  # a diverging update is caught in finish()
+            report = engine.update(z, offsets)
+        for i, (k, tracker, epoch) in enumerate(zip(members, trackers, epochs)):
+            tracker.engine.x[0] = engine.x[i]
+            tracker.engine.P[0] = engine.P[i]
+            tracker.last_t_ns = epoch.t_ns
+            out[k] = tracker.finish(epoch, int(report.used[i]), int(report.rejected[i]),
+                                    float(report.nis[i]))
+    return out
