@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("cofuse.services.bench.cli", "benchmarks (`cofuse bench engine`): filterpy vs batched EKF engine"),
     "import": ("cofuse.services.importers.cli", "convert a public RSS data set (kolakowski, yu) into cofuse recordings"),
     "track": ("cofuse.services.track.cli", "track a recording offline and report its accuracy against ground truth and baselines"),
+    "tune": ("cofuse.services.tune.cli", "choose tracking settings (q, robust update, noise, window) on a recording with ground truth"),
     "calibrate-offline": ("cofuse.services.calibrate_offline.cli", "fit the path-loss model from a recording with ground truth"),
     "router": ("cofuse.services.router.cli", "Zenoh router for the services (tcp/127.0.0.1:7447 by default)"),
     "ingest": ("cofuse.services.ingest.cli", "read a Z-Stack coordinator's serial line, publish RSS batches and calibration samples"),

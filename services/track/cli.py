@@ -8,9 +8,16 @@ The path-loss model is --model FILE (as written by `cofuse calibrate-offline` or
 starts when the first update comes into force). Exit code 2 for a malformed recording or model
 (the message names file, line and column).
 
+The error scored by default (--error auto) is the one the truth can tell: x, y only when the
+truth carries no real height (a 3D site whose truth z is one constant), every dimension
+otherwise. A 2D site does not track height: its estimates (--out) leave z empty, even when its
+nodes have mounting heights for the slant ranges. Settings: --settings FILE as `cofuse tune`
+writes it (docs/tuning.md), each key overridden by its flag.
+
 examples (docs/real-data.md):
-  cofuse track rec/kolakowski/robot --model model.json --error horizontal --plot cdf.png \
-      --out estimates.csv --json report.json --rerun-save run.rrd
+  cofuse tune rec/kolakowski/calibration --model model.json --out kolakowski.toml
+  cofuse track rec/kolakowski/robot --model model.json --settings kolakowski.toml \
+      --plot cdf.png --out estimates.csv --json report.json --rerun-save run.rrd
   cofuse track rec/yu/canteen-2 --model yu.json --links   # fuse the phone-to-phone RSS too
 """
 
@@ -23,11 +30,18 @@ import msgspec
 from dataclasses import dataclass
 from pathlib import Path
 
-from cofuse.services.track.offline import OfflineConfig, TrackingError, track_recording
+from cofuse.services.track.offline import (
+    OfflineConfig,
+    TrackingError,
+    recording_models,
+    track_recording,
+)
 from cofuse.services.track.report import (
+    ERRORS,
     format_behaviour,
     format_counts,
     format_table,
+    horizontal_error,
     pooled,
     report_dict,
     score,
@@ -37,7 +51,7 @@ from cofuse.services.track.report import (
     write_rerun,
 )
 from cofuse.shared.config import ConfigError
-from cofuse.shared.recording import RecordingError, load_model, load_recording
+from cofuse.shared.recording import RecordingError, load_recording
 from cofuse.shared.tracking.settings import (
     TrackingSettings,
     add_tracking_arguments,
@@ -61,14 +75,15 @@ class TrackConfig:
     settings: TrackingSettings
     links: bool
     truth_max_gap_s: float
-    horizontal: bool
+    error: str
+    """One of report.ERRORS; `auto` is resolved against the recording's truth."""
     out: Path | None
     json: Path | None
     plot: Path | None
     rerun_save: Path | None
 
 
-def _positive(text: str) -> float:
+def positive(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -76,6 +91,15 @@ def _positive(text: str) -> float:
     if not value > 0:
         raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
     return value
+
+
+def add_error_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--error", choices=ERRORS, default="auto",
+                        help="score the position error in every dimension of the site (full), "
+                             "in x, y only (horizontal: a 3D track against a floor-plan truth), "
+                             "or (auto, default) horizontal when the truth carries no real "
+                             "height — a 3D site whose truth z is one constant, as an imported "
+                             "robot's mast height — and full otherwise (a 2D site has only x, y)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -88,13 +112,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--links", action="store_true",
                         help="also fuse RSS between mobile nodes of different formations (a "
                              "joint update of both tracks; needs a model with `mn_link`)")
-    parser.add_argument("--truth-max-gap", type=_positive, default=DEFAULT_MAX_GAP_S, metavar="S",
+    parser.add_argument("--truth-max-gap", type=positive, default=DEFAULT_MAX_GAP_S, metavar="S",
                         help="score an epoch only if truth samples lie within S seconds on both "
                              f"sides (default {DEFAULT_MAX_GAP_S})")
-    parser.add_argument("--error", choices=("full", "horizontal"), default="full",
-                        help="score the position error in every dimension of the site (full, "
-                             "default) or in x, y only (horizontal: a 3D track against a "
-                             "floor-plan truth)")
+    add_error_argument(parser)
     parser.add_argument("--out", type=Path, help="write the estimates as CSV (t_ns, formation, "
                                                  "x, y, z, ...)")
     parser.add_argument("--json", type=Path, help="write the report as a JSON object")
@@ -111,28 +132,17 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_INPUT
     return main(TrackConfig(
         recording=args.recording, model=args.model, settings=settings, links=args.links,
-        truth_max_gap_s=args.truth_max_gap, horizontal=args.error == "horizontal", out=args.out,
+        truth_max_gap_s=args.truth_max_gap, error=args.error, out=args.out,
         json=args.json, plot=args.plot, rerun_save=args.rerun_save))
 
 
 def main(config: TrackConfig) -> int:
     try:
         recording = load_recording(config.recording)
-        if config.model is not None:
-            model, updates = load_model(config.model), ()
-            source = str(config.model)
-        elif recording.model is not None or recording.model_updates:
-            # Like the live fuser: model.json for the whole run; without it, nothing is tracked
-            # before the first update comes into force (its valid_from_ns).
-            model, updates = recording.model, recording.model_updates
-            source = f"{config.recording}/" + ("model.json" if model is not None
-                                               else "model-updates.jsonl")
-        else:
-            raise TrackingError(f"{config.recording} has no model.json: give --model FILE (fit "
-                                "one with `cofuse calibrate-offline`)")
-        first = model or updates[0]
+        models = recording_models(recording, config.model)
+        first, source = models.first, models.source
         offline = OfflineConfig(config.settings, config.links)
-        run = track_recording(recording, model, updates, offline,
+        run = track_recording(recording, models.model, models.updates, offline,
                               getattr(first, "mn_link", None))
     except RecordingError as exc:
         print(f"cofuse track: {exc}", file=sys.stderr)
@@ -141,7 +151,8 @@ def main(config: TrackConfig) -> int:
         print(f"cofuse track: {exc}", file=sys.stderr)
         return EXIT_INPUT
 
-    scores = score(recording, run, int(config.truth_max_gap_s * 1e9), config.horizontal)
+    horizontal = horizontal_error(recording, config.error)
+    scores = score(recording, run, int(config.truth_max_gap_s * 1e9), horizontal)
     epochs = sum(len(f.epochs) for f in run.formations.values())
     print(f"{config.recording}: {len(run.formations)} formation(s), {epochs} epochs tracked in "
           f"{run.cpu_s:.3f} s CPU; model {source} ({first.kind}, A={first.A:.2f} dBm, "
@@ -154,7 +165,10 @@ def main(config: TrackConfig) -> int:
     if config.links:
         print(f"  phone-to-phone links: {run.links_fused} fused, {run.links_rejected} rejected "
               "or unusable")
-    kind = ", horizontal" if config.horizontal else ""
+    kind = ", horizontal" if horizontal else ""
+    if config.error == "auto" and horizontal:
+        print("  error in x, y only (--error auto: the truth's height is one constant, no "
+              "measured height)")
     if not any(s.scored.any() for s in scores.values()):
         print("  no ground truth to score against")
     else:
@@ -170,7 +184,7 @@ def main(config: TrackConfig) -> int:
         print(format_counts(formation.counts))
     settings_record = msgspec.to_builtins(config.settings) | {
         "links": config.links, "model": source, "truth_max_gap_s": config.truth_max_gap_s,
-        "error": "horizontal" if config.horizontal else "full"}
+        "error": "horizontal" if horizontal else "full"}
     if config.out:
         write_estimates(config.out, recording, run, scores)
     if config.json:

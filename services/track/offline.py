@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -23,6 +24,7 @@ from cofuse.shared.recording import (
     LinkModel,
     Recording,
     inter_formation_links,
+    load_model,
     rss_batches,
 )
 from cofuse.shared.geometry import FloorOutline
@@ -110,6 +112,39 @@ def model_schedule(model: PathLossModelMsg | None,
     for update in model_updates:
         schedule.add(update, update.in_force_from_ns)
     return schedule
+
+
+@dataclass(frozen=True)
+class RecordingModels:
+    """The path-loss models a recording is tracked with, and where they came from."""
+
+    model: PathLossModelMsg | None
+    """In force for the whole run (None: only the updates)."""
+    updates: tuple[PathLossModelMsg, ...]
+    source: str
+
+    @property
+    def first(self) -> PathLossModelMsg:
+        return self.model or self.updates[0]
+
+    @property
+    def sigmas(self) -> set[float]:
+        return {m.sigma for m in (self.model, *self.updates) if m is not None}
+
+
+def recording_models(recording: Recording, model_file: Path | None) -> RecordingModels:
+    """`model_file` (written by `cofuse calibrate-offline`) for the whole run when given, else
+    the recording's own: model.json for the whole run and model-updates.jsonl, each update from
+    its start, like the live fuser (without model.json nothing is tracked before the first update
+    comes into force). TrackingError when there is none; RecordingError for a malformed file."""
+    if model_file is not None:
+        return RecordingModels(load_model(model_file), (), str(model_file))
+    if recording.model is not None or recording.model_updates:
+        name = "model.json" if recording.model is not None else "model-updates.jsonl"
+        return RecordingModels(recording.model, recording.model_updates,
+                               f"{recording.path}/{name}")
+    raise TrackingError(f"{recording.path} has no model.json: give --model FILE (fit one with "
+                        "`cofuse calibrate-offline`)")
 
 
 def track_recording(recording: Recording, model: PathLossModelMsg | None,

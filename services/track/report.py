@@ -33,6 +33,8 @@ from cofuse.shared.tracker import DROPS
 from cofuse.shared.tracking.start import MIN_ANCHORS
 
 METHODS = ("tracker", "nls", "centroid")
+ERRORS = ("auto", "full", "horizontal")
+"""What `--error` can score: see horizontal_error."""
 LABELS = {"tracker": "cofuse EKF", "nls": "NLS multilateration", "centroid": "weighted centroid",
           "tracker_anchored": "cofuse EKF, ≥3 anchors"}
 OVER_M = 2.0
@@ -97,10 +99,12 @@ class Behaviour:
     """Longest stretch of scored epochs with the error above OVER_M."""
 
 
-def score(recording: Recording, run: OfflineRun, max_gap_ns: int, horizontal: bool = False
-          ) -> dict[str, FormationScore]:
+def score(recording: Recording, run: OfflineRun, max_gap_ns: int, horizontal: bool = False,
+          baselines_too: bool = True) -> dict[str, FormationScore]:
     """Baselines on the readings of every epoch with enough anchors, and the errors of all
-    three methods."""
+    three methods; without `baselines_too`, the tracker's only (the baselines' positions and
+    figures are NaN: `cofuse tune` scores dozens of settings, and the bounded least-squares fit
+    of every epoch costs more than tracking it)."""
     site = recording.site
     D = site.dim
     outline = floor_outline(recording)
@@ -115,7 +119,7 @@ def score(recording: Recording, run: OfflineRun, max_gap_ns: int, horizontal: bo
                 zip(formation.epochs, formation.estimates, formation.measurements)):
             if estimate is not None:
                 positions["tracker"][k] = estimate.position
-            if anchors[k] < MIN_ANCHORS:
+            if anchors[k] < MIN_ANCHORS or not baselines_too:
                 continue
             offsets = geometry.world_offsets(body, epoch.carrier_attitude)
             heights = getattr(measurement, "height_delta", None)
@@ -140,6 +144,22 @@ def score(recording: Recording, run: OfflineRun, max_gap_ns: int, horizontal: bo
         scores[name] = FormationScore(name, t, truth, positions, scored, anchored, errors, stats,
                                       behaviour)
     return scores
+
+
+def horizontal_error(recording: Recording, error: str) -> bool:
+    """Whether `error` (one of ERRORS) scores x, y only on this recording. `auto` scores what
+    the truth can tell: x, y only when it carries no real height — a 3D site whose truth z is
+    the same everywhere (a tag on a robot's mast, a floor plan's points at one height), so the
+    error of a free height would be counted against a height nobody measured — and every
+    dimension otherwise (a 2D site has no other)."""
+    if error != "auto":
+        return error == "horizontal"
+    if recording.site.dim == 2:
+        return False
+    heights = np.concatenate([track.values[:, 2] for track in recording.truth.values()]
+                             or [np.zeros(0)])
+    heights = heights[np.isfinite(heights)]
+    return heights.size > 0 and bool(np.all(heights == heights[0]))
 
 
 def _behaviour(formation, t: np.ndarray, error: np.ndarray, scored: np.ndarray) -> Behaviour:
@@ -251,22 +271,20 @@ def write_json(path: Path, report: dict) -> None:
 
 def write_estimates(path: Path, recording: Recording, run: OfflineRun,
                     scores: dict[str, FormationScore]) -> None:
-    """One row per fused epoch: t_ns, formation, x, y, z (z empty in a 2D site without heights,
-    the host's height with heights), velocity, position standard deviations, readings used and
-    rejected, NIS, and the error against the truth (empty where unscored)."""
+    """One row per fused epoch: t_ns, formation, x, y, z (empty in a 2D site: it does not
+    track height, and a node's fixed mounting height is not a measured one), velocity, position
+    standard deviations, readings used and rejected, NIS, and the error against the truth (empty
+    where unscored)."""
     site = recording.site
     D = site.dim
     path.parent.mkdir(parents=True, exist_ok=True)
     rows = []
     for name, formation in run.formations.items():
         s = scores[name]
-        heights = site.node_heights(name)
         for k, estimate in enumerate(formation.estimates):
             if estimate is None:
                 continue
             position = list(estimate.position) + [None] * (3 - D)
-            if D == 2 and heights is not None:
-                position[2] = heights[0]
             velocity = list(estimate.velocity) + [None] * (3 - D)
             std = list(np.sqrt(np.diag(estimate.covariance)[:D])) + [None] * (3 - D)
             error = s.errors["tracker"][k]

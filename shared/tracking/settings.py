@@ -1,15 +1,15 @@
 """Tracking settings: one strict TOML file that `cofuse tune` writes and both `cofuse track
 --settings` and `cofuse fuse --settings` read, each key overridable by its flag.
 
-Every key is optional:
+Every key is optional (the values shown are the defaults, except sigma_db's):
 
-    q = 0.05                  # white-noise acceleration intensity, m²/s³
-    robust = "huber"          # none | huber | gate
+    q = 0.2                   # white-noise acceleration intensity, m²/s³
+    robust = "none"           # none | huber | gate
     huber_k = 1.5             # Huber threshold, in standard deviations of the innovation
     gate_probability = 0.99   # χ²(1) quantile of the NIS gate
     sigma_db = 6.0            # measurement noise (dB) in place of the model's sigma; absent: the model's
     grouping = "auto"         # auto | sequence | window (shared/tracking/rounds.py)
-    window = 0.5              # s, width of a grouping window
+    window = 1.0              # s, width of a grouping window
     lateness = 0.2            # s a window waits for delayed readings after its end
     start_window = 2.0        # s of readings pooled for a start's fix
     reinit_probability = 0.9999  # χ² quantile of a window of innovations that re-initialises
@@ -36,14 +36,27 @@ Positive = Annotated[float, msgspec.Meta(gt=0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
 Probability = Annotated[float, msgspec.Meta(gt=0, lt=1)]
 
-# Each default below is what `cofuse tune` chose on the calibration recordings by the procedure
-# of docs/tuning.md, or the physical argument given beside it.
-DEFAULT_Q = 0.05
-"""Lets a walker's velocity (≈ 0.5 m/s) wander by √(q·t) ≈ 0.22 m/s per second."""
-DEFAULT_ROBUST = "huber"
-"""Huber keeps every reading but shrinks the pull of one far from the prediction (an obstructed
-link), and unlike a gate it cannot lock a diverged track out of the readings that would bring it
-back."""
+# q, robust and window are what `cofuse tune` chose for both calibration recordings together
+# (the Kolakowski calibration fingerprints and a simulated hall of independent scanners, seed
+# 100), by the procedure and with the figures of docs/tuning.md; the other defaults are the
+# physical arguments given beside them (the rounds' in shared/tracking/rounds.py). No test run
+# was used to choose any of them.
+DEFAULT_Q = 0.2
+"""Lets a walker's velocity wander by √(q·t) ≈ 0.45 m/s per second: a person turning a corner at
+walking pace. Best on both calibration recordings together; the robot's slow calibration path
+alone prefers a stiff q = 0.01 (1.474 m against 1.528 m mean error), which costs the simulated
+walk 75 % (2.223 m against 1.274 m)."""
+DEFAULT_ROBUST = "none"
+"""The plain EKF: on both calibration recordings together no robust update lowered the error
+(Huber with k = 1.5 came within 0.1 %, the gates 0.7-4 % worse), so the tie goes to the simplest
+update. Where links are obstructed often (NLOS readings tens of dB low), `robust = "huber"` keeps
+every reading but shrinks the pull of one far from the prediction; tune on such a site's
+recording to see whether it helps there."""
+DEFAULT_WINDOW = 1.0
+"""s, for readings on their own clocks only: scanners at 1-3 Hz put one to three readings of each
+anchor in a window, and a walker moves 0.8 m within it (the round's time is its readings' mean
+time, its middle). Best on the simulated scanners: 1.274 m mean error, against 1.315 m at
+0.25 s, 1.317 m at 0.5 s and 1.621 m at 2 s."""
 
 
 class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -53,9 +66,10 @@ class TrackingSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     robust: Literal["none", "huber", "gate"] = DEFAULT_ROBUST
     huber_k: Positive = 1.5
     gate_probability: Probability = 0.99
+    # None: each model's own sigma, which `cofuse tune` kept (×1) on each calibration recording.
     sigma_db: Annotated[float, msgspec.Meta(ge=0.1, le=30)] | None = None
     grouping: Literal["auto", "sequence", "window"] = "auto"
-    window: Annotated[float, msgspec.Meta(gt=0, le=60)] = 0.5
+    window: Annotated[float, msgspec.Meta(gt=0, le=60)] = DEFAULT_WINDOW
     lateness: Annotated[float, msgspec.Meta(ge=0, le=60)] = 0.2
     start_window: Annotated[float, msgspec.Meta(gt=0, le=600)] = 2.0
     reinit_probability: Probability | None = 0.9999
@@ -113,7 +127,8 @@ def add_tracking_arguments(parser: argparse.ArgumentParser, *, live: bool) -> No
                              "override it")
     parser.add_argument("--q", type=float, default=None, metavar="M2/S3",
                         help="white-noise acceleration intensity of the constant-velocity motion "
-                             f"model (default {d.q:g}, for people walking at about 0.5 m/s)")
+                             f"model (default {d.q:g}, chosen by `cofuse tune` on calibration "
+                             "recordings: docs/tuning.md)")
     parser.add_argument("--robust", choices=("none", "huber", "gate"), default=None,
                         help="update: none (plain EKF), huber (IRLS re-weighting of outlying "
                              "readings) or gate (χ² NIS gate drops them); default "

@@ -9,8 +9,10 @@ from pathlib import Path
 import pytest
 
 # The team's copy of the public data sets sits beside the checkout (../shared/data), on every
-# developer machine and in CI; a checkout elsewhere has only the small fixtures.
-DATA_ROOT = Path(__file__).resolve().parents[3] / "shared" / "data"
+# developer machine and in CI; a checkout elsewhere (a git worktree, say) finds it through
+# COFUSE_DATA, else has only the small fixtures.
+DATA_ROOT = Path(os.environ.get("COFUSE_DATA")
+                 or Path(__file__).resolve().parents[3] / "shared" / "data")
 
 
 @pytest.fixture

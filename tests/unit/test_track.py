@@ -16,10 +16,9 @@ import pytest
 from cofuse.services import cli
 from cofuse.services.importers.kolakowski import import_kolakowski
 from cofuse.services.importers.yu import import_yu
-from cofuse.services.track.offline import OfflineConfig, track_recording
-from cofuse.shared.tracking.settings import TrackingSettings
 from cofuse.shared.messages import PathLossModelMsg
 from cofuse.shared.recording import load_model, load_recording
+from cofuse.shared.tracking.settings import TrackingSettings
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 RERUN = Path(sys.executable).with_name("rerun")
@@ -63,7 +62,8 @@ def test_track_reports_and_writes_every_output(kolakowski, tmp_path, capsys):
     assert JSON_KEYS <= set(report)
     assert report["epochs"] == 60
     assert 0 < report["mean_error_m"] < 10 and report["p50_m"] <= report["p90_m"] <= report["p95_m"]
-    assert report["settings"]["q"] == 0.05 and report["settings"]["robust"] == "huber"
+    defaults = TrackingSettings()
+    assert report["settings"]["q"] == defaults.q and report["settings"]["robust"] == defaults.robust
     assert report["settings"]["error"] == "horizontal"
     with (tmp_path / "e.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -75,6 +75,36 @@ def test_track_reports_and_writes_every_output(kolakowski, tmp_path, capsys):
     assert verify.returncode == 0, verify.stderr
     assert cli.main(args[:6] + ["--out", str(tmp_path / "e2.csv")]) == 0
     assert (tmp_path / "e2.csv").read_bytes() == (tmp_path / "e.csv").read_bytes()
+
+
+def test_track_scores_what_the_truth_can_tell_by_default(kolakowski, tmp_path, capsys):
+    # The imported robot's truth has one height (the mast's): the default report is horizontal,
+    # and says so; --error full still counts the free height's error.
+    figures = {}
+    for name, extra in (("auto", []), ("full", ["--error", "full"]),
+                        ("horizontal", ["--error", "horizontal"])):
+        path = tmp_path / f"{name}.json"
+        assert cli.main(["track", str(kolakowski / "robot"), "--model",
+                         str(kolakowski / "model.json"), "--json", str(path)] + extra) == 0
+        figures[name] = json.loads(path.read_text())
+    printed = capsys.readouterr().out
+    assert figures["auto"]["settings"]["error"] == "horizontal"
+    assert figures["auto"]["mean_error_m"] == figures["horizontal"]["mean_error_m"]
+    assert figures["full"]["mean_error_m"] > figures["horizontal"]["mean_error_m"]
+    assert printed.count("error in x, y only (--error auto") == 1
+
+
+def test_a_2d_site_with_heights_publishes_no_height(tmp_path):
+    import_kolakowski(FIXTURES / "kolakowski2021", tmp_path, geometry="2d-heights")
+    assert cli.main(["calibrate-offline", str(tmp_path / "calibration"), "--out",
+                     str(tmp_path / "model.json")]) == 0
+    assert cli.main(["track", str(tmp_path / "robot"), "--model", str(tmp_path / "model.json"),
+                     "--out", str(tmp_path / "e.csv"), "--json", str(tmp_path / "r.json")]) == 0
+    with (tmp_path / "e.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert rows and all(row["z"] == "" and row["vz"] == "" and row["x"] != "" for row in rows)
+    # A 2D site's error is its x, y whatever --error auto finds.
+    assert json.loads((tmp_path / "r.json").read_text())["settings"]["error"] == "full"
 
 
 def test_track_uses_the_recordings_model_and_needs_one(kolakowski, tmp_path, capsys):
@@ -125,19 +155,21 @@ def test_yu_phones_track_with_and_without_their_link(tmp_path, capsys):
 
 
 
-def test_the_whole_kolakowski_run_beats_the_baselines(
+def test_the_whole_kolakowski_run_with_settings_tuned_on_calibration_beats_the_baselines(
         tmp_path, full_dataset):
+    """Issue 8's real-data acceptance: settings from `cofuse tune` on the calibration recording
+    only; on the robot run the default report (horizontal: the truth has no real height) has a
+    mean error <= 1.5 m and p90 <= 2.6 m, below both baselines."""
     data = full_dataset("kolakowski2021_ble_robot_CCBY4")
     import_kolakowski(data, tmp_path)
-    assert cli.main(["calibrate-offline", str(tmp_path / "calibration"), "--out",
-                     str(tmp_path / "model.json")]) == 0
-    recording = load_recording(tmp_path / "robot")
-    model = load_model(tmp_path / "model.json")
-    run = track_recording(recording, model, (), OfflineConfig(TrackingSettings(), links=False))
-    assert len(run.formations["robot"].epochs) == 719
-    assert cli.main(["track", str(tmp_path / "robot"), "--model", str(tmp_path / "model.json"),
-                     "--error", "horizontal", "--json", str(tmp_path / "r.json")]) == 0
+    model, tuned = str(tmp_path / "model.json"), str(tmp_path / "tuned.toml")
+    assert cli.main(["calibrate-offline", str(tmp_path / "calibration"), "--out", model]) == 0
+    assert cli.main(["tune", str(tmp_path / "calibration"), "--model", model,
+                     "--out", tuned]) == 0
+    assert cli.main(["track", str(tmp_path / "robot"), "--model", model, "--settings", tuned,
+                     "--json", str(tmp_path / "r.json")]) == 0
     r = json.loads((tmp_path / "r.json").read_text())
-    assert r["epochs"] == 719
+    assert r["epochs"] == 719 and r["settings"]["error"] == "horizontal"
+    assert r["mean_error_m"] <= 1.5 and r["p90_m"] <= 2.6
     assert r["mean_error_m"] < min(r["nls_mean_error_m"], r["centroid_mean_error_m"])
     assert r["p90_m"] < min(r["nls_p90_m"], r["centroid_p90_m"])

@@ -1,0 +1,1 @@
+"""`cofuse tune`: tracking settings chosen from a recording with ground truth (docs/tuning.md)."""
