@@ -18,8 +18,9 @@ recordings, the mean over them of each one's mean error divided by its mean erro
 starting settings, so that a recording with larger errors does not outweigh the others. Why the
 error and not the innovation likelihood: the likelihood assumes white measurement errors, and
 real RSS errors belong to places (on the Kolakowski calibration set the residuals' correlation is
-still 0.4-0.7 after 3 s), so the most likely filter is the one that follows them, not the one
-that is nearest the truth; and the error is what a user reads off the report.
+still 0.4-0.7 after 3 s): a filter that follows such errors predicts the next reading well, so
+the likelihood tends to reward it, while following them moves the track off the truth; and the
+error is what a user reads off the report.
 
 Search: coordinate descent from the starting settings (the defaults, or --settings FILE) over the
 coordinates in the order above, two passes, each point tracked once; a value replaces the
