@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from cofuse.shared.tracking.settings import TrackingSettings
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
@@ -49,14 +50,10 @@ GROUPINGS: tuple[str, ...] = ("auto", "sequence", "window")
 SEQ_MODULUS = 1 << 16
 """Beacon sequence numbers are u16 on the coordinator's wire (SPEC §3) and wrap."""
 
-DEFAULT_WINDOW_NS = 500_000_000
-"""Width of a grouping window. Chosen by `cofuse tune` on calibration recordings (docs/tuning.md):
-long enough that scanners at 1-3 Hz put three or more anchors in most windows, short enough that
-a walker moves less than the RSS range error (0.25 m at 0.5 m/s) within one."""
-
-DEFAULT_LATENESS_NS = 200_000_000
-"""How long after its end a window waits for a reading delayed behind other receivers' (network
-and gateway buffering; an ESPresense node publishes within tens of ms of hearing a beacon)."""
+DEFAULT_WINDOW_NS = TrackingSettings().window_ns
+DEFAULT_LATENESS_NS = TrackingSettings().lateness_ns
+"""The settings file's defaults (shared/tracking/settings.py, where they are argued), for callers
+that group without one."""
 
 
 def seq_newer(a: int, b: int) -> bool:
