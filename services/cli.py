@@ -18,7 +18,7 @@ import sys
 # name -> (module, one-line summary shown by `cofuse --help`)
 COMMANDS: dict[str, tuple[str, str]] = {
     "montecarlo": ("cofuse.services.montecarlo.cli", "Monte Carlo study of the cooperative EKF against the PCRB (paper Table 1)"),
-    "bench": ("cofuse.services.bench.cli", "benchmarks (`cofuse bench engine`): filterpy vs batched EKF engine"),
+    "bench": ("cofuse.services.bench.cli", "benchmarks: `bench engine` (filterpy vs batched EKF engine), `bench pipeline` (the live pipeline as processes under K formations)"),
     "import": ("cofuse.services.importers.cli", "convert a public RSS data set (kolakowski, yu) into cofuse recordings"),
     "track": ("cofuse.services.track.cli", "track a recording offline and report its accuracy against ground truth and baselines"),
     "calibrate-offline": ("cofuse.services.calibrate_offline.cli", "fit the path-loss model from a recording with ground truth"),

@@ -340,7 +340,9 @@ class GroundTruth(_Message, kw_only=True):
 
 class Health(_Message, kw_only=True):
     """Counters of one running service (frames read, messages published, inputs dropped by
-    reason...), cumulative since it started.
+    reason...), cumulative since it started, and `gauges`: levels at `t_ns`, such as its inbox
+    depth and the age of the oldest message in it (shared/inbox.py), which show a service
+    falling behind before it drops anything.
 
     Published by every service on `cofuse/{site}/health/{service}/{instance}` every few seconds
     and once more when it stops. `started_ns` is when the process started.
@@ -351,11 +353,13 @@ class Health(_Message, kw_only=True):
     instance: str
     started_ns: int
     counters: dict[str, int] = {}
+    gauges: dict[str, float] = {}
 
     def __post_init__(self) -> None:
         super().__post_init__()
         for name, value in self.counters.items():
             _non_negative(f"counters[{name!r}]", value)
+        _finite("gauges", self.gauges.values())
 
 
 MESSAGE_TYPES: tuple[type[_Message], ...] = (

@@ -8,23 +8,23 @@ pattern (zenoh-python style) is:
     def main(config: MyConfig) -> int:
         counters = Counters()
         with ServiceRuntime(config.zenoh, site, "myservice", instance, counters) as runtime:
-            inbox = queue.Queue(maxsize=1000)
-            runtime.session.declare_subscriber(key, lambda sample: offer(inbox, sample, counters))
+            inbox = runtime.watch(Inbox(counters, capacity=1000))  # its levels go in Health
+            runtime.session.declare_subscriber(key, lambda sample: inbox.offer_payload(KIND, sample))
             while not runtime.stopping:
                 try:
-                    sample = inbox.get(timeout=0.1)   # the work happens here, not in the callback
+                    kind, payload = inbox.get(timeout=0.1)  # the work happens here, not in the callback
                 except queue.Empty:
                     pass
                 else:
                     ...
-                runtime.tick()                        # publishes Health when it is due
+                runtime.tick()                             # publishes Health when it is due
         return 0
 
 `ServiceRuntime` turns SIGTERM/SIGINT into `stopping`, waits for the router without dying if the
 service starts first, declares the liveliness token `cofuse/{site}/alive/{service}/{instance}`,
-publishes `Health` every `health_period` seconds and once more on the way out, and closes the
-session so the process exits promptly (a process with an open session and a callback
-subscriber never exits).
+publishes `Health` every `health_period` seconds and once more on the way out (with the levels
+of the inboxes it `watch`es), and closes the session so the process exits promptly (a process
+with an open session and a callback subscriber never exits).
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ import zenoh
 
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, report_config_error
+from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import Health, encode
 
 log = logging.getLogger(__name__)
@@ -295,6 +296,7 @@ class ServiceRuntime:
         self._health_publisher: zenoh.Publisher | None = None
         self._started_ns = now_ns()
         self._next_health = 0.0
+        self._gauges: list[Callable[[], dict[str, float]]] = []
 
     def __enter__(self) -> ServiceRuntime:
         self.session = open_session(self._settings, self.shutdown.event)
@@ -326,6 +328,11 @@ class ServiceRuntime:
         """Sleep up to `seconds`, waking at once on shutdown; True if stopping."""
         return self.shutdown.event.wait(seconds)
 
+    def watch(self, inbox: Inbox) -> Inbox:
+        """Publish `inbox`'s levels (depth, bytes, oldest age...) in every Health; `inbox`."""
+        self._gauges.append(inbox.gauges)
+        return inbox
+
     def tick(self) -> None:
         """Publish Health if it is due; call from the main loop."""
         now = time.monotonic()
@@ -336,15 +343,21 @@ class ServiceRuntime:
     def publish_health(self) -> None:
         if self._health_publisher is None:
             return
+        gauges: dict[str, float] = {}
+        for levels in self._gauges:
+            gauges.update(levels())
         message = Health(t_ns=now_ns(), service=self.service, instance=self.instance,
-                         started_ns=self._started_ns, counters=self.counters.snapshot())
+                         started_ns=self._started_ns, counters=self.counters.snapshot(),
+                         gauges=gauges)
         self._health_publisher.put(encode(message))
 
 
 def offer(inbox: queue.Queue, item: object, counters: Counters,
           reason: str = "inbox_full") -> None:
-    """Hand `item` from a Zenoh callback to the main loop without blocking; a full inbox drops the
-    sample (counted) instead of stalling Zenoh's callback thread."""
+    """Hand `item` from a Zenoh callback to a plain queue.Queue without blocking; a full inbox
+    drops the sample (counted) instead of stalling Zenoh's callback thread. The fuser still
+    uses this; every other service uses an Inbox (shared/inbox.py), which also bounds the bytes
+    held and reports its depth and queue age in Health."""
     try:
         inbox.put_nowait(item)
     except queue.Full:

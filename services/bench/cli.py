@@ -1,8 +1,18 @@
-"""Benchmarks of the estimation core. These measure, they do not pass or fail.
+"""Benchmarks. These measure, they do not pass or fail.
 
   cofuse bench engine [--json PATH]   one formation update (predict + update, M = 2, N = 10,
                                       20 readings): filterpy engine vs batched engine at
                                       K = 1, 10, 100, 1000, 10000 formations
+  cofuse bench pipeline --formations K[,K...] [--rate HZ] [--imu-rate HZ] [--duration S]
+                        [--fusers F] [--routers 1|2] [--json PATH]
+                                      the live pipeline as separate processes (router(s),
+                                      fusers, a load generator, a consumer) under K formations:
+                                      estimates offered and delivered, latency split into the
+                                      attitude wait and the processing, CPU and memory of each
+                                      process, and the knee over the list of K
+  cofuse bench load ..., cofuse bench consume ...
+                                      the load generator and the consumer that `bench pipeline`
+                                      starts as processes of their own
 """
 
 from __future__ import annotations
@@ -35,6 +45,30 @@ def _ks(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected batch sizes such as 1,10,100; got {text!r}") from None
 
 
+PIPELINE_HELP = """\
+The live pipeline under a generated load, every part a separate OS process on this machine
+(loopback only): the router(s), F `cofuse fuse` processes with a pinned model, an independent
+consumer of every estimate and a load generator that publishes what ingest and attitude publish
+for K two-node formations walking the paper-2d corridor (one RssBatch per MN per beacon round
+with its ten RN readings, and each MN's attitude), on their keys, spread over each period. Run
+once per K, fresh processes each time.
+
+Reported per K: estimates offered (rounds in the measured window) and delivered per second, the
+share lost, the latency from each round's reading time to the consumer receiving its estimate
+(p50, p99, max) split into the wait for the bracketing attitude sample (from the generator's
+schedule) and the processing after it, each process's CPU share (1.0 = one core) and memory,
+fuser CPU time per formation-update, and the generator's lag behind its schedule (`!` when it
+did not keep up). The warm-up is excluded from every figure. Then the knee: the largest K with
+nothing lost and processing p99 <= 50 ms.
+
+--fusers F today splits the formations statically (every F-th formation to one fuser with
+repeated --formation and its own --instance).
+
+example:
+  cofuse bench pipeline --formations 50,100 --rate 10 --imu-rate 10 --duration 20 --json out/pipeline.json
+"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     benchmarks = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     engine = benchmarks.add_parser("engine", help="filterpy vs batched EKF engine, µs per formation update",
@@ -45,15 +79,84 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     engine.add_argument("--budget", type=float, default=1.0,
                         help="seconds of timed steps per engine and K; at least two steps are always run (default 1)")
 
+    pipeline = benchmarks.add_parser("pipeline", help="the live pipeline as processes under K formations",
+                                     description=PIPELINE_HELP,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    pipeline.add_argument("--formations", type=_ks, required=True, metavar="K[,K...]",
+                          help="numbers of formations to measure, e.g. 50,100,200")
+    pipeline.add_argument("--rate", type=float, default=10.0, metavar="HZ",
+                          help="beacon rounds per second of every formation (default %(default)s)")
+    pipeline.add_argument("--imu-rate", type=float, default=20.0, metavar="HZ",
+                          help="attitude samples per second of every MN (default %(default)s)")
+    pipeline.add_argument("--duration", type=float, default=30.0, metavar="S",
+                          help="seconds measured, after the warm-up (default %(default)s)")
+    pipeline.add_argument("--warmup", type=float, default=3.0, metavar="S",
+                          help="seconds of load before the measured window, excluded from the "
+                               "figures (default %(default)s)")
+    pipeline.add_argument("--fusers", type=int, default=1, metavar="F",
+                          help="fuser processes sharing the formations (default %(default)s)")
+    pipeline.add_argument("--routers", type=int, choices=(1, 2), default=1,
+                          help="1: everything on one router; 2: the generator on the first, "
+                               "fusers and consumer on a second connected to it (default %(default)s)")
+    pipeline.add_argument("--json", type=Path, metavar="PATH",
+                          help="write the rows (docs/scaling.md lists the keys) to this file")
+    pipeline.add_argument("--run-dir", type=Path, metavar="DIR",
+                          help="keep each run's site file, model, process logs and records in "
+                               "DIR/K{K} (default: a temporary directory, removed)")
+    pipeline.add_argument("--seed", type=int, default=0, help="seed of the RSS noise (default 0)")
+
+    from cofuse.shared.service import add_service_arguments
+
+    load = benchmarks.add_parser("load", help="the pipeline benchmark's load generator (a process of `bench pipeline`)",
+                                 description="Publish RSS batches and attitude for every formation of the site file "
+                                             "on the schedule of services/bench/schedule.py (see services/bench/load.py).")
+    load.add_argument("--start-ns", type=int, required=True, metavar="NS",
+                      help="wall-clock time (ns since the Unix epoch) of the schedule's start")
+    load.add_argument("--rate", type=float, default=10.0, metavar="HZ", help="beacon rounds per second (default %(default)s)")
+    load.add_argument("--imu-rate", type=float, default=20.0, metavar="HZ", help="attitude samples per second per MN (default %(default)s)")
+    load.add_argument("--warmup", type=float, default=3.0, metavar="S", help="seconds before the measured window (default %(default)s)")
+    load.add_argument("--duration", type=float, required=True, metavar="S", help="seconds of the measured window")
+    load.add_argument("--tail", type=float, default=1.0, metavar="S", help="seconds published after the window (default %(default)s)")
+    load.add_argument("--model", type=Path, required=True, metavar="FILE",
+                      help="log-distance model (JSON, as `cofuse fuse --model`) the readings are drawn from")
+    load.add_argument("--report", type=Path, required=True, metavar="PATH",
+                      help="write what was published and the lag behind schedule here (JSON) at the end")
+    load.add_argument("--seed", type=int, default=0, help="seed of the RSS noise (default 0)")
+    add_service_arguments(load)
+
+    consume = benchmarks.add_parser("consume", help="the pipeline benchmark's consumer (a process of `bench pipeline`)",
+                                    description="Note every estimate's arrival time, formation and t_ns until stopped, "
+                                                "then write them to --out (see services/bench/consumer.py).")
+    consume.add_argument("--out", type=Path, required=True, metavar="PATH", help="where to write the arrivals (msgpack)")
+    add_service_arguments(consume)
+
 
 def run(args: argparse.Namespace) -> int:
+    if args.benchmark == "engine":
+        return _run_engine(args)
+    if args.benchmark == "pipeline":
+        return _run_pipeline(args)
+    from cofuse.shared.service import run_service
+
+    if args.benchmark == "load":
+        from cofuse.services.bench.load import SERVICE, build_config, main
+    else:
+        from cofuse.services.bench.consumer import SERVICE, build_config, main
+    return run_service(args, SERVICE, build_config, main)
+
+
+def _usage_error(args: argparse.Namespace, error: Exception) -> int:
+    print(f"cofuse bench {args.benchmark}: {error}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _run_engine(args: argparse.Namespace) -> int:
     try:
         config = msgspec.convert(dict(ks=args.ks, budget_s=args.budget,
                                       json_path=None if args.json is None else str(args.json)),
                                  EngineBenchConfig)
     except (ValueError, msgspec.ValidationError) as error:
-        print(f"cofuse bench {args.benchmark}: {error}", file=sys.stderr)
-        return EXIT_USAGE
+        return _usage_error(args, error)
     return main(config)
 
 
@@ -69,8 +172,38 @@ def main(config: EngineBenchConfig) -> int:
 
     rows = benchmark_engine(config.ks, config.budget_s, report=show)
     if config.json_path is not None:
-        path = Path(config.json_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(msgspec.json.format(msgspec.json.encode(rows), indent=2) + b"\n")
-        print(f"wrote {len(rows)} rows to {path}")
+        _write_json(Path(config.json_path), rows)
+    return 0
+
+
+def _write_json(path: Path, rows: list) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(msgspec.json.format(msgspec.json.encode(rows), indent=2) + b"\n")
+    print(f"wrote {len(rows)} rows to {path}")
+
+
+def _run_pipeline(args: argparse.Namespace) -> int:
+    from cofuse.services.bench import pipeline
+
+    try:
+        config = msgspec.convert(dict(
+            formations=args.formations, rate_hz=args.rate, imu_rate_hz=args.imu_rate,
+            duration_s=args.duration, warmup_s=args.warmup, fusers=args.fusers,
+            routers=args.routers, json_path=None if args.json is None else str(args.json),
+            run_dir=None if args.run_dir is None else str(args.run_dir), seed=args.seed),
+            pipeline.PipelineConfig)
+    except (ValueError, msgspec.ValidationError) as error:
+        return _usage_error(args, error)
+    print(f"pipeline: {config.rate_hz:g} Hz rounds, attitude {config.imu_rate_hz:g} Hz, "
+          f"{config.fusers} fuser(s), {config.routers} router(s); warm-up {config.warmup_s:g} s "
+          f"excluded, {config.duration_s:g} s measured per K")
+    print(pipeline.HEADER, flush=True)
+    try:
+        rows = pipeline.run_pipeline(config, lambda row: print(pipeline.format_row(row), flush=True))
+    except pipeline.BenchError as error:
+        print(f"cofuse bench pipeline: {error}", file=sys.stderr)
+        return 1
+    print(pipeline.describe_knee(rows))
+    if config.json_path is not None:
+        _write_json(Path(config.json_path), rows)
     return 0

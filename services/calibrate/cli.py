@@ -37,6 +37,7 @@ from cofuse.services.calibrate.samples import FitError, FitSettings, SampleStore
 from cofuse.services.calibrate.state import default_state_path, load_state, save_state
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, report_config_error
+from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import (
     CalibrationSamples,
     MessageError,
@@ -51,7 +52,6 @@ from cofuse.shared.service import (
     ZenohSettings,
     add_service_arguments,
     now_ns,
-    offer,
     setup_logging,
     zenoh_settings,
 )
@@ -164,14 +164,16 @@ def main(config: CalibrateConfig, model: PathLossModelMsg | None) -> int:
         if runtime.session is None:
             return 0
         session = runtime.session
-        inbox: queue.Queue = queue.Queue(maxsize=INBOX_CAPACITY)
+        inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY))
 
         def enqueue(kind: str):
-            return lambda item: offer(inbox, (kind, item), counters)
+            return lambda sample: inbox.offer_payload(kind, sample)
 
         model_key = keys.calibration_model(site.site)
         publisher = session.declare_publisher(model_key)
-        session.declare_queryable(model_key, enqueue(QUERY), complete=True)
+        # A query is kept as it is (it has no payload to speak of): answering it needs the object.
+        session.declare_queryable(model_key, lambda query: inbox.offer((QUERY, query)),
+                                  complete=True)
         session.declare_subscriber(keys.calibration_samples(site.site), enqueue(SAMPLES))
         session.declare_subscriber(keys.rss(site.site), enqueue(RSS))
 
@@ -197,13 +199,13 @@ def main(config: CalibrateConfig, model: PathLossModelMsg | None) -> int:
                 counters.add("calibration_reports")
                 try:
                     counters.add("samples", store.add_calibration(
-                        decode(CalibrationSamples, item.payload)))
+                        decode(CalibrationSamples, item)))
                 except MessageError as exc:
                     counters.drop("malformed", str(exc))
             elif kind == RSS:
                 counters.add("rss_batches")
                 try:
-                    counters.add("samples", store.add_peer_readings(decode(RssBatch, item.payload)))
+                    counters.add("samples", store.add_peer_readings(decode(RssBatch, item)))
                 except MessageError as exc:
                     counters.drop("malformed", str(exc))
             held = len(store)

@@ -52,13 +52,13 @@ from cofuse.services.record.recorder import (
 from cofuse.services.record.sites import recording_site
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, load_site_config
+from cofuse.shared.inbox import Inbox
 from cofuse.shared.recording import RSS_FILE, SITE_FILE, RecordingWriter, Site
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
     ZenohSettings,
     add_service_arguments,
-    offer,
     run_service,
     zenoh_settings,
 )
@@ -151,14 +151,14 @@ def main(config: RecordConfig) -> int:
 def _record(config: RecordConfig, runtime: ServiceRuntime, counters: Counters) -> int:
     site = config.site
     session = runtime.session
-    inbox: queue.Queue = queue.Queue(maxsize=INBOX_CAPACITY)
+    inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY))
 
     def enqueue(kind: str):
-        return lambda sample: offer(inbox, (kind, sample.payload), counters)
+        return lambda sample: inbox.offer_payload(kind, sample)
 
     def model_reply(reply) -> None:
         if reply.ok is not None:
-            offer(inbox, (MODEL, reply.ok.payload), counters)
+            inbox.offer_payload(MODEL, reply.ok)
 
     with RecordingWriter(config.out, site, beacon_seq=True,
                          reorder_window_ns=config.reorder_window_ns) as writer:
@@ -192,8 +192,8 @@ def _record(config: RecordConfig, runtime: ServiceRuntime, counters: Counters) -
                 recorder.take(kind, payload)
             runtime.tick()
         # Write what already arrived; whatever comes after the stop is not part of the run.
-        for _ in range(inbox.qsize()):
-            recorder.take(*inbox.get_nowait())
+        for kind, payload in inbox.take(len(inbox)):
+            recorder.take(kind, payload)
         if estimates is not None:
             estimates.close()
     totals = counters.snapshot()

@@ -54,6 +54,7 @@ from cofuse.services.replay.stream import (
 )
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, load_site_config, report_config_error
+from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import PathLossModelMsg, encode
 from cofuse.shared.recording import RecordingError, load_recording
 from cofuse.shared.service import (
@@ -61,7 +62,6 @@ from cofuse.shared.service import (
     ServiceRuntime,
     ZenohSettings,
     add_service_arguments,
-    offer,
     setup_logging,
     zenoh_settings,
 )
@@ -73,6 +73,7 @@ EXIT_INPUT = 2
 DEFAULT_GATEWAY = "replay"
 DEFAULT_LEAD_IN_S = 1.0
 LOOP_PAUSE_S = 1.0  # wall time between laps of --loop
+QUERY_CAPACITY = 1000  # model queries waiting for an answer; a late joiner sends one
 POLL_S = 0.05  # the longest the loop sleeps: bounds the query-answer and shutdown latency
 BEHIND_S = 0.1  # a message published this much after its time counts as behind schedule
 PUBLISHED = {"rss": "rss_batches", "calibration": "calibration_reports",
@@ -193,12 +194,11 @@ class _Replay:
         self.counters = counters
         self.session: zenoh.Session = runtime.session
         self.publishers: dict[str, zenoh.Publisher] = {}
-        self.queries: queue.Queue = queue.Queue()
+        self.queries: Inbox = runtime.watch(Inbox(counters, QUERY_CAPACITY, name="queries"))
         self.model: PathLossModelMsg | None = config.stream.initial_model
         if config.stream.initial_model is not None or any(
                 e.kind == MODEL for e in config.stream.events):
-            self.session.declare_queryable(config.stream.model_key,
-                                           lambda q: offer(self.queries, q, counters),
+            self.session.declare_queryable(config.stream.model_key, self.queries.offer,
                                            complete=True)
 
     def publish(self, event: Event) -> None:

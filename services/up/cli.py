@@ -40,9 +40,7 @@ import json
 import logging
 import math
 import os
-import queue
 import shutil
-import socket
 import sys
 import tempfile
 import time
@@ -53,10 +51,11 @@ import zenoh
 
 from cofuse.services.up.monitor import Monitor, status_line, status_lines
 from cofuse.services.up.plan import STAGE_ROUTER, RunOptions, generated_site, plan_processes, write_site
-from cofuse.services.up.supervisor import Child, Supervisor
+from cofuse.services.up.supervisor import LOCALHOST, Child, Supervisor, accepts, free_port
 from cofuse.services.viz.sinks import RERUN_SCHEMES
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, SiteConfig, load_site_config, report_config_error
+from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
 from cofuse.shared.live_sim import site_scenario
 from cofuse.shared.recording import RSS_FILE, SITE_FILE
@@ -65,7 +64,6 @@ from cofuse.shared.service import (
     Counters,
     Shutdown,
     ZenohSettings,
-    offer,
     open_session,
     setup_logging,
 )
@@ -73,9 +71,9 @@ from cofuse.shared.service import (
 log = logging.getLogger("cofuse.up")
 
 EXIT_FAILED = 1
-LOCALHOST = "127.0.0.1"
 TTY_REFRESH_S = 0.5
 POLL_S = 0.05
+STATUS_INBOX_CAPACITY = 100_000
 
 
 class UpConfig(msgspec.Struct, frozen=True):
@@ -221,20 +219,6 @@ def run_site(config: UpConfig, run_dir: Path) -> tuple[SiteConfig, Path]:
     return site, config.site_config.resolve()
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind((LOCALHOST, 0))
-        return probe.getsockname()[1]
-
-
-def _accepts(port: int) -> bool:
-    try:
-        with socket.create_connection((LOCALHOST, port), timeout=0.2):
-            return True
-    except OSError:
-        return False
-
-
 class _Screen:
     """The live status: redrawn in place on a terminal, a plain line now and then otherwise."""
 
@@ -273,7 +257,7 @@ def main(config: UpConfig) -> int:
         if own_dir:
             shutil.rmtree(run_dir, ignore_errors=True)
         return report_config_error("cofuse up", error)
-    port = config.router_port or _free_port()
+    port = config.router_port or free_port()
     options = RunOptions(scenario=config.scenario, formations=config.formations, run_dir=run_dir,
                          site_file=site_file, router_port=port, epoch_s=time.time(),
                          seed=config.seed, imu_rate_hz=config.imu_rate_hz,
@@ -318,7 +302,7 @@ def _run(config: UpConfig, site: SiteConfig, specs, supervisor: Supervisor, moni
     try:
         router = supervisor.start(specs[0])
         deadline = time.monotonic() + config.start_timeout_s
-        while not _accepts(port):
+        while not accepts(port):
             if router.poll() is not None:
                 print(_died(router), file=sys.stderr)
                 return f"{router.name} exited at start"
@@ -352,16 +336,19 @@ def _run(config: UpConfig, site: SiteConfig, specs, supervisor: Supervisor, moni
 
 def _watch(config: UpConfig, site: SiteConfig, session, supervisor: Supervisor, monitor: Monitor,
            shutdown: Shutdown) -> str | None:
-    inbox: queue.Queue = queue.Queue(maxsize=100_000)
     counters = Counters()  # a full inbox drops samples (logged once) rather than stall Zenoh
+    inbox = Inbox(counters, STATUS_INBOX_CAPACITY, reason="status_inbox_full")
 
     def enqueue(kind: str):
-        return lambda sample: offer(inbox, (kind, sample), counters, "status_inbox_full")
+        return lambda sample: inbox.offer_payload(kind, sample)
+
+    def enqueue_token(sample) -> None:
+        inbox.offer(("alive", (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)))
 
     session.declare_subscriber(keys.estimate(site.site), enqueue("estimate"))
     session.declare_subscriber(keys.truth(site.site), enqueue("truth"))
     session.declare_subscriber(keys.health(site.site), enqueue("health"))
-    session.liveliness().declare_subscriber(keys.alive(site.site), enqueue("alive"), history=True)
+    session.liveliness().declare_subscriber(keys.alive(site.site), enqueue_token, history=True)
     screen = _Screen(f"cofuse up: {config.scenario}, {config.formations} formation(s), site "
                      f"{site.site}", config.status_period_s)
     start_deadline = time.monotonic() + config.start_timeout_s
@@ -390,25 +377,21 @@ def _watch(config: UpConfig, site: SiteConfig, session, supervisor: Supervisor, 
     return None
 
 
-def _drain(inbox: queue.Queue, monitor: Monitor) -> None:
-    while True:
-        try:
-            kind, sample = inbox.get_nowait()
-        except queue.Empty:
-            return
+def _drain(inbox: Inbox, monitor: Monitor) -> None:
+    for kind, item in inbox.take(len(inbox)):
         try:
             if kind == "alive":
-                parsed = keys.parse(str(sample.key_expr))
-                monitor.liveliness(parsed.service, parsed.instance,
-                                   sample.kind == zenoh.SampleKind.PUT)
+                key, alive = item
+                parsed = keys.parse(key)
+                monitor.liveliness(parsed.service, parsed.instance, alive)
             elif kind == "estimate":
-                monitor.estimate(decode(Estimate, sample.payload))
+                monitor.estimate(decode(Estimate, item))
             elif kind == "truth":
-                monitor.truth(decode(GroundTruth, sample.payload))
+                monitor.truth(decode(GroundTruth, item))
             else:
-                monitor.health(decode(Health, sample.payload))
+                monitor.health(decode(Health, item))
         except (MessageError, keys.KeyExprError) as error:
-            log.warning("ignored a sample on %s: %s", sample.key_expr, error)
+            log.warning("ignored a %s sample: %s", kind, error)
 
 
 def _print_summary(summary: dict) -> None:

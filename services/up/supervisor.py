@@ -1,5 +1,5 @@
-"""The processes of a `cofuse up` run: start each as `python -m cofuse.services.cli ...`, notice
-one that dies, stop them all in order.
+"""The processes of a `cofuse up` run (and of `cofuse bench pipeline`): start each as
+`python -m cofuse.services.cli ...`, notice one that dies, stop them all in order.
 
 Children run in their own process group, so a Ctrl-C in the terminal reaches `cofuse up` alone
 and the children are stopped in order (data sources first, the router last) instead of all at
@@ -13,6 +13,7 @@ import ctypes
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -25,6 +26,7 @@ from cofuse.services.up.plan import ProcessSpec
 log = logging.getLogger("cofuse.up")
 
 COFUSE = (sys.executable, "-m", "cofuse.services.cli")
+LOCALHOST = "127.0.0.1"
 PR_SET_PDEATHSIG = 1
 TAIL_LINES = 15
 
@@ -108,3 +110,19 @@ class Supervisor:
                 child.process.wait()
                 child.exit_code = child.process.returncode
             child.stop_seconds = time.monotonic() - started
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nobody listens on right now."""
+    with socket.socket() as probe:
+        probe.bind((LOCALHOST, 0))
+        return probe.getsockname()[1]
+
+
+def accepts(port: int) -> bool:
+    """Whether something listens on 127.0.0.1:`port` (a router that has started)."""
+    try:
+        with socket.create_connection((LOCALHOST, port), timeout=0.2):
+            return True
+    except OSError:
+        return False

@@ -48,13 +48,13 @@ from cofuse.services.viz.sinks import (
 )
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
+from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import Estimate, GroundTruth, MessageError, PathLossModelMsg, RssBatch, decode
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
     ZenohSettings,
     add_service_arguments,
-    offer,
     run_service,
     setup_logging,
     zenoh_settings,
@@ -177,14 +177,14 @@ def main(config: VizConfig) -> int:
             if runtime.session is None:
                 return 0
             session = runtime.session
-            inbox: queue.Queue = queue.Queue(maxsize=INBOX_CAPACITY)
+            inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY))
 
             def enqueue(sample) -> None:
-                offer(inbox, sample, counters)
+                inbox.offer_payload(str(sample.key_expr), sample)
 
             def enqueue_reply(reply) -> None:
                 if reply.ok is not None:
-                    offer(inbox, reply.ok, counters)
+                    enqueue(reply.ok)
 
             for key in (keys.estimate(site.site), keys.truth(site.site), keys.rss(site.site),
                         keys.calibration_model(site.site)):
@@ -194,7 +194,7 @@ def main(config: VizConfig) -> int:
             log.info("logging site %s to %s", site.site, config.sink.kind)
             while not runtime.stopping:
                 try:
-                    _log_sample(inbox.get(timeout=POLL_S), handlers, counters)
+                    _log_sample(*inbox.get(timeout=POLL_S), handlers, counters)
                 except queue.Empty:
                     scene.flush()  # a quiet moment: send the buffered series to a live viewer
                 runtime.tick()
@@ -207,15 +207,15 @@ def main(config: VizConfig) -> int:
     return 0
 
 
-def _log_sample(sample, handlers, counters: Counters) -> None:
+def _log_sample(key: str, payload: bytes, handlers, counters: Counters) -> None:
     try:
-        kind = keys.parse(str(sample.key_expr)).kind
+        kind = keys.parse(key).kind
         message_type, counter = ROUTES[kind]
     except (keys.KeyExprError, KeyError):
-        counters.drop("unknown", f"a sample on {sample.key_expr} is not one this logger draws")
+        counters.drop("unknown", f"a sample on {key} is not one this logger draws")
         return
     try:
-        message = decode(message_type, sample.payload)
+        message = decode(message_type, payload)
     except MessageError as exc:
         counters.drop("malformed", str(exc))
         return

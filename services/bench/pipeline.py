@@ -1,0 +1,322 @@
+"""`cofuse bench pipeline`: the live pipeline under a generated load, as separate OS processes on
+this machine (loopback only), measured from outside.
+
+For each K it writes a site file of K two-node formations in the paper-2d corridor and a pinned
+log-distance model, then starts
+
+- the router(s): `cofuse router`; with `--routers 2` a second one connected to the first (Zenoh's
+  own router-to-router routing), the load generator on the first, fusers and consumer on the
+  second;
+- F fusers: `cofuse fuse --model FILE`, each given every F-th formation with repeated
+  `--formation NAME` and its own `--instance`;
+- the consumer: `cofuse bench consume` (services/bench/consumer.py), subscribed to every estimate;
+- the load generator: `cofuse bench load` (services/bench/load.py), once every other process
+  has published its first Health (a fuser does so from its main loop, once it can fuse).
+
+The generator runs a warm-up (excluded from every figure: the first rounds start tracks, the
+routes settle), the measured window and a short tail (so the window's last rounds get their
+bracketing attitude samples); after a grace period for estimates still in flight the consumer
+and then the others are stopped by PID. Estimates that arrive later than that count as lost.
+While it runs, each process's CPU time and resident memory are sampled with psutil; the figures
+are computed by services/bench/stats.py.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+import psutil
+
+from cofuse.services.bench import stats
+from cofuse.services.bench.consumer import Arrivals
+from cofuse.services.bench.load import LoadReport
+from cofuse.services.bench.schedule import Schedule
+from cofuse.services.up.plan import ProcessSpec, generated_site
+from cofuse.services.up.supervisor import LOCALHOST, Child, Supervisor, accepts, free_port
+from cofuse.shared import keys
+from cofuse.shared.inbox import Inbox
+from cofuse.shared.messages import Health, MessageError, decode
+from cofuse.shared.pathloss import PAPER_LOG
+from cofuse.shared.recording import ModelFile, format_model
+from cofuse.shared.scenarios import load_scenario
+from cofuse.shared.service import Counters, ZenohSettings, open_session
+
+log = logging.getLogger("cofuse.bench.pipeline")
+
+SCENARIO = "paper-2d"  # 10 RNs, formations of 2 MNs: the shape of `cofuse bench engine`
+MAX_FORMATIONS = 3000  # the generated site's address plan (services/up/plan.py)
+ROUTERS = ("a", "b")
+HEALTH_PERIOD_S = 1.0
+READY_TIMEOUT_S = 120.0  # a fuser of 1000 formations builds its tracks on a busy 2-core machine
+LOAD_LEAD_S = 3.0  # from starting the generator to its first message: it imports and joins
+TAIL_S = 1.0
+GRACE_S = 2.0
+SAMPLE_S = 0.2  # how often CPU and memory are read
+STOP_TIMEOUT_S = 15.0
+# Process stop order: the consumer stops before the fusers, so estimates a stopping fuser
+# flushes long after their time are not counted as delivered.
+STAGE_LOAD, STAGE_CONSUMER, STAGE_FUSERS, STAGE_ROUTERS = range(4)
+
+Positive = Annotated[float, msgspec.Meta(gt=0)]
+
+
+class PipelineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    formations: Annotated[tuple[Annotated[int, msgspec.Meta(ge=1, le=MAX_FORMATIONS)], ...],
+                          msgspec.Meta(min_length=1)]
+    rate_hz: Positive = 10.0
+    imu_rate_hz: Positive = 20.0
+    duration_s: Positive = 30.0
+    warmup_s: Annotated[float, msgspec.Meta(ge=0)] = 3.0
+    fusers: Annotated[int, msgspec.Meta(ge=1)] = 1
+    routers: Literal[1, 2] = 1
+    json_path: str | None = None
+    run_dir: str | None = None
+    """Where each run's site, model, logs and records go (kept); None: a temporary directory."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.fusers > min(self.formations):
+            raise ValueError(f"--fusers {self.fusers} is more than the smallest K "
+                             f"({min(self.formations)}): a fuser would have no formation")
+        if self.duration_s * self.rate_hz < 1:
+            raise ValueError(f"--duration {self.duration_s:g} s is shorter than one beacon "
+                             f"period at {self.rate_hz:g} Hz")
+
+
+class BenchError(Exception):
+    """A run that could not be measured (a process died or never became ready)."""
+
+
+def run_pipeline(config: PipelineConfig, report: Callable[[stats.PipelineRow], None]
+                 ) -> list[stats.PipelineRow]:
+    """Measure every K of the config in turn (fresh processes each); `report` sees each row."""
+    base = (Path(config.run_dir) if config.run_dir
+            else Path(tempfile.mkdtemp(prefix="cofuse-bench-"))).resolve()
+    rows = []
+    try:
+        for K in config.formations:
+            row = measure(config, K, base / f"K{K}")
+            rows.append(row)
+            report(row)
+    finally:
+        if config.run_dir is None:
+            shutil.rmtree(base, ignore_errors=True)
+    return rows
+
+
+def write_inputs(K: int, run_dir: Path) -> tuple[Path, Path, str, list[str]]:
+    """The site file of K formations and the pinned model: (site file, model file, site name,
+    formation names)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    site = generated_site(load_scenario(SCENARIO), K)
+    site_file = run_dir / "site.toml"
+    site_file.write_bytes(msgspec.toml.encode(_without_none(msgspec.to_builtins(site))))
+    model = ModelFile(t_ns=0, kind="log", A=PAPER_LOG.A, n=PAPER_LOG.n, sigma=PAPER_LOG.sigma,
+                      d0=PAPER_LOG.d0, n_samples=0, residual_sigma=PAPER_LOG.sigma,
+                      fitted_at_ns=0)
+    model_file = run_dir / "model.json"
+    model_file.write_text(format_model(model) + "\n")
+    return site_file, model_file, site.site, [f.name for f in site.formations]
+
+
+def _without_none(value: object) -> object:
+    """`value` with the None entries of its tables left out: TOML has no null, and an absent
+    optional key (a gateway's `port`) means the same to the site file's decoder."""
+    if isinstance(value, dict):
+        return {key: _without_none(item) for key, item in value.items() if item is not None}
+    if isinstance(value, list):
+        return [_without_none(item) for item in value]
+    return value
+
+
+def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
+    site_file, model_file, site, formations = write_inputs(K, run_dir)
+    supervisor = Supervisor(run_dir / "logs")
+    common = ("--site-config", str(site_file), "--health-period", f"{HEALTH_PERIOD_S:g}")
+    session = None
+    try:
+        endpoints = _start_routers(supervisor, config.routers, common)
+        load_side, fuser_side = endpoints[0], endpoints[-1]
+        session = open_session(ZenohSettings(mode="client", connect=(fuser_side,)),
+                               threading.Event())
+        ready = ReadyWatch(session, site)
+        arrivals_file = run_dir / "arrivals.msgpack"
+        consumer = supervisor.start(ProcessSpec(
+            "bench-consumer/main", ("bench", "consume", "--out", str(arrivals_file),
+                                    "--connect", fuser_side, *common), STAGE_CONSUMER))
+        # What --fusers does today: a static split of the formations, every F-th to one fuser,
+        # until the fusers share a site by rendezvous hashing over their liveliness tokens.
+        fusers = [supervisor.start(ProcessSpec(
+            f"fuse/f{i}", ("fuse", "--model", str(model_file), "--instance", f"f{i}",
+                           *[a for name in formations[i::config.fusers]
+                             for a in ("--formation", name)],
+                           "--connect", fuser_side, *common), STAGE_FUSERS))
+            for i in range(config.fusers)]
+        expected = {child.name for child in (consumer, *fusers)}
+        if config.routers == 2:
+            expected.add(f"router/{ROUTERS[0]}")  # its Health reaching the second router
+        ready.wait(expected, supervisor, READY_TIMEOUT_S)
+        start_ns = time.time_ns() + round(LOAD_LEAD_S * 1e9)
+        report_file = run_dir / "load.json"
+        load = supervisor.start(ProcessSpec(
+            "bench-load/main", ("bench", "load", "--start-ns", str(start_ns),
+                                "--rate", f"{config.rate_hz:g}",
+                                "--imu-rate", f"{config.imu_rate_hz:g}",
+                                "--warmup", f"{config.warmup_s:g}",
+                                "--duration", f"{config.duration_s:g}", "--tail", f"{TAIL_S:g}",
+                                "--model", str(model_file), "--report", str(report_file),
+                                "--seed", str(config.seed), "--connect", load_side, *common),
+            STAGE_LOAD))
+        schedule = Schedule(start_ns, K, config.rate_hz, config.imu_rate_hz)
+        window = (start_ns + round(config.warmup_s * 1e9),
+                  start_ns + round((config.warmup_s + config.duration_s) * 1e9))
+        usage = watch_usage(supervisor, load, window)
+        _sleep_watching(supervisor, GRACE_S, exempt=load)
+    finally:
+        supervisor.stop(STOP_TIMEOUT_S)
+        if session is not None:
+            session.close()
+    load_report = msgspec.json.decode(report_file.read_bytes(), type=LoadReport)
+    notes = msgspec.msgpack.decode(arrivals_file.read_bytes(), type=Arrivals)
+    if not load_report.finished:
+        raise BenchError(f"the load generator was stopped before its end (see {load.log_path})")
+    index = {name: k for k, name in enumerate(formations)}
+    arrival = stats.Arrival(formation=stats.formation_indices(notes.formation, index),
+                            t_ns=notes.t_ns, received_ns=notes.received_ns)
+    return stats.summarize(schedule, window, arrival, usage,
+                           fusers=[child.name for child in fusers], routers=config.routers,
+                           warmup_s=config.warmup_s, consumer_dropped=notes.dropped,
+                           load_lag_p99_ms=load_report.lag_p99_ms,
+                           load_lag_max_ms=load_report.lag_max_ms,
+                           load_kept_up=load_report.kept_up)
+
+
+def _start_routers(supervisor: Supervisor, count: int, common: tuple[str, ...]) -> list[str]:
+    endpoints: list[str] = []
+    for name in ROUTERS[:count]:
+        port = free_port()
+        endpoint = f"tcp/{LOCALHOST}:{port}"
+        upstream = ("--connect", endpoints[0]) if endpoints else ()
+        child = supervisor.start(ProcessSpec(
+            f"router/{name}", ("router", "--instance", name, "--listen", endpoint, *upstream,
+                               *common), STAGE_ROUTERS))
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while not accepts(port):
+            _check_alive(supervisor)
+            if time.monotonic() > deadline:
+                raise BenchError(f"{child.name} does not listen on {endpoint}:\n{child.tail()}")
+            time.sleep(0.05)
+        endpoints.append(endpoint)
+    return endpoints
+
+
+class ReadyWatch:
+    """Which processes have published Health, as seen from the fusers' router."""
+
+    def __init__(self, session, site: str) -> None:
+        self.inbox: Inbox = Inbox(Counters(), capacity=10_000)
+        self.seen: set[str] = set()
+        session.declare_subscriber(keys.health(site), lambda s: self.inbox.offer_payload(None, s))
+
+    def wait(self, expected: set[str], supervisor: Supervisor, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not expected <= self.seen:
+            _check_alive(supervisor)
+            if time.monotonic() > deadline:
+                raise BenchError(f"no Health within {timeout_s:g} s from "
+                                 f"{', '.join(sorted(expected - self.seen))}")
+            for _, payload in self.inbox.take(1000, timeout=0.1):
+                try:
+                    health = decode(Health, payload)
+                except MessageError:
+                    continue
+                self.seen.add(f"{health.service}/{health.instance}")
+
+
+def watch_usage(supervisor: Supervisor, load: Child, window_ns: tuple[int, int]) -> stats.Usage:
+    """Sample every process's CPU time and memory until the load generator exits: CPU seconds
+    over the window, memory when it began and its peak during it."""
+    processes = {child.name: psutil.Process(child.process.pid) for child in supervisor.children}
+    begin_ns, end_ns = window_ns
+    cpu_begin: dict[str, float] | None = None
+    cpu_end: dict[str, float] | None = None
+    wall_begin = wall_end = 0.0
+    after_warmup: dict[str, float] = {}
+    peak: dict[str, float] = {}
+    while load.poll() is None:
+        _check_alive(supervisor, exempt=load)
+        now = time.time_ns()
+        if now >= begin_ns and cpu_begin is None:
+            wall_begin, cpu_begin = time.monotonic(), _cpu(processes)
+            after_warmup = _memory(processes)
+            peak = dict(after_warmup)
+        elif cpu_begin is not None and cpu_end is None:
+            for name, mb in _memory(processes).items():
+                peak[name] = max(peak[name], mb)
+            if now >= end_ns:
+                wall_end, cpu_end = time.monotonic(), _cpu(processes)
+        time.sleep(SAMPLE_S)
+    if load.poll() != 0:
+        raise BenchError(f"the load generator exited with code {load.poll()}:\n{load.tail()}")
+    if cpu_begin is None or cpu_end is None:
+        raise BenchError("the load generator ended before the end of the measured window")
+    return stats.Usage(wall_s=wall_end - wall_begin,
+                       cpu_s={name: cpu_end[name] - cpu_begin[name] for name in processes},
+                       memory_after_warmup_mb=after_warmup, memory_peak_mb=peak)
+
+
+def _cpu(processes: dict[str, psutil.Process]) -> dict[str, float]:
+    times = {name: process.cpu_times() for name, process in processes.items()}
+    return {name: t.user + t.system for name, t in times.items()}
+
+
+def _memory(processes: dict[str, psutil.Process]) -> dict[str, float]:
+    return {name: process.memory_info().rss / 2**20 for name, process in processes.items()}
+
+
+def _check_alive(supervisor: Supervisor, exempt: Child | None = None) -> None:
+    dead = [child for child in supervisor.dead() if child is not exempt]
+    if dead:
+        child = dead[0]
+        raise BenchError(f"{child.name} (pid {child.process.pid}) exited with code "
+                         f"{child.exit_code}; the end of its log {child.log_path}:\n{child.tail()}")
+
+
+def _sleep_watching(supervisor: Supervisor, seconds: float, exempt: Child) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        _check_alive(supervisor, exempt=exempt)
+        time.sleep(min(SAMPLE_S, max(0.0, deadline - time.monotonic())))
+
+
+def format_row(row: stats.PipelineRow) -> str:
+    fusers_cpu = sum(v for name, v in row.cpu_fraction.items() if name.startswith("fuse/"))
+    fuser_memory = [(row.memory_after_warmup_mb[n], row.memory_peak_mb[n])
+                    for n in row.memory_peak_mb if n.startswith("fuse/")]
+    memory = ", ".join(f"{a:.0f}→{p:.0f}" for a, p in fuser_memory)
+    return (f"{row.formations:>6} {row.offered_per_s:>9.1f} {row.delivered_per_s:>9.1f} "
+            f"{row.lost_fraction:>7.2%} {row.latency_p50_ms:>7.1f} {row.latency_p99_ms:>7.1f} "
+            f"{row.latency_max_ms:>8.1f} {row.attitude_wait_p99_ms:>8.1f} "
+            f"{row.processing_p99_ms:>8.1f} {fusers_cpu:>6.2f} {row.fuser_us_per_update:>8.1f} "
+            f"{row.load_lag_p99_ms:>7.2f}{'' if row.load_kept_up else '!'}  {memory}")
+
+
+HEADER = (f"{'K':>6} {'offered/s':>9} {'deliv/s':>9} {'lost':>7} {'p50 ms':>7} {'p99 ms':>7} "
+          f"{'max ms':>8} {'att p99':>8} {'proc p99':>8} {'fuseCPU':>6} {'µs/upd':>8} "
+          f"{'lag p99':>7}  fuser MB (after warm-up→peak)")
+
+
+def describe_knee(rows: list[stats.PipelineRow]) -> str:
+    best = stats.knee(rows)
+    bound = f"nothing lost and processing p99 <= {stats.MAX_PROCESSING_P99_MS:g} ms"
+    if best is None:
+        return f"knee: none of the K measured has {bound}"
+    return f"knee: K = {best} (the largest K measured with {bound})"

@@ -1,0 +1,139 @@
+"""A service's inbox: what its Zenoh callbacks hand to its main loop, bounded and measured.
+
+Zenoh runs subscription callbacks on its own threads, and they must not block or do work (see
+shared/service.py), so each callback only `offer`s the sample's payload bytes (never the Zenoh
+`Sample`, which holds the receive buffer: 10 000 queued Samples hold about 200 MB, their bytes
+about 2 MB). The main loop `get`s or `take`s them. The inbox is bounded twice, by a number of
+items and by payload bytes, and drops — never blocks — what does not fit: a full inbox counts
+`reason` (default `inbox_full`); a single item larger than the whole byte budget counts
+`oversized_input` whatever the queue holds. Drops go through Counters.drop, so the first of each
+kind is logged.
+
+It keeps each item's enqueue time (monotonic), so it knows not only its depth but how long its
+oldest item has waited: a service falling behind shows a growing queue age in its Health long
+before the first drop. `gauges()` gives the levels ServiceRuntime publishes in Health.gauges
+(documented in docs/wire.md):
+
+    {name}_depth         items queued now
+    {name}_bytes         payload bytes queued now
+    {name}_oldest_age_s  seconds the oldest queued item has waited (0 when empty)
+    {name}_max_wait_s    the longest any item waited since the previous gauges() call (items
+                         taken since, and the oldest still queued): a burst between two
+                         Health messages shows here even when the queue is empty again
+    {name}_capacity      the item limit;  {name}_max_bytes: the byte limit
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Generic, TypeVar
+
+if TYPE_CHECKING:
+    from cofuse.shared.service import Counters
+
+T = TypeVar("T")
+
+DEFAULT_MAX_BYTES = 64 * 1024 * 1024
+"""64 MiB: about 200 000 RSS batches of 300 B, far more than any service holds while it keeps
+up, and a bound on what an overloaded one holds."""
+
+
+class Inbox(Generic[T]):
+    """A FIFO of (enqueue time, item, payload bytes) with an item and a byte limit. Thread-safe:
+    any number of callback threads offer, one main loop takes."""
+
+    def __init__(self, counters: Counters, capacity: int, max_bytes: int = DEFAULT_MAX_BYTES, *,
+                 name: str = "inbox", reason: str = "inbox_full",
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if capacity < 1 or max_bytes < 1:
+            raise ValueError(f"an inbox needs capacity >= 1 and max_bytes >= 1, got {capacity}, "
+                             f"{max_bytes}")
+        self.counters = counters
+        self.capacity = capacity
+        self.max_bytes = max_bytes
+        self.name = name
+        self.reason = reason
+        self._clock = clock
+        self._items: deque[tuple[float, T, int]] = deque()
+        self._bytes = 0
+        self._max_wait = 0.0
+        self._ready = threading.Condition(threading.Lock())
+
+    def offer(self, item: T, nbytes: int = 0) -> bool:
+        """Queue `item` carrying `nbytes` of payload, or drop it (counted) if it does not fit;
+        never blocks. True if queued."""
+        if nbytes > self.max_bytes:
+            self.counters.drop("oversized_input", f"a {nbytes}-byte input is larger than the "
+                                                  f"{self.name}'s whole budget of {self.max_bytes}")
+            return False
+        with self._ready:
+            fits = len(self._items) < self.capacity and self._bytes + nbytes <= self.max_bytes
+            if fits:
+                self._items.append((self._clock(), item, nbytes))
+                self._bytes += nbytes
+                self._ready.notify()
+        if not fits:
+            self.counters.drop(self.reason, f"the service is not keeping up with its input "
+                                            f"({self.name} at its limit of {self.capacity} "
+                                            f"items or {self.max_bytes} bytes)")
+        return fits
+
+    def offer_payload(self, tag: object, sample) -> bool:
+        """Queue `(tag, payload bytes)` of a Zenoh sample (the bytes, not the Sample)."""
+        data = sample.payload.to_bytes()
+        return self.offer((tag, data), len(data))
+
+    def get(self, timeout: float | None = None) -> T:
+        """The oldest item, waiting up to `timeout` seconds (None: for ever); queue.Empty if
+        none came."""
+        with self._ready:
+            if not self._ready.wait_for(lambda: self._items, timeout):
+                raise queue.Empty
+            return self._pop()
+
+    def get_nowait(self) -> T:
+        with self._ready:
+            if not self._items:
+                raise queue.Empty
+            return self._pop()
+
+    def take(self, limit: int, timeout: float = 0.0) -> list[T]:
+        """Up to `limit` items, oldest first, waiting up to `timeout` seconds for the first: a
+        main loop then pays its per-pass work once per burst, not once per item."""
+        with self._ready:
+            if not self._ready.wait_for(lambda: self._items, timeout):
+                return []
+            return [self._pop() for _ in range(min(limit, len(self._items)))]
+
+    def _pop(self) -> T:
+        queued_at, item, nbytes = self._items.popleft()
+        self._bytes -= nbytes
+        self._max_wait = max(self._max_wait, self._clock() - queued_at)
+        return item
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    @property
+    def bytes(self) -> int:
+        return self._bytes
+
+    def oldest_age(self) -> float:
+        """Seconds the oldest queued item has waited; 0 when the inbox is empty."""
+        with self._ready:
+            return self._clock() - self._items[0][0] if self._items else 0.0
+
+    def gauges(self) -> dict[str, float]:
+        """The inbox's levels (module docstring); starts a new `max_wait_s` period."""
+        with self._ready:
+            now = self._clock()
+            oldest = now - self._items[0][0] if self._items else 0.0
+            levels = {"depth": len(self._items), "bytes": self._bytes, "oldest_age_s": oldest,
+                      "max_wait_s": max(self._max_wait, oldest), "capacity": self.capacity,
+                      "max_bytes": self.max_bytes}
+            self._max_wait = 0.0
+        return {f"{self.name}_{key}": float(value) for key, value in levels.items()}
