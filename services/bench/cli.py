@@ -204,6 +204,9 @@ def _run_pipeline(args: argparse.Namespace) -> int:
         print(f"cofuse bench pipeline: {error}", file=sys.stderr)
         return 1
     print(pipeline.describe_knee(rows))
+    if not all(row.load_kept_up for row in rows):
+        print("! the load generator fell behind its schedule (lag p99 over 10 ms; the machine "
+              "had no core for it): its lag is part of those rows' latencies")
     if config.json_path is not None:
         _write_json(Path(config.json_path), rows)
     return 0

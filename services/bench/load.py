@@ -18,6 +18,7 @@ report it. The fusers are given the same model (services/bench/pipeline.py write
 from __future__ import annotations
 
 import argparse
+import array
 import logging
 import math
 import time
@@ -190,7 +191,7 @@ def main(config: LoadConfig) -> int:
     P, Q = schedule.period_ns, schedule.imu_period_ns
     end_ns = config.start_ns + round((config.warmup_s + config.duration_s + config.tail_s) * 1e9)
     window_begin, window_end = config.window_ns
-    lags: list[int] = []
+    lags = array.array("q")  # ns, one per message of the window: 8 bytes each
     finished = False
     with ServiceRuntime(config.zenoh, site.site, SERVICE, "main", counters,
                         health_period=config.health_period) as runtime:

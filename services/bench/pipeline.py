@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import signal
 import tempfile
 import threading
 import time
@@ -59,6 +60,7 @@ READY_TIMEOUT_S = 120.0  # a fuser of 1000 formations builds its tracks on a bus
 LOAD_LEAD_S = 3.0  # from starting the generator to its first message: it imports and joins
 TAIL_S = 1.0
 GRACE_S = 2.0
+OVERRUN_S = 30.0  # a generator this far behind its schedule is stopped: the run is not usable
 SAMPLE_S = 0.2  # how often CPU and memory are read
 STOP_TIMEOUT_S = 15.0
 # Process stop order: the consumer stops before the fusers, so estimates a stopping fuser
@@ -178,7 +180,8 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
         schedule = Schedule(start_ns, K, config.rate_hz, config.imu_rate_hz)
         window = (start_ns + round(config.warmup_s * 1e9),
                   start_ns + round((config.warmup_s + config.duration_s) * 1e9))
-        usage = watch_usage(supervisor, load, window)
+        usage = watch_usage(supervisor, load, window,
+                            stop_ns=window[1] + round((TAIL_S + OVERRUN_S) * 1e9))
         _sleep_watching(supervisor, GRACE_S, exempt=load)
     finally:
         supervisor.stop(STOP_TIMEOUT_S)
@@ -241,9 +244,11 @@ class ReadyWatch:
                 self.seen.add(f"{health.service}/{health.instance}")
 
 
-def watch_usage(supervisor: Supervisor, load: Child, window_ns: tuple[int, int]) -> stats.Usage:
-    """Sample every process's CPU time and memory until the load generator exits: CPU seconds
-    over the window, memory when it began and its peak during it."""
+def watch_usage(supervisor: Supervisor, load: Child, window_ns: tuple[int, int], stop_ns: int
+                ) -> stats.Usage:
+    """Sample every process's CPU time and memory until the load generator exits (it is told
+    to stop at `stop_ns` if it has not by then): CPU seconds over the window, memory when it
+    began and its peak during it."""
     processes = {child.name: psutil.Process(child.process.pid) for child in supervisor.children}
     begin_ns, end_ns = window_ns
     cpu_begin: dict[str, float] | None = None
@@ -251,9 +256,16 @@ def watch_usage(supervisor: Supervisor, load: Child, window_ns: tuple[int, int])
     wall_begin = wall_end = 0.0
     after_warmup: dict[str, float] = {}
     peak: dict[str, float] = {}
+    told_to_stop = False
     while load.poll() is None:
         _check_alive(supervisor, exempt=load)
         now = time.time_ns()
+        if now >= stop_ns:
+            if told_to_stop:
+                raise BenchError(f"the load generator did not stop on SIGTERM:\n{load.tail()}")
+            log.warning("the load generator is %.0f s behind its schedule; stopping it", OVERRUN_S)
+            load.process.send_signal(signal.SIGTERM)
+            told_to_stop, stop_ns = True, now + round(STOP_TIMEOUT_S * 1e9)
         if now >= begin_ns and cpu_begin is None:
             wall_begin, cpu_begin = time.monotonic(), _cpu(processes)
             after_warmup = _memory(processes)

@@ -137,3 +137,21 @@ def test_a_restarted_calibration_service_publishes_the_model_it_had(
     code, seconds = second.stop()
     assert code == 0 and seconds < 2.0, (code, seconds, second.output())
     assert "publishing the model saved in" in second.output()
+
+
+def test_calibration_health_carries_its_inbox_gauges(launch, router, session, tmp_path):
+    """Every service's Health shows its inbox: depth, bytes, the age of the oldest message and
+    its limits (docs/wire.md, Health gauges); here after the service has taken its readings."""
+    health = Collector(session, keys.health(SITE.site, "calibrate", "main"), Health)
+    models = Collector(session, MODEL_KEY, PathLossModelMsg)
+    start_calibration(launch, router, tmp_path / "state.json")
+    assert wait_alive(session, keys.alive(SITE.site, "calibrate", "main"))
+    feed_until_fitted(session, models)
+    settled = health.wait_for(lambda messages: next(
+        (m for m in messages if m.counters.get("calibration_reports", 0) > 0
+         and m.gauges.get("inbox_depth") == 0.0), None), 10.0)
+    assert settled is not None, "no Health with the inbox emptied after the readings"
+    gauges = settled.gauges
+    assert gauges["inbox_capacity"] == 10_000 and gauges["inbox_max_bytes"] == 64 * 2**20
+    assert gauges["inbox_bytes"] == 0.0 and gauges["inbox_oldest_age_s"] == 0.0
+    assert gauges["inbox_max_wait_s"] >= 0.0
