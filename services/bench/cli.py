@@ -54,7 +54,7 @@ with its ten RN readings, and each MN's attitude), on their keys, spread over ea
 once per K, fresh processes each time.
 
 Reported per K: estimates offered (rounds in the measured window) and delivered per second, the
-share lost, the latency from each round's reading time to the consumer receiving its estimate
+share lost, the messages the fusers' inboxes dropped (`inbox_full` of their Health), the latency from each round's reading time to the consumer receiving its estimate
 (p50, p99, max) split into the wait for the bracketing attitude sample (from the generator's
 schedule) and the processing after it, each process's CPU share (1.0 = one core) and memory,
 fuser CPU time per formation-update, and the generator's lag behind its schedule (`!` when it

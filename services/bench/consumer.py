@@ -5,7 +5,8 @@ analysis (services/bench/stats.py) turns these into latencies; the consumer itse
 nothing, so it stays cheap at ten thousand estimates a second.
 
 It decodes only `formation` and `t_ns` of each Estimate (a consumer reads what it needs; the
-rest of the map is skipped), and on SIGTERM writes everything it noted to --out (msgpack).
+rest of the map is skipped), keeps the counters of each fuser's latest Health, and on SIGTERM
+writes everything it noted to --out (msgpack).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import msgspec
 from cofuse.shared import keys
 from cofuse.shared.config import load_site_config
 from cofuse.shared.inbox import Inbox
+from cofuse.shared.messages import Health, MessageError, decode
 from cofuse.shared.service import Counters, ServiceRuntime, ZenohSettings, zenoh_settings
 
 log = logging.getLogger("cofuse.bench.consumer")
@@ -27,6 +29,7 @@ SERVICE = "bench-consumer"
 INBOX_CAPACITY = 200_000  # 20 s of 10 000 estimates a second, should the loop stall
 POLL_S = 0.05
 TAKE_MAX = 5000
+HEALTH = None  # the inbox tag of a fuser's Health; an estimate's is its arrival time
 
 
 class ConsumerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -53,6 +56,8 @@ class Arrivals(msgspec.Struct):
     dropped: int
     """Estimates the consumer's own inbox dropped (counted as lost by the analysis, and
     reported apart so a consumer too slow for the load is not mistaken for a slow pipeline)."""
+    fuser_counters: dict[str, dict[str, int]] = {}
+    """The counters of each fuser's last Health (by instance), to tell where rounds were lost."""
 
 
 _STAMP = msgspec.msgpack.Decoder(EstimateStamp)
@@ -76,6 +81,8 @@ def main(config: ConsumerConfig) -> int:
             inbox.offer_payload(time.time_ns(), sample)
 
         runtime.session.declare_subscriber(keys.estimate(config.site), arrived)
+        runtime.session.declare_subscriber(keys.health(config.site, "fuse"),
+                                           lambda sample: inbox.offer_payload(HEALTH, sample))
         while not runtime.stopping:
             _note(inbox.take(TAKE_MAX, POLL_S), arrivals, counters)
             runtime.tick()
@@ -88,11 +95,15 @@ def main(config: ConsumerConfig) -> int:
     return 0
 
 
-def _note(items: list[tuple[int, bytes]], arrivals: Arrivals, counters: Counters) -> None:
+def _note(items: list[tuple[int | None, bytes]], arrivals: Arrivals, counters: Counters) -> None:
     for received_ns, payload in items:
         try:
+            if received_ns is HEALTH:
+                health = decode(Health, payload)
+                arrivals.fuser_counters[health.instance] = health.counters
+                continue
             stamp = _STAMP.decode(payload)
-        except msgspec.DecodeError as exc:
+        except (msgspec.DecodeError, MessageError) as exc:
             counters.drop("malformed", str(exc))
             continue
         arrivals.formation.append(stamp.formation)

@@ -26,7 +26,7 @@ import time
 import msgspec
 import numpy as np
 
-from cofuse.services.bench.schedule import Schedule
+from cofuse.services.bench.schedule import Schedule, measured_window
 from cofuse.shared import geometry, keys
 from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
 from cofuse.shared.messages import AttitudeSample, RssBatch, encode
@@ -66,11 +66,6 @@ class LoadConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         return Schedule(self.start_ns, len(self.site.formations), self.rate_hz, self.imu_rate_hz,
                         nodes_per_formation=len(self.site.formations[0].nodes))
 
-    @property
-    def window_ns(self) -> tuple[int, int]:
-        """The measured window [begin, end) after the warm-up."""
-        begin = self.start_ns + round(self.warmup_s * 1e9)
-        return begin, begin + round(self.duration_s * 1e9)
 
 
 class LoadReport(msgspec.Struct, frozen=True):
@@ -190,7 +185,7 @@ def main(config: LoadConfig) -> int:
     rss_phase = schedule.rss_phase_ns.tolist()
     P, Q = schedule.period_ns, schedule.imu_period_ns
     end_ns = config.start_ns + round((config.warmup_s + config.duration_s + config.tail_s) * 1e9)
-    window_begin, window_end = config.window_ns
+    window_begin, window_end = measured_window(config.start_ns, config.warmup_s, config.duration_s)
     lags = array.array("q")  # ns, one per message of the window: 8 bytes each
     finished = False
     with ServiceRuntime(config.zenoh, site.site, SERVICE, "main", counters,

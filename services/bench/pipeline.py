@@ -39,7 +39,7 @@ import psutil
 from cofuse.services.bench import stats
 from cofuse.services.bench.consumer import Arrivals
 from cofuse.services.bench.load import LoadReport
-from cofuse.services.bench.schedule import Schedule
+from cofuse.services.bench.schedule import Schedule, measured_window
 from cofuse.services.up.plan import ProcessSpec, generated_site
 from cofuse.services.up.supervisor import LOCALHOST, Child, Supervisor, accepts, free_port
 from cofuse.shared import keys
@@ -143,13 +143,9 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
     site_file, model_file, site, formations = write_inputs(K, run_dir)
     supervisor = Supervisor(run_dir / "logs")
     common = ("--site-config", str(site_file), "--health-period", f"{HEALTH_PERIOD_S:g}")
-    session = None
     try:
         endpoints = _start_routers(supervisor, config.routers, common)
         load_side, fuser_side = endpoints[0], endpoints[-1]
-        session = open_session(ZenohSettings(mode="client", connect=(fuser_side,)),
-                               threading.Event())
-        ready = ReadyWatch(session, site)
         arrivals_file = run_dir / "arrivals.msgpack"
         consumer = supervisor.start(ProcessSpec(
             "bench-consumer/main", ("bench", "consume", "--out", str(arrivals_file),
@@ -165,7 +161,9 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
         expected = {child.name for child in (consumer, *fusers)}
         if config.routers == 2:
             expected.add(f"router/{ROUTERS[0]}")  # its Health reaching the second router
-        ready.wait(expected, supervisor, READY_TIMEOUT_S)
+        with open_session(ZenohSettings(mode="client", connect=(fuser_side,)),
+                          threading.Event()) as session:
+            wait_ready(session, site, expected, supervisor)
         start_ns = time.time_ns() + round(LOAD_LEAD_S * 1e9)
         report_file = run_dir / "load.json"
         load = supervisor.start(ProcessSpec(
@@ -178,15 +176,12 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
                                 "--seed", str(config.seed), "--connect", load_side, *common),
             STAGE_LOAD))
         schedule = Schedule(start_ns, K, config.rate_hz, config.imu_rate_hz)
-        window = (start_ns + round(config.warmup_s * 1e9),
-                  start_ns + round((config.warmup_s + config.duration_s) * 1e9))
+        window = measured_window(start_ns, config.warmup_s, config.duration_s)
         usage = watch_usage(supervisor, load, window,
                             stop_ns=window[1] + round((TAIL_S + OVERRUN_S) * 1e9))
         _sleep_watching(supervisor, GRACE_S, exempt=load)
     finally:
         supervisor.stop(STOP_TIMEOUT_S)
-        if session is not None:
-            session.close()
     load_report = msgspec.json.decode(report_file.read_bytes(), type=LoadReport)
     notes = msgspec.msgpack.decode(arrivals_file.read_bytes(), type=Arrivals)
     if not load_report.finished:
@@ -197,6 +192,8 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
     return stats.summarize(schedule, window, arrival, usage,
                            fusers=[child.name for child in fusers], routers=config.routers,
                            warmup_s=config.warmup_s, consumer_dropped=notes.dropped,
+                           fuser_inbox_full=sum(counters.get("inbox_full", 0)
+                                                for counters in notes.fuser_counters.values()),
                            load_lag_p99_ms=load_report.lag_p99_ms,
                            load_lag_max_ms=load_report.lag_max_ms,
                            load_kept_up=load_report.kept_up)
@@ -221,27 +218,28 @@ def _start_routers(supervisor: Supervisor, count: int, common: tuple[str, ...]) 
     return endpoints
 
 
-class ReadyWatch:
-    """Which processes have published Health, as seen from the fusers' router."""
-
-    def __init__(self, session, site: str) -> None:
-        self.inbox: Inbox = Inbox(Counters(), capacity=10_000)
-        self.seen: set[str] = set()
-        session.declare_subscriber(keys.health(site), lambda s: self.inbox.offer_payload(None, s))
-
-    def wait(self, expected: set[str], supervisor: Supervisor, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not expected <= self.seen:
+def wait_ready(session, site: str, expected: set[str], supervisor: Supervisor) -> None:
+    """Wait until every process named in `expected` ("service/instance") has published Health,
+    as seen from `session`'s router."""
+    inbox: Inbox = Inbox(Counters(), capacity=10_000)
+    seen: set[str] = set()
+    subscriber = session.declare_subscriber(keys.health(site),
+                                            lambda sample: inbox.offer_payload(None, sample))
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    try:
+        while not expected <= seen:
             _check_alive(supervisor)
             if time.monotonic() > deadline:
-                raise BenchError(f"no Health within {timeout_s:g} s from "
-                                 f"{', '.join(sorted(expected - self.seen))}")
-            for _, payload in self.inbox.take(1000, timeout=0.1):
+                raise BenchError(f"no Health within {READY_TIMEOUT_S:g} s from "
+                                 f"{', '.join(sorted(expected - seen))}")
+            for _, payload in inbox.take(1000, timeout=0.1):
                 try:
                     health = decode(Health, payload)
                 except MessageError:
                     continue
-                self.seen.add(f"{health.service}/{health.instance}")
+                seen.add(f"{health.service}/{health.instance}")
+    finally:
+        subscriber.undeclare()
 
 
 def watch_usage(supervisor: Supervisor, load: Child, window_ns: tuple[int, int], stop_ns: int
@@ -315,14 +313,14 @@ def format_row(row: stats.PipelineRow) -> str:
                     for n in row.memory_peak_mb if n.startswith("fuse/")]
     memory = ", ".join(f"{a:.0f}→{p:.0f}" for a, p in fuser_memory)
     return (f"{row.formations:>6} {row.offered_per_s:>9.1f} {row.delivered_per_s:>9.1f} "
-            f"{row.lost_fraction:>7.2%} {row.latency_p50_ms:>7.1f} {row.latency_p99_ms:>7.1f} "
+            f"{row.lost_fraction:>7.2%} {row.fuser_inbox_full:>8} {row.latency_p50_ms:>7.1f} {row.latency_p99_ms:>7.1f} "
             f"{row.latency_max_ms:>8.1f} {row.attitude_wait_p99_ms:>8.1f} "
             f"{row.processing_p99_ms:>8.1f} {fusers_cpu:>6.2f} {row.fuser_us_per_update:>8.1f} "
             f"{row.load_lag_p99_ms:>7.2f}{'' if row.load_kept_up else '!'}  {memory}")
 
 
-HEADER = (f"{'K':>6} {'offered/s':>9} {'deliv/s':>9} {'lost':>7} {'p50 ms':>7} {'p99 ms':>7} "
-          f"{'max ms':>8} {'att p99':>8} {'proc p99':>8} {'fuseCPU':>6} {'µs/upd':>8} "
+HEADER = (f"{'K':>6} {'offered/s':>9} {'deliv/s':>9} {'lost':>7} {'dropped':>8} {'p50 ms':>7} "
+          f"{'p99 ms':>7} {'max ms':>8} {'att p99':>8} {'proc p99':>8} {'fuseCPU':>6} {'µs/upd':>8} "
           f"{'lag p99':>7}  fuser MB (after warm-up→peak)")
 
 

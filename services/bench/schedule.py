@@ -93,3 +93,9 @@ class Schedule:
         s = np.maximum(_ceil_div(t - self.start_ns - phase, self.imu_period_ns), 0)
         first = self.start_ns + s * self.imu_period_ns + phase
         return (first - t).max(axis=-1)
+
+
+def measured_window(start_ns: int, warmup_s: float, duration_s: float) -> tuple[int, int]:
+    """[begin, end) of the measured window: `duration_s` after `warmup_s` from the start."""
+    begin = start_ns + round(warmup_s * 1e9)
+    return begin, begin + round(duration_s * 1e9)

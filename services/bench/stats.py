@@ -73,6 +73,8 @@ class PipelineRow(msgspec.Struct, frozen=True):
     lost_fraction: float
     duplicates: int
     consumer_dropped: int
+    fuser_inbox_full: int
+    """Messages the fusers' inboxes dropped, since they started (warm-up included)."""
     latency_p50_ms: float
     latency_p99_ms: float
     latency_max_ms: float
@@ -129,6 +131,7 @@ def largest(values: np.ndarray) -> float:
 
 def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, usage: Usage,
               *, fusers: Sequence[str], routers: int, warmup_s: float, consumer_dropped: int,
+              fuser_inbox_full: int,
               load_lag_p99_ms: float, load_lag_max_ms: float, load_kept_up: bool) -> PipelineRow:
     """One row of the benchmark; `fusers` names the fuser processes in `usage`."""
     split = latencies(schedule, window_ns, arrival)
@@ -143,6 +146,7 @@ def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, 
         offered_per_s=split.offered / duration_s, delivered_per_s=split.delivered / duration_s,
         lost_fraction=1.0 - split.delivered / split.offered if split.offered else math.nan,
         duplicates=split.duplicates, consumer_dropped=consumer_dropped,
+        fuser_inbox_full=fuser_inbox_full,
         latency_p50_ms=percentile(split.latency_ms, 50),
         latency_p99_ms=percentile(split.latency_ms, 99),
         latency_max_ms=largest(split.latency_ms),

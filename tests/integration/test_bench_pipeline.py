@@ -16,7 +16,8 @@ pytestmark = pytest.mark.integration
 KEYS = {"formations", "rate_hz", "imu_rate_hz", "fusers", "routers", "offered_per_s",
         "delivered_per_s", "lost_fraction", "latency_p50_ms", "latency_p99_ms",
         "attitude_wait_p99_ms", "processing_p99_ms", "cpu_fraction", "fuser_us_per_update",
-        "memory_after_warmup_mb", "memory_peak_mb", "fuser_memory_growth", "load_kept_up"}
+        "memory_after_warmup_mb", "memory_peak_mb", "fuser_memory_growth", "load_kept_up",
+        "fuser_inbox_full"}
 
 
 def test_a_tiny_pipeline_run_writes_consistent_rows(tmp_path):
