@@ -16,7 +16,8 @@ log-distance model, then starts
 The generator runs a warm-up (excluded from every figure: the first rounds start tracks, the
 routes settle), the measured window and a short tail (so the window's last rounds get their
 bracketing attitude samples); after a grace period for estimates still in flight the consumer
-and then the others are stopped by PID. Estimates that arrive later than that count as lost.
+and then the others are stopped by PID. An estimate of the window that arrives more than
+TAIL_S + GRACE_S = 3 s after the window's end counts as lost.
 While it runs, each process's CPU time and resident memory are sampled with psutil; the figures
 are computed by services/bench/stats.py.
 """
