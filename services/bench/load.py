@@ -122,8 +122,9 @@ class Readings:
         return np.clip(np.round(rss), -119.0, -1.0)
 
     def round(self, t_ns: np.ndarray) -> tuple[list, list]:
-        """For every formation k at its round time t_ns[k]: (K, M, N) RN readings and (K, M, M)
-        node-to-node readings (the diagonal unused), as nested lists."""
+        """For every formation k at its round time t_ns[k]: (K, M, N) RN readings and, for each
+        node, its readings of the formation's other nodes in formation order (K, M, M − 1), as
+        nested lists."""
         host, yaw = self.walk.at(np.arange(len(t_ns)), t_ns)
         c, s = np.cos(yaw), np.sin(yaw)
         rotation = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (K, 2, 2), level
@@ -131,7 +132,9 @@ class Readings:
         nodes = geometry.node_positions(host, offsets)  # (K, M, 2)
         to_rn = np.linalg.norm(nodes[:, :, None, :] - self.rn_positions[None, None], axis=-1)
         to_node = np.linalg.norm(nodes[:, :, None, :] - nodes[:, None, :, :], axis=-1)
-        return self._measure(to_rn).tolist(), self._measure(to_node).tolist()
+        M = nodes.shape[1]
+        others = to_node[:, ~np.eye(M, dtype=bool)].reshape(len(t_ns), M, M - 1)
+        return self._measure(to_rn).tolist(), self._measure(others).tolist()
 
 
 def build_config(args: argparse.Namespace) -> LoadConfig:
@@ -168,90 +171,147 @@ def build_config(args: argparse.Namespace) -> LoadConfig:
 
 
 def main(config: LoadConfig) -> int:
-    site = config.site
-    schedule = config.schedule
-    K, M = schedule.formations, schedule.nodes_per_formation
-    walk = Walk(site, config.start_ns)
-    readings = Readings(site, walk, config.model, config.seed)
-    rn_names = [rn.name for rn in site.reference_nodes]
-    gateway = site.gateways[0].name
-    names = [f.name for f in site.formations]
-    nodes = [list(f.nodes) for f in site.formations]
-    peers = [[[n for n in f.nodes if n != node] for node in f.nodes] for f in site.formations]
     counters = Counters(["published_rss", "published_attitude"])
-    # Attitude events in time order within one IMU period: node (k, m) at its phase.
-    attitude_order = np.argsort(schedule.attitude_phase_ns.ravel(), kind="stable").tolist()
-    attitude_phase = schedule.attitude_phase_ns.ravel().tolist()
-    rss_phase = schedule.rss_phase_ns.tolist()
-    P, Q = schedule.period_ns, schedule.imu_period_ns
-    end_ns = config.start_ns + round((config.warmup_s + config.duration_s + config.tail_s) * 1e9)
-    window_begin, window_end = measured_window(config.start_ns, config.warmup_s, config.duration_s)
-    lags = array.array("q")  # ns, one per message of the window: 8 bytes each
-    finished = False
+    site = config.site
     with ServiceRuntime(config.zenoh, site.site, SERVICE, "main", counters,
                         health_period=config.health_period) as runtime:
         if runtime.session is None:
             return 0
-        session = runtime.session
-        rss_pub = [session.declare_publisher(keys.rss(site.site, name, gateway)) for name in names]
-        attitude_pub = [[session.declare_publisher(keys.attitude(site.site, name, node))
-                         for node in formation_nodes]
-                        for name, formation_nodes in zip(names, nodes)]
-        log.info("publishing %d formations at %g Hz, attitude at %g Hz, from %d", K,
-                 config.rate_hz, config.imu_rate_hz, config.start_ns)
-        n_rss = n_attitude = 0
-        z: list = []
-        z_peer: list = []
-        yaw: list = []
-        while not runtime.stopping:
-            r, k = divmod(n_rss, K)
-            t_rss = config.start_ns + r * P + rss_phase[k]
-            s, i = divmod(n_attitude, K * M)
-            j = attitude_order[i]
-            t_attitude = config.start_ns + s * Q + attitude_phase[j]
-            t = min(t_rss, t_attitude)
-            if t >= end_ns:
-                finished = True
-                break
-            now = time.time_ns()
-            if t > now:
-                runtime.tick()
-                runtime.wait((t - now) / 1e9)
-                continue
-            if t_rss <= t_attitude:
-                if k == 0:
-                    z, z_peer = readings.round(schedule.round_time_ns(np.arange(K), r))
-                for m in range(M):
-                    peer_rss = [z_peer[k][m][q] for q in range(M) if q != m]
-                    batch = RssBatch(t_ns=t, gateway=gateway, formation=names[k],
-                                     node=nodes[k][m], beacon_seq=r % SEQ_MODULUS, rn=rn_names,
-                                     rss_dbm=z[k][m], peer=peers[k][m], peer_rss_dbm=peer_rss)
-                    rss_pub[k].put(encode(batch))
-                n_rss += 1
-                counters.add("published_rss", M)
-            else:
-                if i == 0:
-                    times = schedule.attitude_time_ns(s)
-                    yaw = walk.at(np.repeat(np.arange(K), M), times.ravel())[1].tolist()
-                fk, m = divmod(j, M)
-                sample = AttitudeSample(t_ns=t, formation=names[fk], node=nodes[fk][m],
-                                        roll=0.0, pitch=0.0, yaw=yaw[j])
-                attitude_pub[fk][m].put(encode(sample))
-                n_attitude += 1
-                counters.add("published_attitude")
-            if window_begin <= t < window_end:
-                lags.append(time.time_ns() - t)
-            if (n_rss + n_attitude) % TICK_EVERY == 0:
-                runtime.tick()
-    lag_ms = np.asarray(lags, dtype=np.float64) / 1e6 if lags else np.zeros(1)
-    p99 = float(np.percentile(lag_ms, 99))
-    report = LoadReport(published_rss=counters["published_rss"],
-                        published_attitude=counters["published_attitude"],
-                        lag_p50_ms=float(np.percentile(lag_ms, 50)), lag_p99_ms=p99,
-                        lag_max_ms=float(lag_ms.max()), kept_up=p99 <= KEPT_UP_LAG_S * 1e3,
-                        finished=finished)
+        generator = Generator(config, runtime)
+        log.info("publishing %d formations at %g Hz, attitude at %g Hz, from %d",
+                 len(site.formations), config.rate_hz, config.imu_rate_hz, config.start_ns)
+        report = generator.run()
     with open(config.report, "wb") as out:
         out.write(msgspec.json.encode(report))
     log.info("published %d RSS batches and %d attitude samples; lag p99 %.2f ms",
              report.published_rss, report.published_attitude, report.lag_p99_ms)
     return 0
+
+
+class Generator:
+    """The publishing loop: two streams of events in time order — RSS rounds (formation k of
+    round r at `round_time_ns(k, r)`, increasing in k) and attitude sweeps (every node once per
+    IMU period, in phase order) — merged, each message sent once its time has come."""
+
+    def __init__(self, config: LoadConfig, runtime: ServiceRuntime) -> None:
+        site = config.site
+        self.config = config
+        self.runtime = runtime
+        self.schedule = schedule = config.schedule
+        self.K, self.M = schedule.formations, schedule.nodes_per_formation
+        self.walk = Walk(site, config.start_ns)
+        self.readings = Readings(site, self.walk, config.model, config.seed)
+        session = runtime.session
+        gateway = site.gateways[0].name
+        rn_names = [rn.name for rn in site.reference_nodes]
+        self.rss_pub = [session.declare_publisher(keys.rss(site.site, f.name, gateway))
+                        for f in site.formations]
+        self.attitude_pub = [session.declare_publisher(keys.attitude(site.site, f.name, node))
+                             for f in site.formations for node in f.nodes]
+        # One message per MN, validated once here; each round then sets only what changes (its
+        # time, beacon_seq and readings, finite and of the right lengths by construction):
+        # validating 40 000 messages a second would make the generator the bottleneck.
+        self.batches = [[RssBatch(t_ns=0, gateway=gateway, formation=f.name, node=node,
+                                  beacon_seq=0, rn=rn_names, rss_dbm=[-50.0] * len(rn_names),
+                                  peer=[other for other in f.nodes if other != node],
+                                  peer_rss_dbm=[-50.0] * (self.M - 1))
+                         for node in f.nodes] for f in site.formations]
+        self.samples = [AttitudeSample(t_ns=0, formation=f.name, node=node, roll=0.0, pitch=0.0,
+                                       yaw=0.0)
+                        for f in site.formations for node in f.nodes]
+        self.attitude_order = np.argsort(schedule.attitude_phase_ns.ravel(), kind="stable")
+        # Drawing a round of every formation takes milliseconds at K = 1000: the next round is
+        # drawn while the generator waits for a message's time, not when its first one is due.
+        self.rounds: dict[int, tuple[list, list]] = {}
+        self.drawn = -1
+
+    def _draw(self, r: int) -> None:
+        while self.drawn < r:
+            self.drawn += 1
+            times = self.schedule.round_time_ns(np.arange(self.K), self.drawn)
+            self.rounds[self.drawn] = self.readings.round(times)
+
+    def _sweep(self, s: int) -> tuple[list[int], list[int], list[float]]:
+        """Sweep s of the attitude stream: times, node indices and yaw, in time order."""
+        order = self.attitude_order
+        times = self.schedule.attitude_time_ns(s).ravel()[order]
+        yaw = self.walk.at(order // self.M, times)[1]
+        return times.tolist(), order.tolist(), yaw.tolist()
+
+    def run(self) -> LoadReport:
+        config, runtime, K, M = self.config, self.runtime, self.K, self.M
+        end_ns = config.start_ns + round((config.warmup_s + config.duration_s + config.tail_s)
+                                         * 1e9)
+        window_begin, window_end = measured_window(config.start_ns, config.warmup_s,
+                                                   config.duration_s)
+        lags = array.array("q")  # ns, one per message of the window: 8 bytes each
+        rss_pub, attitude_pub, batches, samples = (self.rss_pub, self.attitude_pub,
+                                                   self.batches, self.samples)
+        encode_message = encode
+        clock = time.time_ns
+        r = s = k = i = 0
+        rss_times = self.schedule.round_time_ns(np.arange(K), 0).tolist()
+        z: list = []
+        z_peer: list = []
+        attitude_times, attitude_nodes, yaw = self._sweep(0)
+        sent = sent_rss = sent_attitude = 0
+        finished = False
+        while True:
+            t_rss, t_attitude = rss_times[k], attitude_times[i]
+            t = min(t_rss, t_attitude)
+            if t >= end_ns:
+                finished = True
+                break
+            if t > clock():
+                if self.drawn <= r:  # idle: draw the next round now
+                    self._draw(r + 1)
+                    continue
+                self._count(sent_rss, sent_attitude)
+                runtime.tick()
+                if runtime.wait((t - clock()) / 1e9):
+                    break
+                continue
+            if t_rss <= t_attitude:
+                if k == 0:
+                    self._draw(r)
+                    z, z_peer = self.rounds.pop(r)
+                seq = r % SEQ_MODULUS
+                for m, batch in enumerate(batches[k]):
+                    batch.t_ns, batch.beacon_seq = t, seq
+                    batch.rss_dbm, batch.peer_rss_dbm = z[k][m], z_peer[k][m]
+                    rss_pub[k].put(encode_message(batch))
+                sent_rss += M
+                k += 1
+                if k == K:
+                    r, k = r + 1, 0
+                    rss_times = self.schedule.round_time_ns(np.arange(K), r).tolist()
+            else:
+                j = attitude_nodes[i]
+                sample = samples[j]
+                sample.t_ns, sample.yaw = t, yaw[i]
+                attitude_pub[j].put(encode_message(sample))
+                sent_attitude += 1
+                i += 1
+                if i == K * M:
+                    s, i = s + 1, 0
+                    attitude_times, attitude_nodes, yaw = self._sweep(s)
+            if window_begin <= t < window_end:
+                lags.append(clock() - t)
+            sent += 1
+            if sent % TICK_EVERY == 0:
+                if runtime.stopping:
+                    break
+                self._count(sent_rss, sent_attitude)
+                runtime.tick()
+        self._count(sent_rss, sent_attitude)
+        lag_ms = np.asarray(lags, dtype=np.float64) / 1e6 if lags else np.zeros(1)
+        p99 = float(np.percentile(lag_ms, 99))
+        return LoadReport(published_rss=sent_rss, published_attitude=sent_attitude,
+                          lag_p50_ms=float(np.percentile(lag_ms, 50)), lag_p99_ms=p99,
+                          lag_max_ms=float(lag_ms.max()), kept_up=p99 <= KEPT_UP_LAG_S * 1e3,
+                          finished=finished)
+
+    def _count(self, rss: int, attitude: int) -> None:
+        counters = self.runtime.counters
+        counters.set("published_rss", rss)
+        counters.set("published_attitude", attitude)

@@ -58,7 +58,10 @@ MAX_FORMATIONS = 3000  # the generated site's address plan (services/up/plan.py)
 ROUTERS = ("a", "b")
 HEALTH_PERIOD_S = 1.0
 READY_TIMEOUT_S = 120.0  # a fuser of 1000 formations builds its tracks on a busy 2-core machine
-LOAD_LEAD_S = 3.0  # from starting the generator to its first message: it imports and joins
+# From starting the generator to its first message: it imports and joins (about 1.5 s on a busy
+# machine), then declares three publishers per formation (about 0.5 ms each).
+LOAD_LEAD_S = 3.0
+LOAD_LEAD_PER_FORMATION_S = 0.002
 TAIL_S = 1.0
 GRACE_S = 2.0
 OVERRUN_S = 30.0  # a generator this far behind its schedule is stopped: the run is not usable
@@ -165,7 +168,7 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
         with open_session(ZenohSettings(mode="client", connect=(fuser_side,)),
                           threading.Event()) as session:
             wait_ready(session, site, expected, supervisor)
-        start_ns = time.time_ns() + round(LOAD_LEAD_S * 1e9)
+        start_ns = time.time_ns() + round((LOAD_LEAD_S + K * LOAD_LEAD_PER_FORMATION_S) * 1e9)
         report_file = run_dir / "load.json"
         load = supervisor.start(ProcessSpec(
             "bench-load/main", ("bench", "load", "--start-ns", str(start_ns),
