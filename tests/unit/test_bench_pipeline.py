@@ -4,6 +4,7 @@ processing, delivery and loss, the row's derived figures and the knee. No proces
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -184,3 +185,21 @@ def test_the_knee_is_the_largest_k_with_nothing_lost_and_processing_within_50_ms
 def test_bad_options_are_usage_errors_before_anything_starts(args, message, capsys):
     assert cofuse(["bench", "pipeline", *args]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_load_generator_refuses_what_it_cannot_draw(tmp_path, capsys):
+    from cofuse.services.bench.pipeline import write_inputs
+
+    site_file, model_file, _, _ = write_inputs(2, tmp_path)
+    common = ["bench", "load", "--start-ns", "0", "--duration", "1", "--report",
+              str(tmp_path / "r.json")]
+    site_3d = Path(__file__).resolve().parents[2] / "configs" / "site-3d.toml"
+    assert cofuse([*common, "--model", str(model_file), "--site-config", str(site_3d)]) == 2
+    assert f"{site_3d}: `dim` is 3" in capsys.readouterr().err
+    offsets = tmp_path / "offsets.json"
+    offsets.write_text(model_file.read_text().replace('"rx_offsets":{}', '"rx_offsets":{"rn01":2.0}'))
+    assert cofuse([*common, "--model", str(offsets), "--site-config", str(site_file)]) == 2
+    assert "without per-node offsets" in capsys.readouterr().err
+    assert cofuse([*common, "--model", str(model_file), "--site-config", str(site_file),
+                   "--rate", "nan"]) == 2
+    assert "--rate must be a number > 0" in capsys.readouterr().err
