@@ -9,10 +9,9 @@ gradient (the position block of the EKF's H row, distance guard included).
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-
 from cofuse.shared.ekf import RssMeasurementModel, constant_velocity
 from cofuse.shared.pathloss import PathLossModel
+from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
 

@@ -3,7 +3,7 @@ a recorder, and read strictly.
 
 A recording is a folder (docs/recording-format.md is the specification users write against):
 
-    site.toml            the site: reference nodes with positions, mobile nodes, formations
+    site.toml            the site (shared/site.py, the schema of the live site file too)
     rss.csv              t_ns,receiver,transmitter,rss_dbm[,beacon_seq]
     attitude.csv         optional: t_ns,node,roll,pitch,yaw
     truth.csv            optional: t_ns,target,x,y[,z]    (target = a formation or a mobile node)
@@ -13,8 +13,9 @@ A recording is a folder (docs/recording-format.md is the specification users wri
 
 Loading is strict because a tracker fed a silently misread file gives confident wrong answers:
 every problem raises RecordingError naming the file, the line and the column (CSV) or the key
-(TOML/JSON). The writer prints floats with `repr`, which round-trips float64 exactly, so a run
-recorded live and tracked offline sees bit-identical inputs.
+(TOML/JSON). The writer prints floats in a form that round-trips float64 exactly (`repr` in the
+CSV tables, msgspec's encoder in site.toml and the JSON files), so a run recorded live and
+tracked offline sees bit-identical inputs.
 """
 
 from __future__ import annotations
@@ -22,23 +23,19 @@ from __future__ import annotations
 import csv
 import heapq
 import io
-import json
 import math
 import re
 import tomllib
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import msgspec
 import numpy as np
-
-from cofuse.shared.config import check_formations, check_point
 from cofuse.shared.messages import PathLossModelMsg, RssBatch
+from cofuse.shared.site import Site, write_site
 
-FORMAT_VERSION = 1
 SITE_FILE = "site.toml"
 RSS_FILE = "rss.csv"
 ATTITUDE_FILE = "attitude.csv"
@@ -46,13 +43,12 @@ TRUTH_FILE = "truth.csv"
 MODEL_FILE = "model.json"
 MODEL_UPDATES_FILE = "model-updates.jsonl"
 
+NO_SEQ = -1
+"""RssTable.beacon_seq of a row whose beacon_seq cell is empty."""
+
 # SPEC §3: an RSS of 0 dBm or above, or below -120 dBm, is not a reading.
 RSS_MIN_DBM = -120.0
 RSS_MAX_DBM = 0.0
-
-# Names appear in CSV cells, key expressions and shells: the same rule as the live site file.
-Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", max_length=64)]
-Address = Annotated[int, msgspec.Meta(ge=0x0001, le=0xFFF7)]
 
 
 class RecordingError(Exception):
@@ -77,189 +73,6 @@ class RecordingError(Exception):
 # site.toml
 
 
-class _Strict(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    pass
-
-
-class Units(_Strict):
-    """Units of the tables. Only SI-style units cofuse uses on the wire are accepted, except that
-    hand-written attitude may be in degrees."""
-
-    length: Literal["m"] = "m"
-    angle: Literal["rad", "deg"] = "rad"
-    rss: Literal["dBm"] = "dBm"
-    time: Literal["ns"] = "ns"
-
-
-class ReferenceNode(_Strict):
-    """An anchor at a surveyed position (metres, site frame). In a 2D site, `height` (metres) is
-    its height above the floor: when every node has one, distances are slant ranges."""
-
-    name: Name
-    position: list[float]
-    height: float | None = None
-    address: Address | None = None
-
-
-class MobileNode(_Strict):
-    """A node on a carrier. `height` as for reference nodes (2D sites only): a tag at a fixed
-    height, such as a robot's mast or a lanyard."""
-
-    name: Name
-    height: float | None = None
-    address: Address | None = None
-
-
-class Formation(_Strict):
-    """Mobile nodes rigidly mounted on one carrier; `nodes[0]` is the host, `body_offsets[i]` the
-    offset of node i from the host in the body frame (x forward, y left, z up)."""
-
-    name: Name
-    nodes: Annotated[list[Name], msgspec.Meta(min_length=1)]
-    body_offsets: list[list[float]]
-
-
-class Site(_Strict, dict=True):
-    """The site of a recording. The same layout as the live site file (shared/config.py), except
-    that radio addresses are optional, 2D sites may give heights, the floor outline may be
-    given, and the file states its units and where the data came from.
-
-    `outline`: the floor's outline as polygon vertices [x, y] (metres, site frame; closed
-    implicitly): where carriers can be. Trackers and baselines keep their fixes inside it.
-    """
-
-    site: Name
-    dim: Literal[2, 3]
-    reference_nodes: Annotated[list[ReferenceNode], msgspec.Meta(min_length=1)]
-    mobile_nodes: Annotated[list[MobileNode], msgspec.Meta(min_length=1)]
-    formations: Annotated[list[Formation], msgspec.Meta(min_length=1)]
-    format_version: int = FORMAT_VERSION
-    units: Units = Units()
-    outline: list[list[float]] | None = None
-    source: str | None = None
-    licence: str | None = None
-
-    def __post_init__(self) -> None:
-        if self.format_version != FORMAT_VERSION:
-            raise ValueError(f"`$.format_version` is {self.format_version}; this cofuse reads "
-                             f"version {FORMAT_VERSION}")
-        names: dict[str, str] = {}
-        for table, entries in (("reference_nodes", self.reference_nodes),
-                               ("mobile_nodes", self.mobile_nodes)):
-            for i, entry in enumerate(entries):
-                where = f"$.{table}[{i}].name"
-                if entry.name in names:
-                    raise ValueError(f"`{where}` {entry.name!r} is already used by "
-                                     f"`{names[entry.name]}`")
-                names[entry.name] = where
-        for i, rn in enumerate(self.reference_nodes):
-            check_point(f"$.reference_nodes[{i}].position", rn.position, self.dim)
-        if self.outline is not None:
-            if len(self.outline) < 3:
-                raise ValueError(f"`$.outline` has {len(self.outline)} vertices; a polygon "
-                                 "needs at least 3")
-            for i, vertex in enumerate(self.outline):
-                check_point(f"$.outline[{i}]", vertex, 2)
-        heights = [("reference_nodes", i, rn.height) for i, rn in enumerate(self.reference_nodes)]
-        heights += [("mobile_nodes", i, mn.height) for i, mn in enumerate(self.mobile_nodes)]
-        given = [h is not None for _, _, h in heights]
-        if any(given):
-            if self.dim == 3:
-                table, i, _ = heights[given.index(True)]
-                raise ValueError(f"`$.{table}[{i}].height` is only for 2D sites; in a 3D site "
-                                 "the height is the position's z")
-            if not all(given):
-                table, i, _ = heights[given.index(False)]
-                raise ValueError(f"`$.{table}[{i}].height` is missing: give a height to every "
-                                 "node of a 2D site or to none")
-            for table, i, h in heights:
-                if not math.isfinite(h):
-                    raise ValueError(f"`$.{table}[{i}].height` is {h}, not a finite number")
-        formation_names: set[str] = set()
-        for i, formation in enumerate(self.formations):
-            if formation.name in formation_names:
-                raise ValueError(f"`$.formations[{i}].name` {formation.name!r} is used twice")
-            formation_names.add(formation.name)
-        check_formations(self.formations, self.mobile_nodes, self.dim)
-        for name in formation_names & set(names):
-            raise ValueError(f"formation name {name!r} is also a node name; truth.csv could not "
-                             "tell them apart")
-
-    # Lookups, built once.
-
-    @cached_property
-    def rn_names(self) -> tuple[str, ...]:
-        return tuple(rn.name for rn in self.reference_nodes)
-
-    @cached_property
-    def mn_names(self) -> tuple[str, ...]:
-        return tuple(mn.name for mn in self.mobile_nodes)
-
-    @cached_property
-    def node_names(self) -> tuple[str, ...]:
-        """Every node: RNs first, then MNs; the index space of RssTable.receiver/transmitter."""
-        return self.rn_names + self.mn_names
-
-    @cached_property
-    def node_index(self) -> dict[str, int]:
-        return {name: i for i, name in enumerate(self.node_names)}
-
-    @cached_property
-    def rn_positions(self) -> np.ndarray:
-        """(N, dim) surveyed positions."""
-        return np.array([rn.position for rn in self.reference_nodes], dtype=float)
-
-    @property
-    def has_heights(self) -> bool:
-        """True for a 2D site whose nodes have heights (distances are then slant ranges)."""
-        return self.reference_nodes[0].height is not None
-
-    @cached_property
-    def rn_heights(self) -> np.ndarray | None:
-        if not self.has_heights:
-            return None
-        return np.array([rn.height for rn in self.reference_nodes], dtype=float)
-
-    @cached_property
-    def mn_heights(self) -> dict[str, float] | None:
-        if not self.has_heights:
-            return None
-        return {mn.name: float(mn.height) for mn in self.mobile_nodes}
-
-    @cached_property
-    def outline_vertices(self) -> np.ndarray | None:
-        """(V, 2) floor outline, or None."""
-        return None if self.outline is None else np.array(self.outline, dtype=float)
-
-    @cached_property
-    def formation_by_name(self) -> dict[str, Formation]:
-        return {f.name: f for f in self.formations}
-
-    @cached_property
-    def formation_of_node(self) -> dict[str, Formation]:
-        return {node: f for f in self.formations for node in f.nodes}
-
-    def body_offsets(self, formation: str) -> np.ndarray:
-        """(M, dim) body-frame offsets of a formation's nodes, host first."""
-        return np.array(self.formation_by_name[formation].body_offsets, dtype=float)
-
-    def node_heights(self, formation: str) -> np.ndarray | None:
-        """(M,) heights of a formation's nodes (2D sites with heights), else None."""
-        heights = self.mn_heights
-        if heights is None:
-            return None
-        return np.array([heights[n] for n in self.formation_by_name[formation].nodes])
-
-    def link_distance(self, rn: int, mn_position: np.ndarray, mn_name: str) -> np.ndarray:
-        """Distance from RN index `rn` to an MN at `mn_position` (..., dim): Euclidean, with the
-        height difference added in quadrature in a 2D site with heights."""
-        delta = np.asarray(mn_position, dtype=float) - self.rn_positions[rn]
-        squared = np.sum(delta ** 2, axis=-1)
-        if self.has_heights:
-            squared = squared + (self.mn_heights[mn_name] - self.rn_heights[rn]) ** 2
-        return np.sqrt(squared)
-
-
 def parse_site(text: str, file: Path | str = SITE_FILE) -> Site:
     """A site from TOML text; RecordingError names the file and the key (or the TOML line)."""
     try:
@@ -278,16 +91,17 @@ def parse_site(text: str, file: Path | str = SITE_FILE) -> Site:
 
 def _key_line(text: str, message: str) -> int | None:
     """The line a msgspec error path such as `$.reference_nodes[2].position` points to: the key's
-    line inside the (k+1)-th `[[reference_nodes]]` table, else that table's header; for a
-    top-level `$.key`, the key's line. None when it cannot be found."""
+    line inside the (k+1)-th `[[reference_nodes]]` table, else that table's header, or the
+    (k+1)-th `{ ... }` line of an inline `reference_nodes = [` array (msgspec's encoder writes
+    short tables so); for a top-level `$.key`, the key's line or its `[key]` header. None when
+    it cannot be found."""
     lines = text.splitlines()
     match = re.search(r"\$\.([A-Za-z_]+)(?:\[(\d+)\])?(?:\.([A-Za-z_]+))?", message)
     if not match:
         return None
     table, index, key = match[1], match[2], match[3]
     if index is None:
-        return next((n for n, line in enumerate(lines, start=1)
-                     if re.match(rf"\s*{table}\s*=", line)), None)
+        return _first_line(lines, rf"\s*({table}\s*=|\[{table}\]\s*$)")
     seen, header = -1, None
     for number, line in enumerate(lines, start=1):
         if header is None:
@@ -299,52 +113,22 @@ def _key_line(text: str, message: str) -> int | None:
             break
         elif key is not None and re.match(rf"\s*{key}\s*=", line):
             return number
-    return header
+    if header is not None:
+        return header
+    start = _first_line(lines, rf"\s*{table}\s*=\s*\[")
+    if start is None:
+        return None
+    entries = []
+    for number, line in enumerate(lines[start:], start=start + 1):
+        if line.strip() == "]":
+            break
+        if line.lstrip().startswith("{"):
+            entries.append(number)
+    return entries[int(index)] if int(index) < len(entries) else start
 
 
-def format_site(site: Site) -> str:
-    """site.toml text for `site`, floats in repr form (exact). Comments are not kept."""
-    out = io.StringIO()
-    out.write(f"format_version = {site.format_version}\n")
-    out.write(f"site = {_toml_str(site.site)}\n")
-    out.write(f"dim = {site.dim}\n")
-    if site.source is not None:
-        out.write(f"source = {_toml_str(site.source)}\n")
-    if site.licence is not None:
-        out.write(f"licence = {_toml_str(site.licence)}\n")
-    units = site.units
-    out.write(f"units = {{ length = \"{units.length}\", angle = \"{units.angle}\", "
-              f"rss = \"{units.rss}\", time = \"{units.time}\" }}\n")
-    if site.outline is not None:
-        vertices = ", ".join(_toml_floats(v) for v in site.outline)
-        out.write(f"outline = [{vertices}]\n")
-    for rn in site.reference_nodes:
-        out.write(f"\n[[reference_nodes]]\nname = {_toml_str(rn.name)}\n")
-        out.write(f"position = {_toml_floats(rn.position)}\n")
-        if rn.height is not None:
-            out.write(f"height = {float(rn.height)!r}\n")
-        if rn.address is not None:
-            out.write(f"address = 0x{rn.address:04X}\n")
-    for mn in site.mobile_nodes:
-        out.write(f"\n[[mobile_nodes]]\nname = {_toml_str(mn.name)}\n")
-        if mn.height is not None:
-            out.write(f"height = {float(mn.height)!r}\n")
-        if mn.address is not None:
-            out.write(f"address = 0x{mn.address:04X}\n")
-    for formation in site.formations:
-        out.write(f"\n[[formations]]\nname = {_toml_str(formation.name)}\n")
-        out.write(f"nodes = [{', '.join(_toml_str(n) for n in formation.nodes)}]\n")
-        offsets = ", ".join(_toml_floats(o) for o in formation.body_offsets)
-        out.write(f"body_offsets = [{offsets}]\n")
-    return out.getvalue()
-
-
-def _toml_str(value: str) -> str:
-    return json.dumps(value, ensure_ascii=False)  # a JSON string is a valid TOML basic string
-
-
-def _toml_floats(values: Iterable[float]) -> str:
-    return "[" + ", ".join(repr(float(v)) for v in values) + "]"
+def _first_line(lines: list[str], pattern: str) -> int | None:
+    return next((n for n, line in enumerate(lines, start=1) if re.match(pattern, line)), None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -419,7 +203,7 @@ def load_model(path: str | Path) -> ModelFile:
 class RssTable:
     """rss.csv as columns, in file (= time) order. `receiver`/`transmitter` index
     `Site.node_names` (RNs first, then MNs); `beacon_seq` is None when the file has no such
-    column. `line` is each row's line number in the file, for messages about a row."""
+    column, and -1 in the rows whose cell is empty (a reading that belongs to no round). `line` is each row's line number in the file, for messages about a row."""
 
     t_ns: np.ndarray
     receiver: np.ndarray
@@ -602,7 +386,8 @@ def _read_rss(path: Path, site: Site) -> RssTable:
         rss.append(value)
         lines.append(table.line)
         if has_seq:
-            seq.append(table.integer(row, "beacon_seq"))
+            empty = not row[table.columns["beacon_seq"]].strip()
+            seq.append(NO_SEQ if empty else table.integer(row, "beacon_seq"))
     return RssTable(np.array(t_ns, dtype=np.int64), np.array(receiver, dtype=np.int64),
                     np.array(transmitter, dtype=np.int64), np.array(rss, dtype=float),
                     np.array(seq, dtype=np.int64) if has_seq else None,
@@ -711,48 +496,61 @@ def load_recording(path: str | Path) -> Recording:
 # Reading a recording as the messages a live pipeline carries
 
 
-def rss_batches(recording: Recording, gateway: str = "recording") -> Iterator[RssBatch]:
-    """The anchor readings of rss.csv as the RssBatch messages `cofuse ingest` would publish:
-    one batch per mobile node per instant (same t_ns, same beacon_seq), in time order.
+def synchronous(recording: Recording) -> bool:
+    """Whether the anchor readings of a recording without beacon_seq come in instants: at least
+    half of them share their time and mobile node with another anchor's reading (a
+    coordinator's round, a phone's scan), rather than arriving one at a time (independent
+    scanners, whose clocks never agree to the nanosecond)."""
+    site = recording.site
+    table = recording.rss
+    n_rn = len(site.reference_nodes)
+    anchor = (table.receiver < n_rn) != (table.transmitter < n_rn)
+    if not anchor.any():
+        return True
+    node = np.where(table.receiver >= n_rn, table.receiver, table.transmitter)[anchor]
+    _, sizes = np.unique(np.stack([table.t_ns[anchor], node]), axis=1, return_counts=True)
+    return int(np.sum(sizes[sizes >= 2])) * 2 >= int(anchor.sum())
+
+
+def rss_batches(recording: Recording, gateway: str = "recording",
+                grouping: Literal["auto", "sequence", "window"] = "auto") -> list[RssBatch]:
+    """The anchor readings of rss.csv as the RssBatch messages a live gateway would publish, in
+    time order.
+
+    - With a beacon_seq column (and `grouping` auto or sequence), each mobile node's readings of
+      one round form one batch (`beacon_seq` set, `rss_t_ns` each reading's time, `t_ns` the
+      latest), however many readings of a link the round holds; rows whose beacon_seq is empty
+      are readings of no round (as below).
+    - Without one, a recording whose readings come in instants (`synchronous`, or `grouping`
+      sequence) gives one batch per mobile node per instant, its round counted as the live
+      coordinator does: a new round starts when a node reports a second time.
+    - Otherwise (or `grouping` window), readings taken one at a time: one batch per mobile node
+      per instant with no `beacon_seq`, which the tracker groups into windows of time.
 
     A reading between a mobile node and a reference node is a reading of that link whichever
     way the radio measured it (a phone hearing an access point, or an anchor hearing a tag): the
     path-loss model of a link does not depend on its direction. Readings between two mobile
-    nodes of the same formation become the batch's `peer` columns. Without a beacon_seq column,
-    a formation's beacon round is counted as the live coordinator does: a new round starts when
-    a node reports a second time (see `synthesised_rounds`)."""
-    site = recording.site
+    nodes of the same formation become the batch's `peer` columns."""
     table = recording.rss
+    if grouping == "window":
+        rounds = "none"
+    elif table.beacon_seq is not None:
+        rounds = "recorded"
+    elif grouping == "sequence" or synchronous(recording):
+        rounds = "counted"
+    else:
+        rounds = "none"
+    site = recording.site
     n_rn = len(site.reference_nodes)
     names = site.node_names
     formation_of = site.formation_of_node
-    rounds: dict[str, _RoundCounter] = {}
-    current: dict[tuple[int, str, int | None], _PendingBatch] = {}
-    order: list[tuple[int, str, int | None]] = []
-    last_t = None
-
-    def flush() -> Iterator[RssBatch]:
-        for key in order:
-            pending = current[key]
-            formation = formation_of[pending.node].name
-            if table.beacon_seq is None:
-                seq = rounds.setdefault(formation, _RoundCounter()).next(pending.node)
-            else:
-                seq = key[2]
-            yield RssBatch(t_ns=key[0], gateway=gateway, formation=formation,
-                           node=pending.node, beacon_seq=seq, rn=pending.rn,
-                           rss_dbm=pending.rss, peer=pending.peer,
-                           peer_rss_dbm=pending.peer_rss)
-        current.clear()
-        order.clear()
-
+    counters: dict[str, _RoundCounter] = {}
+    current: dict[str, tuple[int, int]] = {}
+    """node -> (its seq, the key of its round in `pending`)."""
+    pending: dict[tuple, _PendingBatch] = {}
     for k in range(len(table)):
         t = int(table.t_ns[k])
-        if last_t is not None and t != last_t:
-            yield from flush()
-        last_t = t
         rx, tx = int(table.receiver[k]), int(table.transmitter[k])
-        seq = None if table.beacon_seq is None else int(table.beacon_seq[k])
         if rx < n_rn and tx < n_rn:
             continue  # RN-RN: calibration data only
         if rx >= n_rn and tx >= n_rn:
@@ -761,25 +559,51 @@ def rss_batches(recording: Recording, gateway: str = "recording") -> Iterator[Rs
             node, peer = names[tx], names[rx]
         else:
             node, peer = (names[tx], None) if tx >= n_rn else (names[rx], None)
-        key = (t, node, seq)
-        if key not in current:
-            current[key] = _PendingBatch(node)
-            order.append(key)
-        pending = current[key]
-        if peer is None:
-            pending.rn.append(names[rx] if rx < n_rn else names[tx])
-            pending.rss.append(float(table.rss_dbm[k]))
+        # One batch per node per round (recorded) or per node per instant (otherwise). A node's
+        # rounds follow each other in time, so a change of its seq starts its next round (the
+        # same seq again after a wrap or a reboot is another round).
+        seq = int(table.beacon_seq[k]) if rounds == "recorded" else NO_SEQ
+        if seq != NO_SEQ:
+            if current.get(node, (None,))[0] != seq:
+                current[node] = (seq, len(pending))
+            key = current[node]
         else:
-            pending.peer.append(peer)
-            pending.peer_rss.append(float(table.rss_dbm[k]))
-    yield from flush()
+            key = (t, node, NO_SEQ)
+        batch = pending.get(key)
+        if batch is None:
+            batch = pending[key] = _PendingBatch(node, t)
+        batch.t_ns = max(batch.t_ns, t)
+        if peer is None:
+            batch.rn.append(names[rx] if rx < n_rn else names[tx])
+            batch.rss.append(float(table.rss_dbm[k]))
+            batch.rn_t.append(t)
+        else:
+            batch.peer.append(peer)
+            batch.peer_rss.append(float(table.rss_dbm[k]))
+    out = []
+    # Instants in time order; a round when its last reading was taken (stable: file order).
+    for key, batch in sorted(pending.items(), key=lambda item: item[1].t_ns):
+        formation = formation_of[batch.node].name
+        if rounds == "recorded" and key[-1] != NO_SEQ:
+            seq, times = key[0], batch.rn_t
+        elif rounds == "counted":
+            seq, times = counters.setdefault(formation, _RoundCounter()).next(batch.node), []
+        else:
+            seq, times = None, []
+        out.append(RssBatch(t_ns=batch.t_ns, gateway=gateway, formation=formation,
+                            node=batch.node, beacon_seq=seq, rn=batch.rn, rss_dbm=batch.rss,
+                            rss_t_ns=times if any(t != batch.t_ns for t in times) else [],
+                            peer=batch.peer, peer_rss_dbm=batch.peer_rss))
+    return out
 
 
 class _PendingBatch:
-    def __init__(self, node: str) -> None:
+    def __init__(self, node: str, t_ns: int) -> None:
         self.node = node
+        self.t_ns = t_ns
         self.rn: list[str] = []
         self.rss: list[float] = []
+        self.rn_t: list[int] = []
         self.peer: list[str] = []
         self.peer_rss: list[float] = []
 
@@ -912,7 +736,7 @@ class RecordingWriter:
         self.path.mkdir(parents=True, exist_ok=True)
         for stale in (RSS_FILE, ATTITUDE_FILE, TRUTH_FILE, MODEL_FILE, MODEL_UPDATES_FILE):
             (self.path / stale).unlink(missing_ok=True)
-        (self.path / SITE_FILE).write_text(format_site(site), encoding="utf-8")
+        write_site(site, self.path / SITE_FILE)
         self._nodes = set(site.node_names)
         self._mobile = set(site.mn_names)
         self._targets = self._mobile | set(site.formation_by_name)
@@ -949,16 +773,18 @@ class RecordingWriter:
         cells = [_cell_name(receiver, self._nodes, "a node"),
                  _cell_name(transmitter, self._nodes, "a node"), _cell_float(rss_dbm)]
         if self.beacon_seq:
-            if beacon_seq is None or beacon_seq < 0:
-                raise ValueError("this recording has a beacon_seq column: give beacon_seq >= 0")
-            cells.append(str(int(beacon_seq)))
+            if beacon_seq is not None and beacon_seq < 0:
+                raise ValueError(f"beacon_seq is {beacon_seq}: give beacon_seq >= 0, or None for "
+                                 "a reading that belongs to no round")
+            cells.append("" if beacon_seq is None else str(int(beacon_seq)))
         self._rss.add(t_ns, cells)
 
     def write_rss_batch(self, batch: RssBatch) -> None:
-        """One beacon of `batch.node` as heard by RNs (receiver = RN) and by its peers."""
+        """The readings of `batch.node` by RNs (receiver = RN, each at its own time) and by its
+        peers."""
         seq = batch.beacon_seq if self.beacon_seq else None
-        for rn, rss in zip(batch.rn, batch.rss_dbm, strict=True):
-            self.write_rss(batch.t_ns, rn, batch.node, rss, seq)
+        for rn, rss, t_ns in zip(batch.rn, batch.rss_dbm, batch.reading_times(), strict=True):
+            self.write_rss(t_ns, rn, batch.node, rss, seq)
         for peer, rss in zip(batch.peer, batch.peer_rss_dbm, strict=True):
             self.write_rss(batch.t_ns, peer, batch.node, rss, seq)
 

@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Protocol
 
 import serial
-
 from cofuse.shared.config import ConfigError
 from cofuse.shared.service import Counters
 

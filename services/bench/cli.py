@@ -61,8 +61,8 @@ fuser CPU time per formation-update, and the generator's lag behind its schedule
 did not keep up). The warm-up is excluded from every figure. Then the knee: the largest K with
 nothing lost and processing p99 <= 50 ms.
 
---fusers F today splits the formations statically (every F-th formation to one fuser with
-repeated --formation and its own --instance).
+The F fusers (--fusers) share the formations by rendezvous hashing over their liveliness tokens,
+as any number of `cofuse fuse` instances of a site do.
 
 example:
   cofuse bench pipeline --formations 50,100 --rate 10 --imu-rate 10 --duration 20 --json out/pipeline.json

@@ -18,10 +18,10 @@ import time
 import msgspec
 
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
 from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import Health, MessageError, decode
 from cofuse.shared.service import Counters, ServiceRuntime, ZenohSettings, zenoh_settings
+from cofuse.shared.site import load_site
 
 log = logging.getLogger("cofuse.bench.consumer")
 
@@ -64,7 +64,7 @@ _STAMP = msgspec.msgpack.Decoder(EstimateStamp)
 
 
 def build_config(args: argparse.Namespace) -> ConsumerConfig:
-    return ConsumerConfig(zenoh=zenoh_settings(args), site=load_site_config(args.site_config).site,
+    return ConsumerConfig(zenoh=zenoh_settings(args), site=load_site(args.site_config).site,
                           out=str(args.out), health_period=args.health_period)
 
 

@@ -18,8 +18,12 @@ from collections.abc import Callable
 
 import msgspec
 import numpy as np
-
-from cofuse.shared.ekf import BatchedEngine, FilterpyEngine, FilterSettings, RssMeasurementModel
+from cofuse.shared.ekf import (
+    BatchedEngine,
+    FilterpyEngine,
+    FilterSettings,
+    RssMeasurementModel,
+)
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.scenarios import load_scenario
 from cofuse.shared.simulate import simulate

@@ -28,11 +28,12 @@ import numpy as np
 
 from cofuse.services.bench.schedule import Schedule, measured_window
 from cofuse.shared import geometry, keys
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import AttitudeSample, RssBatch, encode
 from cofuse.shared.pathloss import LogDistance
 from cofuse.shared.recording import RecordingError, load_model
 from cofuse.shared.service import Counters, ServiceRuntime, ZenohSettings, zenoh_settings
+from cofuse.shared.site import Site, load_site
 
 log = logging.getLogger("cofuse.bench.load")
 
@@ -49,7 +50,7 @@ TICK_EVERY = 1000  # an overloaded generator still publishes its Health every th
 
 class LoadConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     zenoh: ZenohSettings
-    site: SiteConfig
+    site: Site
     start_ns: int
     rate_hz: float
     imu_rate_hz: float
@@ -84,7 +85,7 @@ class LoadReport(msgspec.Struct, frozen=True):
 class Walk:
     """Where each formation's host is and where it faces, as functions of time (vectorised)."""
 
-    def __init__(self, site: SiteConfig, start_ns: int) -> None:
+    def __init__(self, site: Site, start_ns: int) -> None:
         positions = np.array([rn.position for rn in site.reference_nodes], dtype=np.float64)
         low, high = positions.min(axis=0), positions.max(axis=0)
         self.centre = (low + high) / 2
@@ -110,7 +111,7 @@ class Walk:
 class Readings:
     """Each round's RSS of every formation, drawn from the path-loss model."""
 
-    def __init__(self, site: SiteConfig, walk: Walk, model: LogDistance, seed: int) -> None:
+    def __init__(self, site: Site, walk: Walk, model: LogDistance, seed: int) -> None:
         self.walk = walk
         self.model = model
         self.rn_positions = np.array([rn.position for rn in site.reference_nodes])
@@ -138,7 +139,7 @@ class Readings:
 
 
 def build_config(args: argparse.Namespace) -> LoadConfig:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     if site.dim != 2:
         raise ConfigError(f"{args.site_config}: `dim` is {site.dim}; the load generator walks "
                           "its formations in a plane (dim = 2)")

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
 from cofuse.services.calibrate_offline.samples import Samples, collect
 from cofuse.shared import pathloss
 from cofuse.shared.recording import (

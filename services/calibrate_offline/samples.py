@@ -7,10 +7,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from cofuse.shared import geometry
 from cofuse.shared.recording import Recording
-from cofuse.shared.tracker import AttitudeBuffer, DEFAULT_ATTITUDE_MAX_AGE_NS
+from cofuse.shared.tracker import DEFAULT_ATTITUDE_MAX_AGE_NS, AttitudeBuffer
 
 
 @dataclass(frozen=True)

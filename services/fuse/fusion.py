@@ -37,85 +37,109 @@ the rounds in between used the previous model, unlike in `cofuse track`).
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable, Sequence
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
 
 import msgspec
-
-from cofuse.services.fuse.settings import FuseSettings
-from cofuse.shared.config import Formation, SiteConfig
-from cofuse.shared.ekf import FilterSettings, RobustUpdate
-from cofuse.shared.messages import AttitudeSample, Estimate, MessageError, PathLossModelMsg, RssBatch, decode
+import numpy as np
+from cofuse.shared.clock import MAX_BEHIND_NS, READING_MAX_AHEAD_NS
+from cofuse.shared.geometry import FloorOutline
+from cofuse.shared.messages import (
+    AttitudeSample,
+    Estimate,
+    MessageError,
+    PathLossModelMsg,
+    RssBatch,
+    decode,
+)
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Formation, Site
 from cofuse.shared.tracker import (
+    DROPS,
     AttitudeBuffer,
     Epoch,
     EpochAssembler,
     FormationTracker,
     ModelSchedule,
+    TrackEstimate,
+    TrackingParts,
+    formation_counts,
     model_for_formation,
+    step_many,
+    tracking_parts,
 )
+from cofuse.shared.tracking.settings import TrackingSettings
 
 log = logging.getLogger("cofuse.fuse")
 
 
-def filter_settings(site: SiteConfig, settings: FuseSettings) -> FilterSettings:
-    robust = RobustUpdate(kind=settings.robust, huber_k=settings.huber_k,
-                          gate_probability=settings.gate_probability)
-    return FilterSettings(D=site.dim, q=settings.q, robust=robust)
-
 
 class FormationFusion:
-    """One formation: its beacon rounds assembled into epochs and fused by its own track with
-    the model the schedule has in force at each round's time."""
+    """One formation: its readings grouped into epochs and fused by its own track with the
+    model the schedule has in force at each epoch's time."""
 
-    # Counters of the assembler and tracker that this class reports as drops (logged once).
-    _DROPS = ("dropped_late", "future_timestamp", "diverged", "duplicate_batch", "unknown_node",
-              "unknown_rn", "bad_reading", "silent_epochs")
-
-    def __init__(self, site: SiteConfig, formation: Formation, attitude: AttitudeBuffer,
-                 settings: FilterSettings, models: ModelSchedule, first_model: PathLossModelMsg,
-                 epoch_timeout_s: float, counters: Counters) -> None:
+    def __init__(self, site: Site, formation: Formation, attitude: AttitudeBuffer,
+                 parts: TrackingParts, models: ModelSchedule, epoch_timeout_s: float,
+                 counters: Counters, instance: str = "") -> None:
         self.name = formation.name
+        self.instance = instance
         self.nodes = tuple(formation.nodes)
         self.rn_names = tuple(rn.name for rn in site.reference_nodes)
         self.counters = counters
         self.models = models
         self.epoch_timeout_s = epoch_timeout_s
-        self.assembler = EpochAssembler(formation.name, self.nodes, self.rn_names, attitude)
-        path_loss, bias = model_for_formation(first_model, self.rn_names, self.nodes)
-        self.tracker = FormationTracker(settings, [rn.position for rn in site.reference_nodes],
-                                        formation.body_offsets, path_loss, bias,
-                                        formation=formation.name)
+        self.assembler = EpochAssembler(formation.name, self.nodes, self.rn_names, attitude,
+                                        parts.grouping)
+        path_loss, bias = model_for_formation(models.first, self.rn_names, self.nodes)
+        self.tracker = FormationTracker(parts.filter, site.rn_positions, formation.body_offsets,
+                                        path_loss, bias,
+                                        height_delta=site.height_delta(formation.name),
+                                        formation=formation.name, start=parts.start,
+                                        outline=FloorOutline.of(site.outline_vertices))
         self._idle_deadline: float | None = None
-        self._reported = dict.fromkeys(self._DROPS + ("partial_epochs",), 0)
+        self._last_batch = 0.0
+        self._reported = dict.fromkeys(formation_counts(self.assembler, self.tracker), 0)
+        self.pending: deque[Epoch] = deque()
+        """Epochs released and not yet fused, oldest first."""
 
-    def add(self, batch: RssBatch, now: float) -> list[Estimate]:
-        """Fuse the rounds `batch` releases; `now` (monotonic seconds) starts the idle timer."""
+    # Each of these queues the epochs it releases in `pending`; the Fuser fuses the pending
+    # epochs of all its formations together (step_many).
+
+    def add(self, batch: RssBatch, now: float) -> None:
+        """Take `batch`; `now` (monotonic seconds) starts the idle timer."""
         self._idle_deadline = now + self.epoch_timeout_s
-        return self._fuse(self.assembler.add(batch))
+        self._last_batch = now
+        self.pending.extend(self.assembler.add(batch))
 
-    def release(self, clock_ns: int | None) -> list[Estimate]:
-        """Fuse the rounds whose attitude has arrived or that waited long enough by the
-        attitude clock `clock_ns`."""
-        return self._fuse(self.assembler.release(clock_ns)) if self.assembler.held else []
+    def release(self, clock_ns: int | None) -> None:
+        """The rounds whose attitude has arrived or that waited long enough by the attitude
+        clock `clock_ns`."""
+        if self.assembler.held:
+            self.pending.extend(self.assembler.release(clock_ns))
 
-    def close_if_idle(self, now: float) -> list[Estimate]:
-        """Close the open round, however incomplete, once no batch came for `epoch_timeout_s`."""
+    def close_if_idle(self, now: float) -> None:
+        """Once no batch came for `epoch_timeout_s`: close an open coordinator round, however
+        incomplete, and the windows whose end plus lateness the reading clock would have passed
+        by now (windows wait for sparse scanners' next reports, however long the timeout)."""
         if self._idle_deadline is None or now < self._idle_deadline:
-            return []
+            return
+        idle_ns = round((now - self._last_batch) * 1e9)
+        self.pending.extend(self.assembler.close_idle(idle_ns))
+        self._idle_deadline = None if not self.assembler.is_open else now + self.epoch_timeout_s
+
+    def release_all(self) -> None:
+        if self.assembler.held:
+            self.pending.extend(self.assembler.release_all())
+
+    def flush(self) -> None:
         self._idle_deadline = None
-        return self._fuse(self.assembler.close())
+        self.pending.extend(self.assembler.flush())
 
-    def release_all(self) -> list[Estimate]:
-        return self._fuse(self.assembler.release_all()) if self.assembler.held else []
-
-    def flush(self) -> list[Estimate]:
-        self._idle_deadline = None
-        return self._fuse(self.assembler.flush())
-
-    def _fuse(self, epochs: Iterable[Epoch]) -> list[Estimate]:
-        estimates = []
-        for epoch in epochs:
+    def next_epoch(self) -> Epoch | None:
+        """The oldest pending epoch that a model applies to, switched to that model; None when
+        nothing is pending (epochs before the first model are dropped, counted)."""
+        while self.pending:
+            epoch = self.pending.popleft()
             self.counters.add("epochs")
             model = self.models.at(epoch.t_ns)
             if model is None:
@@ -123,32 +147,29 @@ class FormationFusion:
                                    "before the first model's valid_from_ns")
                 continue
             self.tracker.use_model(model, self.rn_names, self.nodes)
-            estimate = self.tracker.step(epoch)
-            if estimate is not None:
-                message = estimate.to_message(self.nodes)
-                if len(self.nodes) == 1:
-                    # One node needs no attitude: its position is the host's whatever it is.
-                    message = msgspec.structs.replace(message, attitude_stale=False)
-                elif message.attitude_stale:
-                    self.counters.add("attitude_stale")
-                estimates.append(message)
-        self._report()
-        return estimates
+            return epoch
+        return None
 
-    def _report(self) -> None:
-        a, t = self.assembler.counters, self.tracker.counters
-        totals = {"dropped_late": a.late_batch + t.dropped_old,
-                  "future_timestamp": t.future_timestamp, "diverged": t.diverged,
-                  "duplicate_batch": a.duplicate_batch,
-                  "unknown_node": a.unknown_node, "unknown_rn": a.unknown_rn,
-                  "bad_reading": a.bad_reading, "silent_epochs": t.silent,
-                  "partial_epochs": a.partial_epochs}
-        for name, total in totals.items():
+    def message(self, estimate: TrackEstimate | None) -> Estimate | None:
+        """The wire Estimate of a fused epoch."""
+        if estimate is None:
+            return None
+        message = estimate.to_message(self.nodes, self.instance)
+        if len(self.nodes) == 1:
+            # One node needs no attitude: its position is the host's whatever it is.
+            return msgspec.structs.replace(message, attitude_stale=False)
+        if message.attitude_stale:
+            self.counters.add("attitude_stale")
+        return message
+
+    def report(self) -> None:
+        """Count what the grouping and the track did since the last report."""
+        for name, total in formation_counts(self.assembler, self.tracker).items():
             delta = total - self._reported[name]
             if delta:
                 self._reported[name] = total
-                if name in self._DROPS:
-                    self.counters.drop(name, f"formation {self.name}", n=delta)
+                if name in DROPS:
+                    self.counters.drop(name, f"formation {self.name}: {DROPS[name]}", n=delta)
                 else:
                     self.counters.add(name, delta)
 
@@ -165,22 +186,62 @@ class Fuser:
     round, else from its `in_force_from_ns`; later ones come through `add_model`.
     """
 
-    def __init__(self, site: SiteConfig, formations: Sequence[Formation], settings: FuseSettings,
-                 model: PathLossModelMsg, counters: Counters, *, from_start: bool = False) -> None:
+    def __init__(self, site: Site, formations: Sequence[Formation], settings: TrackingSettings,
+                 model: PathLossModelMsg, counters: Counters, *, from_start: bool = False,
+                 instance: str = "", clock: Callable[[], int] | None = None) -> None:
+        self.site = site
+        self.clock = clock
+        """The receiver's clock (ns since the epoch) that input times are checked against
+        (shared/clock.py); None: no check (a library caller replaying old messages)."""
         self.counters = counters
-        self.attitude = AttitudeBuffer(settings.max_attitude_age_ns)
+        self.instance = instance
+        self.parts = tracking_parts(settings, site.dim)
+        self.epoch_timeout_s = settings.epoch_timeout
+        self.attitude = AttitudeBuffer(self.parts.attitude_max_age_ns)
         self.attitude_wait_s = settings.max_attitude_age
-        self.models = ModelSchedule()
+        self.models = ModelSchedule(self.parts.sigma_db)
         self.models.add(model, 0 if from_start else model.in_force_from_ns)
-        engine_settings = filter_settings(site, settings)
-        self.formations = {f.name: FormationFusion(site, f, self.attitude, engine_settings,
-                                                   self.models, model, settings.epoch_timeout,
-                                                   counters)
-                           for f in formations}
-        self._formation_of_node = {node: f.name for f in formations for node in f.nodes}
+        self.formations: dict[str, FormationFusion] = {}
+        for formation in formations:
+            self.own(formation)
+        self._formation_of_node = {node: f.name for f in site.formations for node in f.nodes}
         self.clock_ns: int | None = None
         """The attitude clock: the newest t_ns of the attitude samples taken so far."""
         self._clock_moved_at: float | None = None
+        self._touched: set[FormationFusion] = set()
+        """Formations given input since they were last fused."""
+
+    def own(self, formation: Formation) -> None:
+        """Fuse `formation` from now on (a fresh track unless `resume` gives it one)."""
+        if formation.name not in self.formations:
+            self.formations[formation.name] = FormationFusion(
+                self.site, formation, self.attitude, self.parts, self.models,
+                self.epoch_timeout_s, self.counters, self.instance)
+
+    def drop(self, name: str) -> None:
+        """Stop fusing formation `name` (another fuser owns it now); what it held is dropped
+        with it, counted in `handed_over`: its new owner continues from the last estimate."""
+        dropped = self.formations.pop(name, None)
+        if dropped is not None:
+            self._touched.discard(dropped)
+            self.counters.add("handed_over")
+
+    def resume(self, payload: object) -> bool:
+        """Continue the track of the Estimate `payload` (the last one published for a
+        formation this fuser runs and has not started yet); False when it does not apply."""
+        try:
+            estimate = decode(Estimate, payload)
+        except MessageError as exc:
+            self.counters.drop("malformed", str(exc))
+            return False
+        formation = self.formations.get(estimate.formation)
+        if formation is None or len(estimate.position) != self.site.dim:
+            return False
+        x = estimate.position + estimate.velocity
+        P = np.reshape(estimate.covariance, (estimate.covariance_dim,) * 2)
+        resumed = formation.tracker.resume(estimate.t_ns, x, P)
+        self.counters.add("resumed", resumed)
+        return resumed
 
     def add_model(self, model: PathLossModelMsg) -> None:
         """Schedule a newer model from its `in_force_from_ns` on."""
@@ -198,36 +259,78 @@ class Fuser:
         if in_use:
             self.models.forget_before(min(in_use))
 
+    def take(self, items: Iterable[tuple[str, bytes]], now: float) -> list[Estimate]:
+        """Take a burst of ("rss" | "attitude", payload) items, then fuse every epoch they
+        released, all formations together; the estimates."""
+        for kind, payload in items:
+            if kind == "rss":
+                self._rss(payload, now)
+            else:
+                self._attitude(payload, now)
+        return self._fuse_pending()
+
     def rss(self, payload: object, now: float) -> list[Estimate]:
         """Take one RssBatch payload; the estimates of the rounds it released."""
+        self._rss(payload, now)
+        return self._fuse_pending()
+
+    def attitude_sample(self, payload: object, now: float) -> list[Estimate]:
+        """Take one AttitudeSample payload; the estimates of the rounds it released."""
+        self._attitude(payload, now)
+        return self._fuse_pending()
+
+    def _rss(self, payload: object, now: float) -> None:
         self.counters.add("batches")
         try:
             batch = decode(RssBatch, payload)
         except MessageError as exc:
             self.counters.drop("malformed", str(exc))
-            return []
+            return
         formation = self.formations.get(batch.formation)
         if formation is None:
             self.counters.drop("unknown_formation", f"RSS batch of {batch.formation!r}")
-            return []
-        return formation.add(batch, now)
+            return
+        times = batch.reading_times()
+        if not self._plausible(max(times, default=batch.t_ns), min(times, default=batch.t_ns),
+                               f"RSS batch of {batch.node!r}"):
+            return
+        formation.add(batch, now)
+        self._touched.add(formation)
 
-    def attitude_sample(self, payload: object, now: float) -> list[Estimate]:
-        """Take one AttitudeSample payload; the estimates of the rounds it released."""
+    def _attitude(self, payload: object, now: float) -> None:
         self.counters.add("attitude_samples")
         try:
             sample = decode(AttitudeSample, payload)
         except MessageError as exc:
             self.counters.drop("malformed", str(exc))
-            return []
+            return
         formation = self.formations.get(self._formation_of_node.get(sample.node, ""))
         if formation is None or formation.name != sample.formation:
             self.counters.drop("unknown_formation",
                                f"attitude of {sample.node!r} in {sample.formation!r}")
-            return []
+            return
+        if not self._plausible(sample.t_ns, sample.t_ns, f"attitude of {sample.node!r}"):
+            return
         self.attitude.add(sample.node, sample.t_ns, sample.roll, sample.pitch, sample.yaw)
         self._tick_clock(sample.t_ns, now)
-        return formation.release(self.clock_ns)
+        formation.release(self.clock_ns)
+        self._touched.add(formation)
+
+    def _plausible(self, newest_ns: int, oldest_ns: int, what: str) -> bool:
+        """Whether the times of an input are within the tolerance of the receiver's clock; an
+        input that is not is dropped whole (counted) before it reaches any round or clock."""
+        if self.clock is None:
+            return True
+        now_ns = self.clock()
+        if newest_ns - now_ns > READING_MAX_AHEAD_NS:
+            self.counters.drop("ahead_of_clock", f"{what} stamped "
+                               f"{(newest_ns - now_ns) * 1e-9:.3g} s ahead of this host's clock")
+            return False
+        if now_ns - oldest_ns > MAX_BEHIND_NS:
+            self.counters.drop("behind_clock", f"{what} stamped "
+                               f"{(now_ns - oldest_ns) * 1e-9:.3g} s behind this host's clock")
+            return False
+        return True
 
     def release_due(self, now: float) -> list[Estimate]:
         """What time alone releases: idle rounds closed, rounds whose attitude waited past the
@@ -235,15 +338,40 @@ class Fuser:
         newer attitude sample — every waiting round."""
         silent = (self._clock_moved_at is not None
                   and now - self._clock_moved_at >= self.attitude_wait_s)
-        estimates = []
         for formation in self.formations.values():
-            estimates += formation.close_if_idle(now)
-            estimates += formation.release_all() if silent else formation.release(self.clock_ns)
-        return estimates
+            formation.close_if_idle(now)
+            if silent:
+                formation.release_all()
+            else:
+                formation.release(self.clock_ns)
+            if formation.pending:
+                self._touched.add(formation)
+        return self._fuse_pending()
 
     def flush(self) -> list[Estimate]:
         """Every open and waiting round, fused with what has arrived (the fuser is stopping)."""
-        return [e for f in self.formations.values() for e in f.flush()]
+        for formation in self.formations.values():
+            formation.flush()
+            self._touched.add(formation)
+        return self._fuse_pending()
+
+    def _fuse_pending(self) -> list[Estimate]:
+        """Fuse the pending epochs in waves — the oldest of every formation, then the next... —
+        each wave in one `step_many` call."""
+        estimates = []
+        waiting = [f for f in self._touched if f.pending]
+        while waiting:
+            work = [(f, epoch) for f in waiting if (epoch := f.next_epoch()) is not None]
+            results = step_many([(f.tracker, epoch) for f, epoch in work])
+            for (f, _), result in zip(work, results):
+                message = f.message(result)
+                if message is not None:
+                    estimates.append(message)
+            waiting = [f for f in waiting if f.pending]
+        for formation in self._touched:
+            formation.report()
+        self._touched.clear()
+        return estimates
 
     def _tick_clock(self, t_ns: int, now: float) -> None:
         if self.clock_ns is None or t_ns > self.clock_ns:

@@ -37,13 +37,17 @@ from typing import Literal
 
 import msgspec
 import numpy as np
-from tqdm import tqdm
-
 from cofuse.shared.bounds import pcrb_position_rms, posterior_crb
-from cofuse.shared.ekf import BatchedEngine, FilterSettings, RobustUpdate, RssMeasurementModel
+from cofuse.shared.ekf import (
+    BatchedEngine,
+    FilterSettings,
+    RobustUpdate,
+    RssMeasurementModel,
+)
 from cofuse.shared.pathloss import PAPER_IEEE, PAPER_LOG, PathLossModel
 from cofuse.shared.scenarios import Scenario, load_scenario
 from cofuse.shared.simulate import Simulation, calibration_fit, simulate
+from tqdm import tqdm
 
 TruthName = Literal["log", "ieee"]
 FilterModelName = Literal["log", "log8.1", "ieee", "fitted"]

@@ -28,7 +28,6 @@ import math
 from pathlib import Path
 
 import msgspec
-
 from cofuse.shared.messages import (
     AttitudeSample,
     CalibrationSamples,
@@ -39,8 +38,9 @@ from cofuse.shared.messages import (
     RssBatch,
     decode,
 )
-from cofuse.shared.recording import RSS_MAX_DBM, RSS_MIN_DBM, RecordingWriter, Site
+from cofuse.shared.recording import RSS_MAX_DBM, RSS_MIN_DBM, RecordingWriter
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Site
 
 ESTIMATES_FILE = "estimates.csv"
 ESTIMATE_COLUMNS = ("t_ns", "formation", "x", "y", "z", "vx", "vy", "vz", "std_x", "std_y",

@@ -26,12 +26,10 @@ is the finite difference of the recorded truth positions.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import msgspec
 import numpy as np
-
 from cofuse.shared import keys
 from cofuse.shared.messages import (
     AttitudeSample,
@@ -39,12 +37,15 @@ from cofuse.shared.messages import (
     GroundTruth,
     PathLossModelMsg,
 )
-from cofuse.shared.recording import Recording, Track, inter_formation_links, rss_batches
-from cofuse.shared.tracker import (
-    DEFAULT_ATTITUDE_MAX_AGE_NS,
-    DEFAULT_RESTART_AFTER_NS,
-    SEQ_MODULUS,
+from cofuse.shared.recording import (
+    NO_SEQ,
+    Recording,
+    Track,
+    inter_formation_links,
+    rss_batches,
 )
+from cofuse.shared.tracker import DEFAULT_ATTITUDE_MAX_AGE_NS, DEFAULT_RESTART_AFTER_NS
+from cofuse.shared.tracking.rounds import SEQ_MODULUS
 
 RSS, CALIBRATION, ATTITUDE, TRUTH, MODEL = "rss", "calibration", "attitude", "truth", "model"
 RANK = {ATTITUDE: 0, MODEL: 1, CALIBRATION: 2, RSS: 3, TRUTH: 4}
@@ -135,7 +136,6 @@ def _calibration_events(recording: Recording, site: str, gateway: str) -> list[E
     table = recording.rss
     n_rn = len(rec_site.reference_nodes)
     names = rec_site.node_names
-    heights = rec_site.rn_heights
     key = keys.calibration_samples(site, gateway)
     rows = np.nonzero((table.receiver < n_rn) & (table.transmitter < n_rn))[0]
     events: list[Event] = []
@@ -148,6 +148,7 @@ def _calibration_events(recording: Recording, site: str, gateway: str) -> list[E
     for k in rows.tolist():
         t = int(table.t_ns[k])
         seq = None if table.beacon_seq is None else int(table.beacon_seq[k])
+        seq = None if seq == NO_SEQ else seq
         if report is None or report["t_ns"] != t or (seq is not None
                                                      and report["beacon_seq"] != seq):
             close()
@@ -155,9 +156,7 @@ def _calibration_events(recording: Recording, site: str, gateway: str) -> list[E
             report = {"t_ns": t, "gateway": gateway, "beacon_seq": number, "tx": [], "rx": [],
                       "distance_m": [], "rss_dbm": []}
         tx, rx = int(table.transmitter[k]), int(table.receiver[k])
-        distance = math.dist(rec_site.rn_positions[tx], rec_site.rn_positions[rx])
-        if heights is not None:
-            distance = math.hypot(distance, heights[tx] - heights[rx])
+        distance = rec_site.rn_distance(tx, rx)
         report["tx"].append(names[tx])
         report["rx"].append(names[rx])
         report["distance_m"].append(distance)
@@ -251,7 +250,7 @@ class LoopPlan:
         last: dict[str, int] = {}
         fitted = [m.fitted_at_ns for m in [stream.initial_model] if m is not None]
         for event in stream.events:
-            if event.kind in (RSS, CALIBRATION):
+            if event.kind in (RSS, CALIBRATION) and event.message.beacon_seq is not None:
                 group = event.message.formation if event.kind == RSS else ""
                 first.setdefault(group, event.message.beacon_seq)
                 last[group] = event.message.beacon_seq
@@ -270,7 +269,7 @@ class LoopPlan:
 
     def shift_message(self, message: msgspec.Struct, kind: str, lap: int) -> msgspec.Struct:
         changes: dict[str, int] = {"t_ns": message.t_ns + lap * self.lap_ns}
-        if kind in (RSS, CALIBRATION):
+        if kind in (RSS, CALIBRATION) and message.beacon_seq is not None:
             step = self.seq_step[message.formation if kind == RSS else ""]
             changes["beacon_seq"] = (message.beacon_seq + lap * step) % SEQ_MODULUS
         elif kind == MODEL:

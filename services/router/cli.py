@@ -1,24 +1,30 @@
 """Embedded Zenoh router: the meeting point of every cofuse service, in a Python process.
 
-Listens on tcp/127.0.0.1:7447 unless --listen says otherwise, with multicast scouting off (so
-it never announces itself beyond the endpoints given). For a deployment, the official
-`eclipse/zenoh` router image does the same job; this one needs nothing beyond the Python
-package. It declares its liveliness token cofuse/{site}/alive/router/{instance} and publishes
+Listens on tcp/127.0.0.1:7447 unless --listen or a --config file says otherwise, with multicast
+scouting off (so it never announces itself beyond the endpoints given); a --config file is merged
+over these defaults, and anything that widens them is logged. `cofuse certs` writes the config of
+a locked-down router: TLS only, a login per role, access control by role (docs/security.md). It
+keeps the newest estimate of every formation and answers queries for them
+(services/router/cache.py), so that a fuser taking a formation over continues its track. For a
+deployment, the official `eclipse/zenoh` router image does the same job; this one needs
+nothing beyond the Python package. It declares its liveliness token cofuse/{site}/alive/router/{instance} and publishes
 Health (open transports, i.e. connected sessions) for the site of --site-config.
 
-example:
+examples:
   cofuse router --listen tcp/127.0.0.1:7447 --site-config configs/site.toml
+  cofuse router --config secrets/zenoh/router.json5
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import time
 
 import msgspec
 import zenoh
-
-from cofuse.shared.config import ConfigError, load_site_config
+from cofuse.services.router.cache import EstimateCache
+from cofuse.shared.config import ConfigError
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
@@ -27,10 +33,13 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import load_site
 
 log = logging.getLogger("cofuse.router")
 
 SERVICE = "router"
+QUERY_POLL_S = 0.005
+"""How long a query for the cached estimates waits at most before the loop answers it."""
 
 
 class RouterConfig(msgspec.Struct, frozen=True):
@@ -45,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> RouterConfig:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     settings = zenoh_settings(args)
     if settings.mode != "router":
         raise ConfigError(f"--mode {settings.mode}: `cofuse router` only runs in router mode")
@@ -66,8 +75,13 @@ def main(config: RouterConfig) -> int:
             if runtime.session is None:
                 return 0
             log.info("routing on %s", config.zenoh.to_config().get_json("listen/endpoints"))
-            while not runtime.wait(0.2):
-                counters.set("transports_open", len(runtime.session.info.transports()))
+            cache = EstimateCache(runtime.session, counters)
+            next_count = 0.0
+            while not runtime.wait(QUERY_POLL_S):
+                cache.serve()
+                if time.monotonic() >= next_count:
+                    next_count = time.monotonic() + 0.2
+                    counters.set("transports_open", len(runtime.session.info.transports()))
                 runtime.tick()
     except zenoh.ZError as error:
         log.error("cannot start the router: %s", error)

@@ -26,9 +26,7 @@ import zlib
 
 import msgspec
 import numpy as np
-from scipy.spatial.transform import Rotation
-
-from cofuse.shared.config import ConfigError, load_site_config
+from cofuse.shared.config import ConfigError
 from cofuse.shared.imu_formats import (
     Attitude,
     RawImuSample,
@@ -37,9 +35,19 @@ from cofuse.shared.imu_formats import (
     encode_wt901_angular_rate,
     format_raw_imu_line,
 )
-from cofuse.shared.live_sim import DEFAULT_PERIOD_S, NS, AttitudeWalk, FormationWalk, site_scenario
+from cofuse.shared.live_sim import (
+    DEFAULT_PERIOD_S,
+    NS,
+    AttitudeWalk,
+    FormationWalk,
+    site_scenario,
+)
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
-from cofuse.shared.serial_io import SimulatedPort, check_simulated_port, open_simulated_port
+from cofuse.shared.serial_io import (
+    SimulatedPort,
+    check_simulated_port,
+    open_simulated_port,
+)
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
@@ -49,6 +57,8 @@ from cofuse.shared.service import (
     run_service,
     zenoh_settings,
 )
+from cofuse.shared.site import load_site
+from scipy.spatial.transform import Rotation
 
 log = logging.getLogger("cofuse.sim-imu")
 
@@ -98,7 +108,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build(args: argparse.Namespace) -> tuple[SimImuConfig, AttitudeWalk]:
-    site = load_site_config(args.site_config)
+    site = load_site(args.site_config)
     formation = site.formation_of_node.get(args.node)
     if formation is None:
         raise ConfigError(f"{args.site_config}: node {args.node!r} (--node) is not one of "

@@ -21,7 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cofuse.services.viz.scene import TIMELINE
-from cofuse.services.viz.sinks import LOCALHOST, STOP_TIMEOUT_S, proxy_url, rerun_executable
+from cofuse.services.viz.sinks import (
+    LOCALHOST,
+    STOP_TIMEOUT_S,
+    proxy_url,
+    rerun_executable,
+)
 
 log = logging.getLogger("cofuse.viz")
 

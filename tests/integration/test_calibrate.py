@@ -9,18 +9,26 @@ import time
 
 import numpy as np
 import pytest
-
+from cofuse.services.calibrate.cli import INBOX_CAPACITY
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
-from cofuse.shared.messages import CalibrationSamples, Health, MessageError, PathLossModelMsg, decode, encode
+from cofuse.shared.inbox import DEFAULT_MAX_BYTES
+from cofuse.shared.messages import (
+    CalibrationSamples,
+    Health,
+    MessageError,
+    PathLossModelMsg,
+    decode,
+    encode,
+)
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import load_model
+from cofuse.shared.site import load_site
 
 from .conftest import SITE_FILE, Collector, poll, wait_alive
 
 pytestmark = pytest.mark.integration
 
-SITE = load_site_config(SITE_FILE)
+SITE = load_site(SITE_FILE)
 MODEL_KEY = keys.calibration_model(SITE.site)
 LATE_JOIN_S = 10.0  # issue 4: "a fuser started 10 s after the calibration service"
 MODEL_WITHIN_S = 1.0
@@ -152,6 +160,7 @@ def test_calibration_health_carries_its_inbox_gauges(launch, router, session, tm
          and m.gauges.get("inbox_depth") == 0.0), None), 10.0)
     assert settled is not None, "no Health with the inbox emptied after the readings"
     gauges = settled.gauges
-    assert gauges["inbox_capacity"] == 10_000 and gauges["inbox_max_bytes"] == 64 * 2**20
+    assert gauges["inbox_capacity"] == INBOX_CAPACITY
+    assert gauges["inbox_max_bytes"] == DEFAULT_MAX_BYTES
     assert gauges["inbox_bytes"] == 0.0 and gauges["inbox_oldest_age_s"] == 0.0
     assert gauges["inbox_max_wait_s"] >= 0.0

@@ -11,22 +11,27 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
-
 from cofuse.shared import keys
-from cofuse.shared.config import load_site_config
 from cofuse.shared.live_sim import site_scenario
-from cofuse.shared.messages import AttitudeSample, Estimate, PathLossModelMsg, RssBatch, encode
+from cofuse.shared.messages import (
+    AttitudeSample,
+    Estimate,
+    PathLossModelMsg,
+    RssBatch,
+    encode,
+)
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import format_model
 from cofuse.shared.scenarios import load_scenario
 from cofuse.shared.service import now_ns
 from cofuse.shared.simulate import Simulation, simulate
+from cofuse.shared.site import load_site
 
 from .conftest import SITE_FILE, Collector, poll, wait_alive, wait_health
 
 pytestmark = pytest.mark.integration
 
-SITE = load_site_config(SITE_FILE)
+SITE = load_site(SITE_FILE)
 FORMATION = SITE.formation_by_name["cart1"]
 RN_NAMES = [rn.name for rn in SITE.reference_nodes]
 PERIOD_S = 0.1
@@ -55,7 +60,9 @@ class SimulatedFeed:
         simulation = simulate(scenario, truth=PAPER_LOG, period=PERIOD_S, runs=1,
                               rng=np.random.default_rng(seed), nodes=len(FORMATION.nodes),
                               duration=seconds)
-        return cls(simulation, now_ns())
+        # Stamped as if recorded just now: a feed sent faster than real time must not run ahead
+        # of the fuser's clock, which drops what is stamped more than 2 s ahead of it.
+        return cls(simulation, now_ns() - round(seconds * 1e9))
 
     @property
     def rounds(self) -> int:

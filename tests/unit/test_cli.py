@@ -5,7 +5,6 @@ from __future__ import annotations
 import signal
 
 import pytest
-
 from cofuse.services import cli
 from cofuse.shared import service
 

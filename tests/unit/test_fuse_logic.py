@@ -5,18 +5,24 @@ import argparse
 import msgspec
 import numpy as np
 import pytest
-
 from cofuse.services.fuse import cli
 from cofuse.services.fuse.current_model import CurrentModel
 from cofuse.services.fuse.fusion import Fuser
-from cofuse.services.fuse.settings import FuseSettings, load_settings
-from cofuse.shared.config import ConfigError, SiteConfig, load_site_config
-from cofuse.shared.messages import AttitudeSample, PathLossModelMsg, RssBatch, encode
+from cofuse.shared.config import ConfigError
+from cofuse.shared.messages import (
+    AttitudeSample,
+    PathLossModelMsg,
+    RssBatch,
+    decode,
+    encode,
+)
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import format_model
 from cofuse.shared.service import Counters
+from cofuse.shared.site import Site, load_site
+from cofuse.shared.tracking.settings import TrackingSettings, load_settings
 
-SITE = load_site_config("configs/site.toml")
+SITE = load_site("configs/site.toml")
 RN = [rn.name for rn in SITE.reference_nodes]
 RN_POSITIONS = np.array([rn.position for rn in SITE.reference_nodes])
 CART = SITE.formation_by_name["cart1"]
@@ -47,7 +53,7 @@ def attitude(node: str, t_ns: int, yaw: float) -> bytes:
                                  yaw=yaw))
 
 
-def make_fuser(settings: FuseSettings = FuseSettings(), site: SiteConfig = SITE,
+def make_fuser(settings: TrackingSettings = TrackingSettings(), site: Site = SITE,
                formations=None) -> tuple[Fuser, Counters]:
     counters = Counters(cli.COUNTERS)
     chosen = [site.formation_by_name["cart1"]] if formations is None else formations
@@ -89,7 +95,7 @@ def test_without_attitude_the_estimate_is_flagged_stale_and_counted():
 
 
 def test_fresh_attitude_is_used_and_an_old_one_is_stale():
-    fuser, counters = make_fuser(FuseSettings(max_attitude_age=0.2))
+    fuser, counters = make_fuser(TrackingSettings(max_attitude_age=0.2))
     assert fuser.attitude_sample(attitude("mn1a", T0 - 50_000_000, np.pi / 2), 0.0) == []
     assert round_of(fuser, 0, [4.0, 3.0], yaw=np.pi / 2) == []  # waits for mn1a's next sample
     [estimate] = fuser.attitude_sample(attitude("mn1a", T0 + 80_000_000, np.pi / 2), 0.0)
@@ -109,7 +115,7 @@ def test_fresh_attitude_is_used_and_an_old_one_is_stale():
 
 
 def test_a_round_stops_waiting_once_the_attitude_clock_is_past_the_maximum_age():
-    fuser, _ = make_fuser(FuseSettings(max_attitude_age=0.2))
+    fuser, _ = make_fuser(TrackingSettings(max_attitude_age=0.2))
     fuser.attitude_sample(attitude("mn1a", T0 - 10_000_000, 0.0), 0.0)
     assert round_of(fuser, 0, [4.0, 3.0]) == []
     assert round_of(fuser, 3, [4.0, 3.0]) == []     # RSS moves no clock: round 0 still waits
@@ -192,11 +198,12 @@ def test_a_refit_applies_from_its_valid_from_whenever_it_arrives():
 def test_rounds_before_the_first_model_comes_into_force_are_dropped():
     counters = Counters(cli.COUNTERS)
     first = model(fitted_at_ns=1, valid_from_ns=T0 + 5 * PERIOD)
-    fuser = Fuser(SITE, [CART], FuseSettings(), first, counters)
+    fuser = Fuser(SITE, [CART], TrackingSettings(), first, counters)
     estimates = _fuse_in_order(_traffic(rounds=8), fuser)
-    assert [e.t_ns for e in estimates] == [T0 + seq * PERIOD + 3_000_000 for seq in (5, 6, 7)]
+    # A round's time is the mean of its readings': the two nodes' batches, 3 ms apart.
+    assert [e.t_ns for e in estimates] == [T0 + seq * PERIOD + 1_500_000 for seq in (5, 6, 7)]
     assert counters["rounds_before_model"] == 5
-    pinned = Fuser(SITE, [CART], FuseSettings(), first, Counters(), from_start=True)
+    pinned = Fuser(SITE, [CART], TrackingSettings(), first, Counters(), from_start=True)
     assert len(_fuse_in_order(_traffic(rounds=8), pinned)) == 8
 
 
@@ -213,7 +220,7 @@ def test_a_one_node_formation_is_never_stale():
     raw = msgspec.to_builtins(SITE)
     raw["formations"] = [{"name": "solo", "nodes": ["mn1a"], "body_offsets": [[0.0, 0.0]]}]
     raw["mobile_nodes"] = [{"name": "mn1a", "address": 0x0211}]
-    site = msgspec.convert(raw, SiteConfig)
+    site = msgspec.convert(raw, Site)
     fuser, counters = make_fuser(site=site, formations=site.formations)
     payload = msgspec.structs.replace(msgspec.msgpack.decode(beacon("mn1a", 0, np.array([4.0, 3.0])),
                                                              type=RssBatch), formation="solo")
@@ -224,9 +231,10 @@ def test_a_one_node_formation_is_never_stale():
 def test_batches_of_a_round_already_fused_are_dropped_and_counted():
     fuser, counters = make_fuser()
     round_of(fuser, 5, [4.0, 3.0])
-    assert fuser.rss(beacon("mn1a", 4, np.array([4.0, 3.0])), 0.0) == []
-    assert fuser.rss(beacon("mn1b", 5, np.array([4.0, 3.0])), 0.0) == []
-    assert counters["dropped_late"] == 2
+    late = [beacon("mn1a", 4, np.array([4.0, 3.0])), beacon("mn1b", 5, np.array([4.0, 3.0]))]
+    assert [fuser.rss(payload, 0.0) for payload in late] == [[], []]
+    readings = sum(len(decode(RssBatch, payload).rn) for payload in late)
+    assert counters["late_readings"] == readings > 0 and counters["dropped_late"] == 0
 
 
 def test_a_newer_round_stamped_before_the_last_update_is_dropped():
@@ -261,7 +269,7 @@ def test_one_round_stamped_far_in_the_future_does_not_freeze_the_formation():
 
 
 def test_an_incomplete_round_is_fused_after_the_idle_timeout():
-    fuser, counters = make_fuser(FuseSettings(epoch_timeout=0.25))
+    fuser, counters = make_fuser(TrackingSettings(epoch_timeout=0.25))
     assert fuser.rss(beacon("mn1a", 0, np.array([4.0, 3.0])), now=10.0) == []
     assert fuser.release_due(10.2) == []
     [estimate] = fuser.release_due(10.3)
@@ -295,7 +303,7 @@ def test_batches_of_formations_it_does_not_run_are_dropped():
 
 def test_a_newer_model_replaces_the_current_one_and_an_older_does_not():
     counters = Counters()
-    current = CurrentModel(counters)
+    current = CurrentModel(counters, clock=lambda: 100)  # these models' times are plausible
     assert current.offer(encode(model(fitted_at_ns=10))) is not None
     assert current.offer(encode(model(A=-30.0, fitted_at_ns=5))) is None
     assert current.offer(encode(model(A=-30.0, fitted_at_ns=10))) is None
@@ -396,3 +404,24 @@ def test_a_malformed_model_file_is_a_config_error(tmp_path):
     path.write_text('{"kind": "log", "A": -40}')
     with pytest.raises(ConfigError, match="model.json"):
         cli.build_config(args("--model", str(path)))
+
+
+def test_inputs_stamped_far_from_the_receivers_clock_are_dropped_before_any_round():
+    """Issue 9, defect 1: one batch with the next beacon_seq ten years ahead, and one attitude
+    sample as far ahead, against a fuser whose clock reads the traffic's time."""
+    counters = Counters(cli.COUNTERS)
+    now = [T0]
+    fuser = Fuser(SITE, [CART], TrackingSettings(), model(), counters, clock=lambda: now[0])
+    assert round_of(fuser, 0, [4.0, 3.0])
+    decade = 10 * 365 * 24 * 3600 * 10**9
+    for node in CART.nodes:
+        assert fuser.rss(beacon(node, 1, np.array([4.0, 3.0]), t_ns=T0 + decade), 0.0) == []
+    assert fuser.attitude_sample(attitude(CART.nodes[0], T0 + decade, 0.0), 0.0) == []
+    assert fuser.clock_ns is None  # the attitude clock never saw it
+    ancient = beacon(CART.nodes[0], 2, np.array([4.0, 3.0]), t_ns=T0 - 2 * decade // 10 * 5)
+    assert fuser.rss(ancient, 0.0) == []
+    assert counters["ahead_of_clock"] == 3 and counters["behind_clock"] == 1
+    for seq in range(2, 6):
+        now[0] = T0 + seq * PERIOD
+        assert len(round_of(fuser, seq, [4.0, 3.0])) == 1
+    assert counters["future_timestamp"] == 0 and counters["late_readings"] == 0

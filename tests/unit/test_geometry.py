@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from cofuse.shared.geometry import node_positions, rotation_matrices, world_offsets
 
 

@@ -2,12 +2,11 @@
 
 import numpy as np
 import pytest
-
 from cofuse.shared.pathloss import (
     D_MIN,
+    IEEE802154,
     PAPER_IEEE,
     PAPER_LOG,
-    IEEE802154,
     LogDistance,
     PathLossModel,
     compare_models,

@@ -9,19 +9,18 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-
 from cofuse.services import cli
 from cofuse.shared.messages import PathLossModelMsg, RssBatch, decode, encode
 from cofuse.shared.recording import (
     RecordingError,
     RecordingWriter,
     Track,
-    format_site,
     inter_formation_links,
     load_recording,
     parse_site,
     rss_batches,
 )
+from cofuse.shared.site import format_site
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "recording-format.md"
 
@@ -171,7 +170,7 @@ def test_malformed_optional_tables_are_located_too(tmp_path, name, text, expecte
                          'body_offsets = [[0.1, 0.0], [0.0, -0.5]]'), "must be all zeros", None),
     (lambda s: s.replace('name = "rn1"', 'name = "rn1"\nheight = 2.0'), "give a height", None),
     (lambda s: s.replace("dim = 2", "dim = 2\noutline = [[0.0, 0.0], [1.0, 0.0]]"),
-     "at least 3", None),
+     "length >= 3", 4),
     (lambda s: s.replace("dim = 2", "dim = 2 2"), "not valid TOML", 3),
 ])
 def test_site_errors_name_the_file_and_the_key(tmp_path, edit, message, line):
@@ -271,7 +270,12 @@ def test_truth_is_interpolated_inside_its_gaps_only():
 
 
 def test_model_json_is_a_path_loss_model_message():
-    from cofuse.shared.recording import ModelFile, format_model, model_file_from_message, parse_model
+    from cofuse.shared.recording import (
+        ModelFile,
+        format_model,
+        model_file_from_message,
+        parse_model,
+    )
     msg = PathLossModelMsg(t_ns=5, kind="log", A=-41.25, n=2.125, sigma=3.5, n_samples=9,
                            residual_sigma=3.5, fitted_at_ns=5, rx_offsets={"rn1": 0.1})
     text = format_model(model_file_from_message(msg))

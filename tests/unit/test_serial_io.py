@@ -5,7 +5,6 @@ import threading
 import time
 
 import pytest
-
 from cofuse.shared.config import ConfigError
 from cofuse.shared.serial_io import (
     ReconnectingSerial,

@@ -7,23 +7,23 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
 from cofuse.shared import ekf, pathloss
 from cofuse.shared.ekf import FilterSettings, RobustUpdate, RssMeasurementModel
+from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.messages import Estimate, PathLossModelMsg, RssBatch, decode, encode
 from cofuse.shared.tracker import (
     MAX_FORWARD_STEP_NS,
     AttitudeBuffer,
     Epoch,
     EpochAssembler,
-    FloorOutline,
     FormationTracker,
     ModelSchedule,
     SlantRangeMeasurementModel,
     joint_link_update,
     model_for_formation,
-    seq_newer,
+    step_many,
 )
+from cofuse.shared.tracking.rounds import GroupingSettings, seq_newer
 
 RN = np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0]])
 RN_NAMES = ("r0", "r1", "r2", "r3")
@@ -57,7 +57,7 @@ def test_a_round_is_emitted_when_every_node_reported():
     assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
     assert assembler.add(batch("a", 7, 100, {"r0": -50.0, "r2": -60.0})) == []
     (out,) = assembler.add(batch("b", 7, 130, {"r1": -55.0}))
-    assert out.beacon_seq == 7 and out.t_ns == 130      # the latest batch time of the round
+    assert out.beacon_seq == 7 and out.t_ns == 110      # the mean of its readings' times
     expected = np.full((2, 4), np.nan)
     expected[0, 0], expected[0, 2], expected[1, 1] = -50.0, -60.0, -55.0
     np.testing.assert_array_equal(out.z, expected)
@@ -70,14 +70,46 @@ def test_a_newer_round_emits_the_open_one_incomplete_and_late_batches_are_droppe
     assembler.add(batch("a", 65535, 100, {"r0": -50.0}))
     (partial,) = assembler.add(batch("a", 0, 200, {"r0": -51.0}))   # seq wrapped: newer
     assert partial.beacon_seq == 65535 and np.isnan(partial.z[1]).all()
-    assert assembler.add(batch("b", 65535, 210, {"r0": -52.0})) == []  # its round is gone
-    assert assembler.add(batch("a", 0, 220, {"r1": -53.0})) == []      # a twice in round 0
+    assert assembler.add(batch("b", 65535, 190, {"r0": -52.0})) == []  # its round is gone
+    assert assembler.add(batch("a", 0, 220, {"r0": -49.0, "r1": -53.0})) == []  # a again
     (last,) = assembler.flush()
-    assert last.beacon_seq == 0 and last.z[0, 0] == -51.0 and np.isnan(last.z[0, 1])
-    c = assembler.counters
-    assert (c.late_batch, c.duplicate_batch, c.partial_epochs) == (1, 1, 2)
-    assert assembler.add(batch("b", 0, 230, {"r0": -50.0})) == []    # emitted round: late
-    assert assembler.counters.late_batch == 2
+    # a's two readings of r0 in round 0 are averaged, not dropped.
+    assert last.beacon_seq == 0 and last.z[0, 0] == -50.0 and last.z[0, 1] == -53.0
+    assert last.count[0, 0] == 2 and last.t_ns == (200 + 220 + 220) // 3
+    r = assembler.round_counters
+    assert (r.late, r.combined, r.partial_rounds, r.readings) == (1, 1, 2, 4)
+    assert assembler.add(batch("b", 0, 210, {"r0": -50.0})) == []    # emitted round: late
+    assert assembler.round_counters.late == 2
+
+
+def test_a_sequence_that_restarts_or_jumps_starts_a_new_round_at_once():
+    assembler = EpochAssembler("f", ["a"], RN_NAMES)
+    assert len(assembler.add(batch("a", 5100, 100, {"r0": -50.0}))) == 1
+    # The node rebooted: its counter restarts at 0 while time goes on.
+    (restarted,) = assembler.add(batch("a", 0, 200, {"r0": -51.0}))
+    assert restarted.beacon_seq == 0 and restarted.t_ns == 200
+    # A forged jump far ahead, then genuine traffic again: every genuine round still fuses.
+    assert len(assembler.add(batch("a", 30000, 250, {"r0": -90.0}))) == 1
+    (genuine,) = assembler.add(batch("a", 1, 300, {"r0": -52.0}))
+    assert genuine.beacon_seq == 1 and genuine.z[0, 0] == -52.0
+    assert assembler.round_counters.sequence_restarts == 2 and assembler.round_counters.late == 0
+
+
+def test_readings_without_a_round_are_grouped_in_windows_of_message_time():
+    assembler = EpochAssembler("f", ["a"], RN_NAMES, grouping=GroupingSettings(
+        "auto", window_ns=1000, lateness_ns=200))
+    def one(t, rn, rss):
+        return RssBatch(t_ns=t, gateway="g", formation="f", node="a", rn=[rn], rss_dbm=[rss])
+    assert assembler.add(one(100, "r0", -50.0)) == []
+    assert assembler.add(one(900, "r1", -60.0)) == []
+    assert assembler.add(one(1100, "r0", -54.0)) == []      # next window; the first still waits
+    assert assembler.add(one(950, "r0", -52.0)) == []       # delayed, within the lateness
+    (first,) = assembler.add(one(1250, "r2", -70.0))         # clock past 1000 + 200
+    assert first.beacon_seq is None and first.t_ns == (100 + 900 + 950) // 3
+    assert first.z[0, 0] == -51.0 and first.count[0, 0] == 2 and first.z[0, 1] == -60.0
+    assert assembler.add(one(990, "r3", -65.0)) == []       # its window is closed: late
+    (second,) = assembler.flush()
+    assert second.readings == 2 and assembler.round_counters.late == 1
 
 
 def test_unknown_names_and_bad_readings_are_counted_not_fused():
@@ -87,7 +119,8 @@ def test_unknown_names_and_bad_readings_are_counted_not_fused():
     # A batch that never went through message validation (the assembler reads any object with
     # RssBatch's fields).
     bad = SimpleNamespace(t_ns=2, formation="f", node="a", beacon_seq=2,
-                          rn=["r0", "rX", "r1", "r2"], rss_dbm=[-50.0, -50.0, float("nan"), 3.0])
+                          rn=["r0", "rX", "r1", "r2"], rss_dbm=[-50.0, -50.0, float("nan"), 3.0],
+                          reading_times=lambda: [2] * 4)
     (out,) = assembler.add(bad)
     assert out.z[0, 0] == -50.0 and np.isnan(out.z[0, 1:]).all()
     c = assembler.counters
@@ -118,11 +151,11 @@ def test_the_carrier_attitude_rule():
     buffer.add("a", 1000, 0.0, 0.0, 1.5)
     assert assembler.add(batch("a", 1, 110, {"r0": -50.0})) + \
         assembler.add(batch("b", 1, 120, {"r0": -50.0})) == []
-    assert assembler.held == 1                          # b has reported nothing since 120
-    assert assembler.release(clock_ns=170) == []        # a sample of b at 170 would be fresh
-    (e1,) = assembler.release(clock_ns=171)
+    assert assembler.held == 1                          # round time 115; b reported at 100
+    assert assembler.release(clock_ns=165) == []        # a sample of b at 165 would be fresh
+    (e1,) = assembler.release(clock_ns=166)
     np.testing.assert_array_equal(e1.attitude, [[0.1, 0.2, 0.3]] * 2)   # b stands in for a
-    assert not e1.attitude_stale and e1.attitude_age_ns == 20
+    assert not e1.attitude_stale and e1.attitude_age_ns == 15
     assembler.add(batch("a", 2, 500, {"r0": -50.0}))
     assert assembler.add(batch("b", 2, 500, {"r0": -50.0})) == []
     (e2,) = assembler.release(clock_ns=551)
@@ -172,8 +205,9 @@ def test_a_round_takes_the_nearer_of_the_samples_bracketing_it_whatever_the_arri
     in_time_order = sorted(samples + batches, key=lambda item: (t_of(item), item[0] == "rss"))
     offline = fuse(in_time_order)
     assert len(offline) == 17 and not any(stale for _, _, stale, _ in offline)
-    # Round 1 closes at t = 135: a's samples at 123 and 143 bracket it, b's at 134 and 154.
-    assert offline[0][0] == 135 and offline[0][3] == 143 - 135   # the host's, the nearer one
+    # Round 1 is at t = (130 + 135) // 2 = 132: a's samples at 123 and 143 bracket it, b's at
+    # 114 and 134.
+    assert offline[0][0] == 132 and offline[0][3] == 132 - 123   # the host's, the nearer one
     for seed in range(20):
         delays = np.random.default_rng(seed)
         arrivals = []
@@ -359,15 +393,17 @@ def test_a_jump_within_the_bound_is_fused_at_once():
 def test_a_diverging_update_is_not_reported_and_the_track_restarts():
     offsets = np.zeros((1, 2))
     z = readings(np.array([4.0, 3.0]), offsets)
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    assert tracker.step(epoch(0, z)).start == "first"
     # Unvalidated on purpose: a PathLossModelMsg can no longer carry such a sigma.
-    tracker = FormationTracker(settings(), RN, offsets,
-                               pathloss.LogDistance(A=-40.0, n=2.0, sigma=1e-200))
-    assert tracker.step(epoch(0, z)) is None
+    tracker.set_path_loss(pathloss.LogDistance(A=-40.0, n=2.0, sigma=1e-200))
+    assert tracker.step(epoch(100_000_000, z + 3.0)) is None
     assert tracker.counters.diverged == 1 and not tracker.started
     tracker.set_path_loss(MODEL)
-    est = tracker.step(epoch(100_000_000, z))
-    assert est is not None and np.linalg.norm(est.position - [4.0, 3.0]) < 0.5
-    assert np.isfinite(est.covariance).all() and tracker.counters.epochs == 1
+    est = tracker.step(epoch(200_000_000, z))
+    assert est is not None and est.start == "diverged"
+    assert np.linalg.norm(est.position - [4.0, 3.0]) < 0.5
+    assert np.isfinite(est.covariance).all() and tracker.counters.starts == 2
 
 
 def test_a_new_model_applies_from_the_next_update_and_keeps_the_track():
@@ -488,3 +524,47 @@ def test_the_gate_rejects_an_impossible_link_reading():
     report = joint_link_update(a, 0, b, 0, 1, -110.0, link, RobustUpdate("gate"))
     assert not report.used and report.nis > 100
     np.testing.assert_array_equal(a.engine.x, x)
+
+
+def test_step_many_is_step_bit_for_bit_whatever_else_is_stacked():
+    """Twenty formations of two nodes, each with its own offsets, model offsets, attitude and
+    times, advanced together in one stacked update per wave and one at a time: the same bits."""
+    rng = np.random.default_rng(11)
+    body = np.array([[0.0, 0.0], [0.0, -0.5]])
+
+    def trackers():
+        out = []
+        for k in range(20):
+            bias = rng.normal(0, 1.0, (2, 4))
+            out.append(FormationTracker(settings(), RN, body, MODEL, bias, formation=f"f{k}"))
+        return out
+
+    rng_state = rng.bit_generator.state
+    alone, together = trackers(), None
+    rng.bit_generator.state = rng_state
+    together = trackers()
+    plans = []
+    for step in range(15):
+        wave = []
+        for k in range(20):
+            if rng.random() < 0.2:
+                continue  # formations report at their own times
+            host = np.array([1.0 + 0.3 * step, 1.5 + 0.1 * k])
+            yaw = rng.normal(0, 0.5)
+            c, s = np.cos(yaw), np.sin(yaw)
+            offsets = body @ np.array([[c, s], [-s, c]])
+            z = readings(host, offsets, rng, 2.0) + alone[k].measurement.bias
+            z[rng.random(z.shape) < 0.2] = np.nan
+            t = 10**9 + step * 100_000_000 + int(rng.integers(0, 5_000_000))
+            wave.append((k, epoch(t, z, attitude=np.array([[0, 0, yaw]] * 2))))
+        plans.append(wave)
+    for wave in plans:
+        one = [alone[k].step(e) for k, e in wave]
+        many = step_many([(together[k], e) for k, e in wave])
+        assert len(one) == len(many)
+        for a, b in zip(one, many):
+            assert (a is None) == (b is None)
+            if a is not None:
+                assert a.position.tobytes() == b.position.tobytes()
+                assert a.covariance.tobytes() == b.covariance.tobytes()
+                assert a.start == b.start and a.nis == b.nis or (np.isnan(a.nis) and np.isnan(b.nis))
