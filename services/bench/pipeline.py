@@ -180,13 +180,18 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
     if not load_report.finished:
         raise BenchError(f"the load generator was stopped before its end (see {load.log_path})")
     index = {name: k for k, name in enumerate(formations)}
+
+    def fuser_total(counter: str) -> int:
+        return sum(counters.get(counter, 0) for counters in notes.fuser_counters.values())
+
     arrival = stats.Arrival(formation=stats.formation_indices(notes.formation, index),
                             t_ns=notes.t_ns, received_ns=notes.received_ns)
     return stats.summarize(schedule, window, arrival, usage,
                            fusers=[child.name for child in fusers], routers=config.routers,
                            warmup_s=config.warmup_s, consumer_dropped=notes.dropped,
-                           fuser_inbox_full=sum(counters.get("inbox_full", 0)
-                                                for counters in notes.fuser_counters.values()),
+                           fuser_inbox_full=fuser_total("inbox_full"),
+                           rss_published=load_report.published_rss,
+                           rss_received=fuser_total("batches"),
                            load_lag_p99_ms=load_report.lag_p99_ms,
                            load_lag_max_ms=load_report.lag_max_ms,
                            load_kept_up=load_report.kept_up)

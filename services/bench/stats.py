@@ -75,6 +75,11 @@ class PipelineRow(msgspec.Struct, frozen=True):
     consumer_dropped: int
     fuser_inbox_full: int
     """Messages the fusers' inboxes dropped, since they started (warm-up included)."""
+    rss_published: int
+    rss_received: int
+    """RSS batches the generator published and the fusers received (`batches` of their last
+    Health), over the whole run: fewer received is loss on the way (Zenoh drops a put whose
+    queue is full rather than block the publisher)."""
     latency_p50_ms: float
     latency_p99_ms: float
     latency_max_ms: float
@@ -131,7 +136,7 @@ def largest(values: np.ndarray) -> float:
 
 def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, usage: Usage,
               *, fusers: Sequence[str], routers: int, warmup_s: float, consumer_dropped: int,
-              fuser_inbox_full: int,
+              fuser_inbox_full: int, rss_published: int, rss_received: int,
               load_lag_p99_ms: float, load_lag_max_ms: float, load_kept_up: bool) -> PipelineRow:
     """One row of the benchmark; `fusers` names the fuser processes in `usage`."""
     split = latencies(schedule, window_ns, arrival)
@@ -146,7 +151,8 @@ def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, 
         offered_per_s=split.offered / duration_s, delivered_per_s=split.delivered / duration_s,
         lost_fraction=1.0 - split.delivered / split.offered if split.offered else math.nan,
         duplicates=split.duplicates, consumer_dropped=consumer_dropped,
-        fuser_inbox_full=fuser_inbox_full,
+        fuser_inbox_full=fuser_inbox_full, rss_published=rss_published,
+        rss_received=rss_received,
         latency_p50_ms=percentile(split.latency_ms, 50),
         latency_p99_ms=percentile(split.latency_ms, 99),
         latency_max_ms=largest(split.latency_ms),

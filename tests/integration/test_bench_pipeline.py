@@ -45,5 +45,8 @@ def test_a_tiny_pipeline_run_writes_consistent_rows(tmp_path):
                                             "bench-consumer/main", "bench-load/main"}
         assert all(share >= 0 for share in row["cpu_fraction"].values())
         assert row["fuser_us_per_update"] > 0
+        # 1 s warm-up + 2 s window + 1 s tail at 10 Hz: 40 rounds of one batch per MN.
+        assert row["rss_published"] == 40 * 2 * row["formations"]
+        assert 0 < row["rss_received"] <= row["rss_published"]
         for name, peak in row["memory_peak_mb"].items():
             assert peak >= row["memory_after_warmup_mb"][name] > 0

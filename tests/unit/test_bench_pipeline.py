@@ -129,7 +129,8 @@ def test_summarize_derives_rates_loss_cpu_shares_and_fuser_cost():
     row = stats.summarize(schedule, span, stats.Arrival(k, t, received),
                           usage(**{"fuse/f0": 0.3, "fuse/f1": 0.5, "router/a": 0.2}),
                           fusers=["fuse/f0", "fuse/f1"], routers=2, warmup_s=1.0,
-                          consumer_dropped=0, fuser_inbox_full=0, load_lag_p99_ms=0.5, load_lag_max_ms=1.0,
+                          consumer_dropped=0, fuser_inbox_full=0, rss_published=60, rss_received=60,
+                          load_lag_p99_ms=0.5, load_lag_max_ms=1.0,
                           load_kept_up=True)
     assert row.offered_per_s == 20.0 and row.delivered_per_s == 15.0
     assert row.delivered_per_s <= row.offered_per_s
@@ -148,6 +149,7 @@ def test_nothing_delivered_gives_total_loss_and_no_latencies():
     row = stats.summarize(schedule, window(schedule, 0.0, 1.0), stats.Arrival(empty, empty, empty),
                           usage(**{"fuse/f0": 1.0}), fusers=["fuse/f0"], routers=1,
                           warmup_s=0.0, consumer_dropped=3, fuser_inbox_full=7,
+                          rss_published=20, rss_received=0,
                           load_lag_p99_ms=0.0,
                           load_lag_max_ms=0.0, load_kept_up=True)
     assert row.lost_fraction == 1.0 and row.delivered_per_s == 0.0
@@ -158,7 +160,8 @@ def row(K: int, lost: float, processing_p99: float) -> stats.PipelineRow:
     return stats.PipelineRow(
         formations=K, rate_hz=10, imu_rate_hz=10, fusers=1, routers=1, warmup_s=3,
         duration_s=20, offered_per_s=10 * K, delivered_per_s=10 * K * (1 - lost),
-        lost_fraction=lost, duplicates=0, consumer_dropped=0, fuser_inbox_full=0, latency_p50_ms=50,
+        lost_fraction=lost, duplicates=0, consumer_dropped=0, fuser_inbox_full=0, rss_published=0,
+        rss_received=0, latency_p50_ms=50,
         latency_p99_ms=processing_p99 + 100, latency_max_ms=500, attitude_wait_p50_ms=50,
         attitude_wait_p99_ms=99, processing_p50_ms=1, processing_p99_ms=processing_p99,
         processing_max_ms=processing_p99, cpu_fraction={}, memory_after_warmup_mb={},
