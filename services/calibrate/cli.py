@@ -63,6 +63,7 @@ from cofuse.services.calibrate.state import (
 from cofuse.shared import keys
 from cofuse.shared.clock import MAX_AHEAD_NS, NS_PER_S, check_time
 from cofuse.shared.config import ConfigError, report_config_error
+from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import (
     CalibrationSamples,
     MessageError,
@@ -77,7 +78,6 @@ from cofuse.shared.service import (
     ZenohSettings,
     add_service_arguments,
     now_ns,
-    offer,
     setup_logging,
     zenoh_settings,
 )
@@ -239,7 +239,7 @@ def main(config: CalibrateConfig, state: LoadedState) -> int:
         if runtime.session is None:
             return 0
         session = runtime.session
-        inbox: queue.Queue = queue.Queue(maxsize=INBOX_CAPACITY)
+        inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY))
 
         def receive(kind: str):
             def on_sample(sample: zenoh.Sample) -> None:
@@ -250,13 +250,14 @@ def main(config: CalibrateConfig, state: LoadedState) -> int:
                     counters.drop("oversized", f"{size} bytes on {sample.key_expr}; the limit "
                                                f"is {MAX_PAYLOAD_BYTES}")
                     return
-                offer(inbox, (kind, sample.payload.to_bytes(), time.monotonic()), counters)
+                data = sample.payload.to_bytes()
+                inbox.offer((kind, data, time.monotonic()), len(data))
             return on_sample
 
         model_key = keys.calibration_model(site.site)
         publisher = session.declare_publisher(model_key)
         session.declare_queryable(
-            model_key, lambda query: offer(inbox, (QUERY, query, None), counters), complete=True)
+            model_key, lambda query: inbox.offer((QUERY, query, None)), complete=True)
         session.declare_subscriber(keys.calibration_samples(site.site), receive(SAMPLES))
         session.declare_subscriber(keys.rss(site.site), receive(RSS))
 

@@ -61,9 +61,7 @@ import json
 import logging
 import math
 import os
-import queue
 import shutil
-import socket
 import sys
 import tempfile
 import time
@@ -80,10 +78,11 @@ from cofuse.services.up.plan import (
     generated_site,
     plan_processes,
 )
-from cofuse.services.up.supervisor import Child, RestartPolicy, Supervisor
+from cofuse.services.up.supervisor import LOCALHOST, Child, RestartPolicy, Supervisor, accepts, free_port
 from cofuse.services.viz.sinks import RERUN_SCHEMES
 from cofuse.shared import keys
 from cofuse.shared.config import EXIT_CONFIG, ConfigError, report_config_error
+from cofuse.shared.inbox import Inbox
 from cofuse.shared.live_sim import site_scenario
 from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
 from cofuse.shared.recording import RSS_FILE, SITE_FILE
@@ -92,7 +91,6 @@ from cofuse.shared.service import (
     Counters,
     Shutdown,
     ZenohSettings,
-    offer,
     setup_logging,
 )
 from cofuse.shared.site import Site, load_site, write_site
@@ -100,9 +98,9 @@ from cofuse.shared.site import Site, load_site, write_site
 log = logging.getLogger("cofuse.up")
 
 EXIT_FAILED = 1
-LOCALHOST = "127.0.0.1"
 TTY_REFRESH_S = 0.5
 POLL_S = 0.05
+STATUS_INBOX_CAPACITY = 100_000
 
 
 class UpConfig(msgspec.Struct, frozen=True):
@@ -267,20 +265,6 @@ def run_site(config: UpConfig, run_dir: Path) -> tuple[Site, Path]:
     return site, config.site_config.resolve()
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind((LOCALHOST, 0))
-        return probe.getsockname()[1]
-
-
-def _accepts(port: int) -> bool:
-    try:
-        with socket.create_connection((LOCALHOST, port), timeout=0.2):
-            return True
-    except OSError:
-        return False
-
-
 class _Screen:
     """The live status: redrawn in place on a terminal, a plain line now and then otherwise."""
 
@@ -333,7 +317,7 @@ def main(config: UpConfig) -> int:
         if own_dir:
             shutil.rmtree(run_dir, ignore_errors=True)
         return report_config_error("cofuse up", error)
-    port = config.router_port or _free_port()
+    port = config.router_port or free_port()
     secure = None
     if config.secure:  # this run's own credentials, for its router's port and its site only
         endpoint = f"tls/{LOCALHOST}:{port}"
@@ -389,7 +373,7 @@ def _run(config: UpConfig, site: Site, specs, supervisor: Supervisor, monitor: M
     try:
         router = supervisor.start(specs[0])
         deadline = time.monotonic() + config.start_timeout_s
-        while not _accepts(port):
+        while not accepts(port):
             if given_up := supervisor.tend():
                 return _gave_up(given_up, supervisor.policy)
             if time.monotonic() > deadline or shutdown.requested:
@@ -433,16 +417,19 @@ def _run(config: UpConfig, site: Site, specs, supervisor: Supervisor, monitor: M
 
 def _watch(config: UpConfig, site: Site, session, supervisor: Supervisor, monitor: Monitor,
            shutdown: Shutdown) -> str | None:
-    inbox: queue.Queue = queue.Queue(maxsize=100_000)
     counters = Counters()  # a full inbox drops samples (logged once) rather than stall Zenoh
+    inbox = Inbox(counters, STATUS_INBOX_CAPACITY, reason="status_inbox_full")
 
     def enqueue(kind: str):
-        return lambda sample: offer(inbox, (kind, sample), counters, "status_inbox_full")
+        return lambda sample: inbox.offer_payload(kind, sample)
+
+    def enqueue_token(sample) -> None:
+        inbox.offer(("alive", (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)))
 
     session.declare_subscriber(keys.estimate(site.site), enqueue("estimate"))
     session.declare_subscriber(keys.truth(site.site), enqueue("truth"))
     session.declare_subscriber(keys.health(site.site), enqueue("health"))
-    session.liveliness().declare_subscriber(keys.alive(site.site), enqueue("alive"), history=True)
+    session.liveliness().declare_subscriber(keys.alive(site.site), enqueue_token, history=True)
     screen = _Screen(f"cofuse up: {config.scenario}, {config.formations} formation(s), site "
                      f"{site.site}", config.status_period_s)
     start_deadline = time.monotonic() + config.start_timeout_s
@@ -470,25 +457,21 @@ def _watch(config: UpConfig, site: Site, session, supervisor: Supervisor, monito
     return None
 
 
-def _drain(inbox: queue.Queue, monitor: Monitor) -> None:
-    while True:
-        try:
-            kind, sample = inbox.get_nowait()
-        except queue.Empty:
-            return
+def _drain(inbox: Inbox, monitor: Monitor) -> None:
+    for kind, item in inbox.take(len(inbox)):
         try:
             if kind == "alive":
-                parsed = keys.parse(str(sample.key_expr))
-                monitor.liveliness(parsed.service, parsed.instance,
-                                   sample.kind == zenoh.SampleKind.PUT)
+                key, alive = item
+                parsed = keys.parse(key)
+                monitor.liveliness(parsed.service, parsed.instance, alive)
             elif kind == "estimate":
-                monitor.estimate(decode(Estimate, sample.payload))
+                monitor.estimate(decode(Estimate, item))
             elif kind == "truth":
-                monitor.truth(decode(GroundTruth, sample.payload))
+                monitor.truth(decode(GroundTruth, item))
             else:
-                monitor.health(decode(Health, sample.payload))
+                monitor.health(decode(Health, item))
         except (MessageError, keys.KeyExprError) as error:
-            log.warning("ignored a sample on %s: %s", sample.key_expr, error)
+            log.warning("ignored a %s sample: %s", kind, error)
 
 
 def _print_summary(summary: dict) -> None:
