@@ -51,6 +51,7 @@ from cofuse.services.fuse.current_model import CurrentModel
 from cofuse.services.fuse.shards import ShardMap
 from cofuse.shared import keys
 from cofuse.shared.config import ConfigError
+from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import PathLossModelMsg, encode
 from cofuse.shared.recording import RecordingError, load_model
 from cofuse.shared.service import (
@@ -58,7 +59,6 @@ from cofuse.shared.service import (
     ServiceRuntime,
     ZenohSettings,
     add_service_arguments,
-    offer,
     run_service,
     zenoh_settings,
 )
@@ -74,8 +74,8 @@ log = logging.getLogger("cofuse.fuse")
 SERVICE = "fuse"
 MAX_PAYLOAD_BYTES = 64 * 1024
 """A coordinator round of 2 nodes heard by 1 000 RNs is about 20 KiB; a larger payload is dropped
-before it is copied or decoded (counted as `oversized`), so the inbox holds at most
-INBOX_CAPACITY × 64 KiB (640 MB) however large what arrives, and in practice 10 000 × < 1 KiB."""
+before it is copied or decoded (counted as `oversized`); the inbox itself is bounded in bytes too
+(shared/inbox.py, 64 MiB)."""
 INBOX_CAPACITY = 10_000  # 10 s of 10 Hz beacons from 50 two-node formations
 POLL_S = 0.02  # the longest the loop sleeps: bounds the idle-flush and shutdown latency
 DRAIN_MAX = 1000
@@ -89,8 +89,7 @@ RESUME_QUERY_TIMEOUT_S = 1.0  # the last estimates, from the router's cache
 COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "attitude_stale",
             "dropped_late", "late_readings", "future_timestamp", "diverged", "malformed",
             "no_model_yet", "rounds_before_model", "models_late", "formations_owned", "resumed",
-            "handed_over", "inbox_depth", "inbox_oldest_ms", "latency_p50_ms", "latency_p99_ms",
-            "estimates_per_s", "ahead_of_clock", "behind_clock", "oversized")
+            "handed_over", "latency_p50_ms", "latency_p99_ms", "estimates_per_s", "ahead_of_clock", "behind_clock", "oversized")
 
 # Inbox item kinds.
 RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
@@ -158,25 +157,16 @@ def _describe(model: PathLossModelMsg) -> str:
             f"from {model.n_samples} samples")
 
 
-def _drain(inbox: queue.Queue, limit: int = DRAIN_MAX) -> list[tuple[str, object]]:
+def _drain(inbox: Inbox, limit: int = DRAIN_MAX) -> list[tuple[str, object]]:
     """What the inbox holds (up to `limit` items), waiting up to POLL_S for the first: the
     per-pass work (idle flush, health) then costs once per burst, not once per sample."""
-    try:
-        items = [inbox.get(timeout=POLL_S)]
-    except queue.Empty:
-        return []
-    while len(items) < limit:
-        try:
-            items.append(inbox.get_nowait())
-        except queue.Empty:
-            break
-    return items
+    return inbox.take(limit, timeout=POLL_S)
 
 
 class LoadGauges:
-    """What the fuser's Health shows of its load before anything is dropped: the inbox depth,
-    the age of its oldest item, and over the last health period the latency from a round's
-    reading time to its estimate's publication (p50, p99) and the estimates per second."""
+    """What the fuser's Health shows of its load before anything is dropped, besides its inbox's
+    depth and queue age (shared/inbox.py): over the last health period, the latency from an
+    epoch's reading time to its estimate's publication (p50, p99) and the estimates per second."""
 
     def __init__(self, counters: Counters) -> None:
         self.counters = counters
@@ -186,12 +176,8 @@ class LoadGauges:
     def published(self, estimate_t_ns: int) -> None:
         self._latencies_ms.append((time.time_ns() - estimate_t_ns) * 1e-6)
 
-    def report(self, inbox: queue.Queue) -> None:
-        with inbox.mutex:
-            oldest = inbox.queue[0][2] if inbox.queue else None
+    def report(self) -> None:
         now = time.monotonic()
-        self.counters.set("inbox_depth", inbox.qsize())
-        self.counters.set("inbox_oldest_ms", 0 if oldest is None else round((now - oldest) * 1e3))
         if self._latencies_ms:
             ordered = sorted(self._latencies_ms)
             for name, q in (("latency_p50_ms", 0.50), ("latency_p99_ms", 0.99)):
@@ -212,16 +198,17 @@ def main(config: FuseConfig) -> int:
         if runtime.session is None:
             return 0
         session = runtime.session
-        # Items are (kind, payload bytes, monotonic time queued): bytes, not Samples, which
-        # hold Zenoh's receive buffers (10 000 Samples are about 200 MB).
-        inbox: queue.Queue = queue.Queue(maxsize=INBOX_CAPACITY)
+        # Items are (kind, payload bytes): bytes, not Samples, which hold Zenoh's receive
+        # buffers (10 000 Samples are about 200 MB); bounded in items and in bytes.
+        inbox: Inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY))
 
         def enqueue(kind: str):
             def receive(sample: zenoh.Sample) -> None:
                 if len(sample.payload) > MAX_PAYLOAD_BYTES:
                     counters.drop("oversized", f"a {kind} payload over {MAX_PAYLOAD_BYTES} bytes")
                 else:
-                    offer(inbox, (kind, sample.payload.to_bytes(), time.monotonic()), counters)
+                    data = sample.payload.to_bytes()
+                    inbox.offer((kind, data), len(data))
             return receive
 
         # Ownership: the formations that rendezvous hashing over the ready fusers gives this
@@ -257,7 +244,7 @@ def main(config: FuseConfig) -> int:
             session.declare_subscriber(model_key, enqueue(MODEL))
 
         def ask_for_model() -> None:
-            session.get(model_key, lambda reply: offer(inbox, (MODEL_REPLY, reply, 0.0), counters),
+            session.get(model_key, lambda reply: inbox.offer((MODEL_REPLY, reply)),
                         timeout=MODEL_QUERY_TIMEOUT_S)
 
         def take_model(kind: str, item: object) -> PathLossModelMsg | None:
@@ -280,7 +267,7 @@ def main(config: FuseConfig) -> int:
         # What arrives before the model is kept (the newest BACKLOG items) and fused once the
         # model is known: the model decides from its valid_from_ns which rounds it applies to,
         # whichever subscription's thread delivered first.
-        backlog: deque[tuple[str, object, float]] = deque()
+        backlog: deque[tuple[str, object]] = deque()
         next_query = 0.0
         while current.model is None and not runtime.stopping:
             if time.monotonic() >= next_query:
@@ -338,11 +325,11 @@ def main(config: FuseConfig) -> int:
                     counters.add("estimates")
                     gauges.published(estimate.t_ns)
 
-        def take(items: list[tuple[str, object, float]], now: float) -> None:
+        def take(items: list[tuple[str, object]], now: float) -> None:
             """A burst of inbox items, fused together; a model applies between the readings
             that came before and after it."""
             burst = []
-            for kind, value, _ in items:
+            for kind, value in items:
                 if kind in (RSS, ATTITUDE):
                     burst.append((kind, value))
                     continue
@@ -401,10 +388,10 @@ def main(config: FuseConfig) -> int:
             publish(fuser.release_due(now))
             if now >= next_gauges:
                 next_gauges = now + config.health_period
-                gauges.report(inbox)
+                gauges.report()
             runtime.tick()
         # Stopping: what has arrived is fused, and the rounds still open or waiting for their
         # attitude are published, as `cofuse track` ends a recording.
-        take([inbox.get_nowait() for _ in range(inbox.qsize())], time.monotonic())
+        take(inbox.take(len(inbox)), time.monotonic())
         publish(fuser.flush())
     return 0
