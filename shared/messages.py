@@ -404,5 +404,7 @@ def decode(message_type: type[M], payload: bytes | bytearray | memoryview | obje
     data = to_bytes() if callable(to_bytes) else payload
     try:
         return decoder.decode(data)
-    except (msgspec.DecodeError, MessageError) as exc:
+    # RecursionError: msgspec's answer to nesting deeper than the interpreter's recursion limit
+    # (a 1 kB payload of nested arrays), even in a field it would skip unread.
+    except (msgspec.DecodeError, MessageError, RecursionError) as exc:
         raise MessageError(f"malformed {message_type.__name__}: {exc}") from exc

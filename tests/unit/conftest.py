@@ -7,6 +7,15 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# The property tests (tests/unit/test_properties_*.py, issue 9): 1000 examples per entry point,
+# the same ones on every run (derandomize: CI is reproducible, and a red run is the code's fault,
+# not the draw's), no per-example deadline (a loaded 2-core CI machine is slow, not wrong), no
+# example database to write into the checkout.
+settings.register_profile("ci", max_examples=1000, deadline=None, derandomize=True,
+                          database=None, print_blob=True)
+settings.load_profile("ci")
 
 # The team's copy of the public data sets sits beside the checkout (../shared/data), on every
 # developer machine and in CI; a checkout elsewhere has only the small fixtures.
