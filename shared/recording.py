@@ -43,6 +43,10 @@ TRUTH_FILE = "truth.csv"
 MODEL_FILE = "model.json"
 MODEL_UPDATES_FILE = "model-updates.jsonl"
 
+INT64_MAX = (1 << 63) - 1
+"""The largest time or beacon_seq a recording holds (its tables are int64 columns): 2262 AD in
+nanoseconds since the epoch."""
+
 NO_SEQ = -1
 """RssTable.beacon_seq of a row whose beacon_seq cell is empty."""
 
@@ -69,6 +73,17 @@ class RecordingError(Exception):
         super().__init__(f"{where}: {message}")
 
 
+def _read_text(path: Path) -> str:
+    """The text of a recording's file; RecordingError if it cannot be read or is not UTF-8 (a
+    UnicodeDecodeError is a ValueError, which no caller of the loader expects)."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise RecordingError(path, f"cannot read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise RecordingError(path, f"not UTF-8 text: {exc}") from exc
+
+
 # --------------------------------------------------------------------------------------------
 # site.toml
 
@@ -77,8 +92,10 @@ def parse_site(text: str, file: Path | str = SITE_FILE) -> Site:
     """A site from TOML text; RecordingError names the file and the key (or the TOML line)."""
     try:
         raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        # tomllib's message ends "(at line L, column C)".
+    # Besides TOMLDecodeError (a ValueError), tomllib lets int()'s ValueError through for an
+    # integer of more than 4300 digits, and a RecursionError for arrays nested too deeply.
+    except (ValueError, RecursionError) as exc:
+        # TOMLDecodeError's message ends "(at line L, column C)".
         match = re.search(r"\(at line (\d+), column (\d+)\)", str(exc))
         line, column = (int(match[1]), int(match[2])) if match else (None, None)
         raise RecordingError(file, f"not valid TOML: {exc}", line=line, column=column) from exc
@@ -171,7 +188,8 @@ def parse_model(data: bytes | str, file: Path | str = MODEL_FILE, line: int | No
     """A model from JSON; RecordingError names the file (and line for JSON Lines) and the key."""
     try:
         return _MODEL_DECODER.decode(data)
-    except (msgspec.DecodeError, ValueError) as exc:
+    # RecursionError: msgspec's answer to JSON nested deeper than the interpreter follows.
+    except (msgspec.DecodeError, ValueError, RecursionError) as exc:
         raise RecordingError(file, f"not a valid path-loss model: {exc}", line=line) from exc
 
 
@@ -269,12 +287,7 @@ class _Table:
 
     def __init__(self, path: Path, required: Sequence[str], optional: Sequence[str] = ()) -> None:
         self.path = path
-        try:
-            self._text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise RecordingError(path, f"cannot read: {exc.strerror or exc}") from exc
-        except UnicodeDecodeError as exc:
-            raise RecordingError(path, f"not UTF-8 text: {exc}") from exc
+        self._text = _read_text(path)
         self._reader = csv.reader(io.StringIO(self._text, newline=""), strict=True)
         header = self._next()
         if header is None:
@@ -330,10 +343,7 @@ class _Table:
 
     def time(self, row: list[str]) -> int:
         """`t_ns` of a row: a non-negative integer, not before the previous row's."""
-        text = row[self.columns["t_ns"]].strip()
-        if not _INT.match(text):
-            raise self.error("t_ns", f"{text!r} is not a whole number of nanoseconds")
-        t = int(text)
+        t = self._whole(row, "t_ns", "a whole number of nanoseconds")
         if t < self._last_t:
             raise self.error("t_ns", f"{t} is before the previous row's {self._last_t}: "
                              "timestamps must not go backwards (sort the file by t_ns)")
@@ -355,10 +365,20 @@ class _Table:
         return value
 
     def integer(self, row: list[str], name: str) -> int:
+        return self._whole(row, name, "a non-negative whole number")
+
+    def _whole(self, row: list[str], name: str, what: str) -> int:
+        """A non-negative integer that fits the int64 column it is read into."""
         text = row[self.columns[name]].strip()
         if not _INT.match(text):
-            raise self.error(name, f"{text!r} is not a non-negative whole number")
-        return int(text)
+            raise self.error(name, f"{text!r} is not {what}")
+        # The length first: int() refuses more than 4300 digits (a ValueError), and numpy a
+        # value beyond int64 (an OverflowError), neither of which a caller expects.
+        digits = text.lstrip("0") or "0"
+        if len(digits) > len(str(INT64_MAX)) or int(digits) > INT64_MAX:
+            raise self.error(name, f"{text[:30]}{'...' if len(text) > 30 else ''} is beyond "
+                             f"{INT64_MAX}, the largest value a recording holds")
+        return int(digits)
 
     def name(self, row: list[str], name: str, known: dict[str, int], what: str) -> int:
         text = row[self.columns[name]].strip()
@@ -437,10 +457,7 @@ def _read_truth(path: Path, site: Site) -> dict[str, Track]:
 
 
 def _read_model_updates(path: Path, site: Site) -> tuple[ModelFile, ...]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise RecordingError(path, f"cannot read: {exc.strerror or exc}") from exc
+    text = _read_text(path)
     models: list[ModelFile] = []
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -470,11 +487,7 @@ def load_recording(path: str | Path) -> Recording:
     if not root.is_dir():
         raise RecordingError(root, "not a recording folder (no such directory)")
     site_path = root / SITE_FILE
-    try:
-        site_text = site_path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise RecordingError(site_path, f"cannot read: {exc.strerror or exc}") from exc
-    site = parse_site(site_text, site_path)
+    site = parse_site(_read_text(site_path), site_path)
     rss_path = root / RSS_FILE
     if not rss_path.exists():
         raise RecordingError(rss_path, "missing: a recording needs its RSS readings")
