@@ -61,6 +61,16 @@ def _positions(name: str, rows: list[list[float]], dim: int) -> None:
         _finite(f"{name}[{i}]", row)
 
 
+MAX_TIME_NS = (1 << 63) - 1
+"""Times are int64 nanoseconds since the epoch (up to the year 2262): what numpy, the recording's
+columns and every reader hold. msgpack carries up to 2**64 - 1, which would overflow them."""
+
+
+def _time(name: str, value: int) -> None:
+    if not 0 <= value <= MAX_TIME_NS:
+        raise MessageError(f"`{name}` is {value}; a time in ns is in [0, {MAX_TIME_NS}]")
+
+
 def _non_negative(name: str, value: int) -> None:
     if value < 0:
         raise MessageError(f"`{name}` is {value}; expected >= 0")
@@ -84,7 +94,7 @@ class _Message(msgspec.Struct, kw_only=True):
         if self.schema > known:
             raise MessageError(f"`schema` is {self.schema}; this cofuse knows "
                                f"{type(self).__name__} up to schema {known} (upgrade it)")
-        _non_negative("t_ns", self.t_ns)
+        _time("t_ns", self.t_ns)
 
 
 class RssBatch(_Message, kw_only=True):
@@ -126,7 +136,7 @@ class RssBatch(_Message, kw_only=True):
         if self.rss_t_ns:
             _same_length(rn=self.rn, rss_t_ns=self.rss_t_ns)
             for i, t in enumerate(self.rss_t_ns):
-                _non_negative(f"rss_t_ns[{i}]", t)
+                _time(f"rss_t_ns[{i}]", t)
         _same_length(peer=self.peer, peer_rss_dbm=self.peer_rss_dbm)
         _finite("rss_dbm", self.rss_dbm)
         _finite("peer_rss_dbm", self.peer_rss_dbm)
@@ -255,9 +265,9 @@ class PathLossModelMsg(_Message, kw_only=True):
                 _finite_scalar(f"{name}[{node!r}]", offset)
                 _within(f"{name}[{node!r}]", offset, -MAX_OFFSET_DB, MAX_OFFSET_DB)
         _non_negative("n_samples", self.n_samples)
-        _non_negative("fitted_at_ns", self.fitted_at_ns)
+        _time("fitted_at_ns", self.fitted_at_ns)
         if self.valid_from_ns is not None:
-            _non_negative("valid_from_ns", self.valid_from_ns)
+            _time("valid_from_ns", self.valid_from_ns)
 
 
 class Estimate(_Message, kw_only=True):
@@ -362,6 +372,7 @@ class Health(_Message, kw_only=True):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        _time("started_ns", self.started_ns)
         for name, value in self.counters.items():
             _non_negative(f"counters[{name!r}]", value)
 

@@ -124,8 +124,9 @@ class _Accumulator:
             self.t_max = max(self.t_max, int(t_ns.max()))
             if self.t_base is None:
                 self.t_base = int(t_ns[0])
-            # Offsets from the first reading: a sum of epoch nanoseconds overflows int64.
-            self.t_sum += int((t_ns - self.t_base).sum())
+            # Offsets from the first reading, summed as Python ints: a sum of epoch nanoseconds
+            # overflows int64, and so does one of offsets when a reading is years from the first.
+            self.t_sum += sum((t_ns - self.t_base).tolist())
 
     def mean_time(self) -> int:
         """The mean of the readings' times (the latest batch time when there are none)."""

@@ -14,6 +14,7 @@ import math
 import msgspec
 import pytest
 from cofuse.shared.messages import (
+    MAX_TIME_NS,
     MESSAGE_TYPES,
     AttitudeSample,
     CalibrationSamples,
@@ -56,7 +57,7 @@ def field_names(message_type: type) -> list[str]:
 # Valid messages of each type: what an honest publisher sends.
 # Any string is a valid name on the wire (the site file restricts names, not the decoder).
 NAMES = st.sampled_from(["rn01", "mn1a", "cart1", "", "\u00fc/#*", "x" * 100])
-TIMES = st.integers(0, UINT64_MAX)
+TIMES = st.integers(0, MAX_TIME_NS)
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
 RSS = st.floats(-120.0, -1e-9)
 ANGLES = st.floats(-10.0, 10.0)
@@ -168,6 +169,10 @@ ALL_FIELDS = sorted({name for t in MESSAGE_TYPES for name in field_names(t)})
 # 1 kB payload ended the fuser, calibrate, the recorder and viz.
 @example(payload=b"\x81\xa4junk" + b"\x91" * 2000 + b"\xc0")
 @example(payload=b"\x81\xa4t_ns" + b"\x81\xa1k" * 2000 + b"\xc0")
+# A time beyond int64 (msgpack's uint64) was accepted, and overflowed numpy in the fuser's
+# assembler (OverflowError) when it ran without the clock check (--no-clock-check).
+@example(payload=msgspec.msgpack.encode({"t_ns": 1 << 63, "gateway": "g", "formation": "f",
+                                         "node": "n", "rn": ["r"], "rss_dbm": [-50.0]}))
 def test_arbitrary_bytes_decode_or_raise_message_error(payload):
     for message_type in MESSAGE_TYPES:
         decodes_or_refuses(message_type, payload)
