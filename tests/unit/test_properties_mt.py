@@ -156,18 +156,24 @@ def test_after_garbage_without_a_sof_byte_the_next_frame_is_found(segments, cuts
                                                 if isinstance(s, Noise))
 
 
-# Frames as a coordinator sends them: AF_INCOMING_MSG with cofuse's payload from the site's
-# nodes (and from addresses it does not know), readings of any int8, either layout.
-ADDRESSES = st.sampled_from(RN_ADDRESSES + MN_ADDRESSES) | st.integers(0, 0xFFFF)
-READINGS = st.lists(st.tuples(ADDRESSES, st.integers(-128, 127)), max_size=12)
+# Frames as a coordinator sends them: AF_INCOMING_MSG with cofuse's payload, mostly from the
+# site's nodes with readings in range, else from any address, of any cluster, any int8 RSS.
+KNOWN_RN, KNOWN_MN = st.sampled_from(RN_ADDRESSES), st.sampled_from(MN_ADDRESSES)
+ADDRESSES = KNOWN_RN | KNOWN_MN | st.integers(0, 0xFFFF)
+RSS = st.one_of(st.integers(-120, -1), st.integers(-120, -1), st.integers(-128, 127))
+READINGS = st.lists(st.tuples(KNOWN_RN | ADDRESSES, RSS), max_size=12)
 
 
 @st.composite
 def coordinator_frames(draw) -> mt.MtFrame:
+    if draw(st.booleans()):  # an MN's report, as the coordinator relays most frames
+        cluster, sender = mt.CLUSTER_MN_RSS, KNOWN_MN
+    else:
+        cluster = draw(st.sampled_from([mt.CLUSTER_RN_RSS, 0x0000, 0x0402, 0xFC03, 0xFFFF]))
+        sender = KNOWN_RN | ADDRESSES if cluster == mt.CLUSTER_RN_RSS else ADDRESSES
     payload = mt.encode_rss_payload(draw(st.integers(0, 0xFFFF)), draw(READINGS))
-    cluster = draw(st.sampled_from([mt.CLUSTER_MN_RSS, mt.CLUSTER_RN_RSS]) | st.integers(0, 0xFFFF))
     trailer = draw(st.sampled_from([(None, None), (0x1234, 7)]))
-    message = mt.AfIncomingMsg(0, cluster, draw(ADDRESSES), 10, 10, 0, 200, 0,
+    message = mt.AfIncomingMsg(0, cluster, draw(sender), 10, 10, 0, 200, 0,
                                draw(st.integers(0, 0xFFFFFFFF)), draw(BYTE), payload, *trailer)
     return mt.MtFrame(mt.CMD0_AF_AREQ, mt.CMD1_AF_INCOMING_MSG, mt.encode_af_incoming_msg(message))
 
@@ -183,7 +189,8 @@ def af_frames_of_any_data(draw) -> mt.MtFrame:
     return mt.MtFrame(mt.CMD0_AF_AREQ, mt.CMD1_AF_INCOMING_MSG, mt.encode_af_incoming_msg(message))
 
 
-INGEST_FRAMES = coordinator_frames() | af_frames_of_any_data() | FRAMES
+INGEST_FRAMES = st.one_of(coordinator_frames(), coordinator_frames(), af_frames_of_any_data(),
+                          FRAMES)
 
 
 def translated(translator: FrameTranslator, frame: mt.MtFrame):
@@ -203,8 +210,7 @@ def test_a_coordinator_frame_of_known_nodes_becomes_their_readings(frame):
     payload = mt.decode_rss_payload(af.data)
     anchors = [(SITE.rn_by_address[a].name, float(rss)) for a, rss in payload.readings
                if a in SITE.rn_by_address]
-    if (af.cluster_id == mt.CLUSTER_MN_RSS and af.src_addr in SITE.mn_by_address and anchors
-            and not payload.out_of_range):
+    if af.cluster_id == mt.CLUSTER_MN_RSS and af.src_addr in SITE.mn_by_address and anchors:
         assert isinstance(message, RssBatch)
         assert message.node == SITE.mn_by_address[af.src_addr].name
         assert message.beacon_seq == payload.beacon_seq
