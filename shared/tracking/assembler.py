@@ -86,14 +86,13 @@ class AssemblerCounters:
     """Readings outside [-120, 0) dBm."""
     no_beacon_seq: int = 0
     """Readings without a beacon_seq under `--grouping sequence`."""
-    grouping_switched: int = 0
-    """Formations that saw a batch without a beacon_seq after rounds and moved to windows."""
 
 class EpochAssembler:
     """Groups one formation's readings into Epochs with the policy of shared/tracking/rounds.py
-    (rounds by `beacon_seq`, else windows of message time; `grouping` chooses, "auto" from the
-    first batch: with a `beacon_seq`, rounds; without, windows — and a formation fed rounds that
-    then gets a batch without one moves to windows for good, counted in `grouping_switched`).
+    (`grouping`: "auto" takes each batch by its shape — with a `beacon_seq` into coordinator
+    rounds, without one into windows of message time — so that no single batch, forged or not,
+    changes how the others are grouped; "sequence" drops batches without a round, counted in
+    `no_beacon_seq`; "window" groups every batch by its readings' times).
 
     A closed round waits for its attitude before it is released as an Epoch: until every node
     of the formation that has an IMU (has ever delivered a sample) has delivered one at or after
@@ -130,9 +129,9 @@ class EpochAssembler:
         self.attitude = attitude
         self.grouping = grouping
         self.counters = AssemblerCounters()
-        self.policy: SequenceRounds | WindowRounds | None = None
-        self._retired = RoundCounters()
-        """Counters of a sequence policy the formation moved away from."""
+        self.rounds: SequenceRounds | None = None
+        self.windows: WindowRounds | None = None
+        """The policies in use, made when a batch of their shape first comes."""
         self._held: deque[Round] = deque()
         """Closed rounds waiting for their attitude, oldest first."""
         self._last_carrier: Array | None = None
@@ -145,14 +144,14 @@ class EpochAssembler:
     @property
     def round_counters(self) -> RoundCounters:
         """What the grouping did, over the assembler's life."""
-        current = self.policy.counters if self.policy is not None else RoundCounters()
-        return RoundCounters(**{name: getattr(current, name) + getattr(self._retired, name)
+        policies = [p.counters for p in (self.rounds, self.windows) if p is not None]
+        return RoundCounters(**{name: sum(getattr(c, name) for c in policies)
                                 for name in RoundCounters.__dataclass_fields__})
 
     @property
     def is_open(self) -> bool:
         """Whether a round is still collecting readings."""
-        return self.policy is not None and self.policy.is_open
+        return any(p is not None and p.is_open for p in (self.rounds, self.windows))
 
     def add(self, batch: BeaconBatch) -> list[Epoch]:
         """Take one batch; the epochs released (rounds it closed whose attitude is known)."""
@@ -188,26 +187,19 @@ class EpochAssembler:
         return rn, rss, t_ns
 
     def _policy_for(self, batch: BeaconBatch) -> SequenceRounds | WindowRounds | None:
+        """The policy of the batch's shape (auto), or the one asked for; None when a batch
+        without a round meets `--grouping sequence`."""
         has_seq = batch.beacon_seq is not None
+        if self.grouping.grouping == "sequence" and not has_seq:
+            return None
         M, N = len(self.nodes), len(self.rn_names)
-        if self.policy is None:
-            if self.grouping.grouping == "sequence" and not has_seq:
-                return None
-            if choose_grouping(self.grouping.grouping, has_seq) == "sequence":
-                self.policy = SequenceRounds(M, N)
-            else:
-                self.policy = WindowRounds(M, N, self.grouping.window_ns,
-                                           self.grouping.lateness_ns)
-        elif isinstance(self.policy, SequenceRounds) and not has_seq:
-            if self.grouping.grouping == "sequence":
-                return None
-            # Auto: readings without a round joined a formation fed rounds (say, a scanner
-            # beside a coordinator); windows group both shapes, rounds only one.
-            self.counters.grouping_switched += 1
-            self._held.extend(self.policy.close())
-            self._retired = self.round_counters
-            self.policy = WindowRounds(M, N, self.grouping.window_ns, self.grouping.lateness_ns)
-        return self.policy
+        if choose_grouping(self.grouping.grouping, has_seq) == "sequence":
+            if self.rounds is None:
+                self.rounds = SequenceRounds(M, N)
+            return self.rounds
+        if self.windows is None:
+            self.windows = WindowRounds(M, N, self.grouping.window_ns, self.grouping.lateness_ns)
+        return self.windows
 
     def release(self, clock_ns: int | None = None) -> list[Epoch]:
         """The held rounds whose attitude is now known, or — with the attitude clock `clock_ns`
@@ -227,22 +219,29 @@ class EpochAssembler:
     def close_idle(self, idle_ns: int) -> list[Epoch]:
         """What `idle_ns` without a reading closes: a coordinator round, however incomplete;
         the windows a reading `idle_ns` after the newest one would close. The epochs released."""
-        if isinstance(self.policy, WindowRounds) and self.policy.clock_ns is not None:
-            self._held.extend(self.policy.close_until(self.policy.clock_ns + idle_ns))
-            return self.release()
-        return self.close()
+        closed = self.rounds.close() if self.rounds is not None else []
+        if self.windows is not None and self.windows.clock_ns is not None:
+            closed += self.windows.close_until(self.windows.clock_ns + idle_ns)
+        self._hold(closed)
+        return self.release()
 
     def close(self) -> list[Epoch]:
         """Close the open round, if any, however incomplete; the epochs released."""
-        if self.policy is not None:
-            self._held.extend(self.policy.close())
+        self._hold(self._close_all())
         return self.release()
 
     def flush(self) -> list[Epoch]:
         """Close the open round and release every round (the end of a stream)."""
-        if self.policy is not None:
-            self._held.extend(self.policy.close())
+        self._hold(self._close_all())
         return self.release_all()
+
+    def _close_all(self) -> list[Round]:
+        return [r for p in (self.rounds, self.windows) if p is not None for r in p.close()]
+
+    def _hold(self, rounds: list[Round]) -> None:
+        # Both policies run only when batches of both shapes come (a forged one, or two kinds
+        # of receiver); their rounds are held in time order.
+        self._held.extend(sorted(rounds, key=lambda r: r.t_ns))
 
     def _settled(self, t_ns: int, clock_ns: int | None) -> bool:
         buffer = self.attitude

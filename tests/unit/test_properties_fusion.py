@@ -51,7 +51,8 @@ from cofuse.shared.messages import (
 from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.service import Counters
 from cofuse.shared.site import load_site
-from cofuse.shared.tracker import AttitudeBuffer, EpochAssembler
+from cofuse.shared.tracking.assembler import EpochAssembler
+from cofuse.shared.tracking.attitude import AttitudeBuffer
 from cofuse.shared.tracking.rounds import SEQ_MODULUS, GroupingSettings
 from cofuse.shared.tracking.settings import TrackingSettings
 from hypothesis import given
@@ -383,16 +384,6 @@ def test_one_forged_message_stops_estimates_only_until_its_own_time(data):
     until = max(arrival_ns, forged_time(message)) + span
     later = [e.t_ns for _, e in genuine_estimates(schedule) if e.t_ns > until]
     earlier = [e.t_ns for _, e in genuine_estimates(schedule) if e.t_ns < arrival_ns - span]
-    if (schedule != "scanners" and isinstance(message, RssBatch) and message.beacon_seq is None
-            and message.formation == "cart1"):
-        # Readings without a round move a formation fed rounds to windows for good (shared/
-        # tracker.EpochAssembler, grouping "auto"): the rounds go on being fused, a window of
-        # them per estimate.
-        times = sorted(t for t in fused if t > until)
-        if later:
-            assert times and times[-1] >= later[-1] - WINDOW_NS
-            assert all(b - a <= WINDOW_NS + span for a, b in zip(times, times[1:]))
-        later = []
     assert all(t in fused for t in earlier + later), sorted(set(earlier + later) - set(fused))
     assert all(fused[t] - wall(t) <= LATENCY_S for t in earlier + later)
 
