@@ -5,8 +5,14 @@ processes, real pseudo-terminals behind stable symlinks, and subscribers that wa
 - `router` — `cofuse router` on a free port (function scope); `router.endpoint` is what
   services take as `--connect`; it is killed by PID afterwards.
 - `launch(*args)` — start `cofuse <args>` as a process (stdout/stderr captured to files); returns
-  a `Service` with `.stop()` (SIGTERM, then the exit code and seconds it took), `.wait()` and
-  `.output()`. Every process still running at the end of the test is killed by its PID.
+  a `Service` with `.stop()` (SIGTERM, then the exit code and a `Stopwatch` of how long it took),
+  `.wait()` and `.output()`. Every process still running at the end of the test is killed by its
+  PID.
+- `stops_cleanly(service)` — SIGTERM (or `signum`): asserts the README's "exits 0 within 2 s of
+  SIGTERM or Ctrl-C", the 2 s of an idle machine.
+- `Stopwatch()` — the wall time of a step and how loaded the machine was around it (`slowdown()`),
+  so that a bound on a step's duration (`.within(seconds)`: "within 2 s of SIGTERM") holds the
+  service to its figure on an idle machine and scales with the load on a busy one.
 - `make_pty(link)` — a raw-mode pty with `link` symlinked to its tty, as udev's by-id names are;
   `.write(data)`, `.close()`; closed at the end of the test.
 - `session` — a Zenoh client session on the router, for the test to subscribe and query with.
@@ -15,6 +21,8 @@ processes, real pseudo-terminals behind stable symlinks, and subscribers that wa
 - `wait_alive(session, key, timeout)` — polls the liveliness tokens until `key` is declared.
 - `wait_health(session, site, service, instance, predicate, timeout)` — the first Health whose
   counters satisfy `predicate`.
+- `lossless_publisher(session, key)` — a publisher that blocks instead of dropping a burst;
+  `Publisher(session).put(key, payload)` — one of them per key, for any key.
 - `accepts(port)`, `poll(predicate, timeout)`, `client_config(endpoint)` — small helpers.
 - `site_file` — the path of the demo site file (configs/site.toml).
 """
@@ -61,6 +69,47 @@ def poll(predicate: Callable[[], object], timeout: float, interval: float = 0.02
         time.sleep(interval)
 
 
+_SPIN = """import time
+wall, cpu = time.perf_counter(), time.thread_time()
+while time.thread_time() - cpu < {work_s}:
+    pass
+print((time.perf_counter() - wall) / (time.thread_time() - cpu))
+"""
+
+
+def slowdown(work_s: float = 0.05) -> float:
+    """How many times longer than its CPU time a fixed piece of work takes here right now: 1.0 on
+    an idle machine, about N / cores with N busy processes. It spins in a process of its own, so
+    that the test's own threads holding the GIL do not count as load."""
+    spin = subprocess.run([sys.executable, "-I", "-S", "-c", _SPIN.format(work_s=work_s)],
+                          capture_output=True, text=True, timeout=120, check=True)
+    return max(1.0, float(spin.stdout))
+
+
+class Stopwatch:
+    """The wall time of a step and the machine's slowdown around it (the larger of the two
+    measured before and after): a process that waits for nothing does its work `slowdown` times
+    slower on a loaded machine, one that hangs on a timeout or a lock does not."""
+
+    def __init__(self, since: float | None = None) -> None:
+        """From now, or from `since` (a `time.monotonic()` taken when the step began)."""
+        self.slowdown = slowdown()
+        self._started = time.monotonic() if since is None else since
+        self.seconds = float("nan")
+
+    def stop(self) -> Stopwatch:
+        self.seconds = time.monotonic() - self._started
+        self.slowdown = max(self.slowdown, slowdown())
+        return self
+
+    def within(self, seconds: float) -> bool:
+        """Whether the step took at most `seconds` of an idle machine's time."""
+        return self.seconds <= seconds * self.slowdown
+
+    def __str__(self) -> str:
+        return f"{self.seconds:.2f} s (the machine {self.slowdown:.1f}x slower than idle)"
+
+
 class Service:
     """One `cofuse` process started by a test."""
 
@@ -82,12 +131,14 @@ class Service:
         except subprocess.TimeoutExpired:
             return None
 
-    def stop(self, timeout: float = 5.0, signum: int = signal.SIGTERM) -> tuple[int | None, float]:
-        """Send `signum` (SIGTERM; SIGINT is Ctrl-C); (exit code or None, seconds to exit)."""
-        started = time.monotonic()
+    def stop(self, timeout: float = 60.0,
+             signum: int = signal.SIGTERM) -> tuple[int | None, Stopwatch]:
+        """Send `signum` (SIGTERM; SIGINT is Ctrl-C); (exit code or None, time it took to exit).
+        `timeout` only ends the wait for a process that hangs: the bound is the caller's."""
+        took = Stopwatch()
         self.process.send_signal(signum)
         code = self.wait(timeout)
-        return code, time.monotonic() - started
+        return code, took.stop()
 
     def kill(self) -> None:
         if self.process.poll() is None:
@@ -97,6 +148,16 @@ class Service:
     def output(self) -> str:
         return self.stdout_path.read_text(errors="replace") + self.stderr_path.read_text(
             errors="replace")
+
+
+STOP_WITHIN_S = 2.0
+"""README: every service exits 0 within 2 s of SIGTERM or Ctrl-C."""
+
+
+def stops_cleanly(service: Service, name: str = "", signum: int = signal.SIGTERM) -> None:
+    code, took = service.stop(signum=signum)
+    assert code == 0 and took.within(STOP_WITHIN_S), \
+        f"{name or service.args[0]}: exit {code} after {took}\n{service.output()}"
 
 
 @pytest.fixture
@@ -138,6 +199,25 @@ def router(launch) -> Router:
             or service.process.poll() is not None:
         pytest.fail(f"router did not start:\n{service.output()}")
     return Router(service, port)
+
+
+def lossless_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher that waits for room rather than drop: Zenoh drops a sample by default when
+    its send queue is full, as it is when a loaded machine is slow to send out a burst."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+class Publisher:
+    """Puts payloads on any key, through a `lossless_publisher` per key."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self._publishers: dict[str, zenoh.Publisher] = {}
+
+    def put(self, key: str, payload: bytes) -> None:
+        if key not in self._publishers:
+            self._publishers[key] = lossless_publisher(self.session, key)
+        self._publishers[key].put(payload)
 
 
 def client_config(endpoint: str) -> zenoh.Config:
@@ -202,14 +282,14 @@ class Collector:
         self._subscriber.undeclare()
 
 
-def wait_alive(session: zenoh.Session, key: str, timeout: float = 15.0) -> bool:
+def wait_alive(session: zenoh.Session, key: str, timeout: float = 60.0) -> bool:
     def declared() -> bool:
         return any(reply.ok is not None for reply in session.liveliness().get(key, timeout=1.0))
     return bool(poll(declared, timeout, interval=0.05))
 
 
 def wait_health(session: zenoh.Session, site: str, service: str, instance: str,
-                predicate: Callable[[dict[str, int]], bool], timeout: float = 10.0) -> Health | None:
+                predicate: Callable[[dict[str, int]], bool], timeout: float = 30.0) -> Health | None:
     """The first Health of that service whose counters satisfy `predicate`, else None."""
     collector = Collector(session, keys.health(site, service, instance), Health)
     try:

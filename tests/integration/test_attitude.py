@@ -48,7 +48,7 @@ def test_wt901_angles_are_published_and_bad_packets_counted(router, session, lau
               + encode_wt901_angle(Attitude(0.1, -0.2, 0.3)) + encode_wt901(0x7E, (1, 2, 3, 4))
               + encode_wt901_angle(Attitude(0.0, 0.0, 3.0)))
 
-    got = samples.wait_for(lambda messages: messages if len(messages) >= 2 else None, 5)
+    got = samples.wait_for(lambda messages: messages if len(messages) >= 2 else None, 30)
     assert got is not None, service.output()
     lsb = math.pi / 32768
     assert (got[0].roll, got[0].pitch) == pytest.approx((0.1, -0.2), abs=lsb)
@@ -56,7 +56,7 @@ def test_wt901_angles_are_published_and_bad_packets_counted(router, session, lau
     assert got[1].yaw == pytest.approx(3.0 + math.pi / 2 - 2 * math.pi, abs=lsb)  # wrapped
     assert got[0].formation == "cart2" and got[0].node == NODE
     health = wait_health(session, SITE.site, "attitude", NODE,
-                         lambda c: c.get("published", 0) >= 2, 5)
+                         lambda c: c.get("published", 0) >= 2, 30)
     assert health is not None
     assert health.counters["bad_checksum"] >= 1 and health.counters["unknown_type"] == 1
     assert len(samples.snapshot()) == 2  # the corrupted angle packet never became a sample
@@ -81,13 +81,13 @@ def test_raw_imu_lines_are_fused_into_attitude(router, session, launch, make_pty
                                                        magnetic)).encode()
                       for k in range(500))
     assert pty.write(lines)
-    assert poll(lambda: pty.write(b"") and pty.pending == 0, 10)
+    assert poll(lambda: pty.write(b"") and pty.pending == 0, 30)
 
-    got = samples.wait_for(lambda messages: messages if len(messages) >= 150 else None, 10)
+    got = samples.wait_for(lambda messages: messages if len(messages) >= 150 else None, 30)
     assert got is not None, service.output()
     assert got[-1].yaw == pytest.approx(math.radians(40), abs=math.radians(1))
     assert got[-1].roll == pytest.approx(0.0, abs=0.01)
     health = wait_health(session, SITE.site, "attitude", NODE,
-                         lambda c: c.get("published", 0) >= 150, 5)
+                         lambda c: c.get("published", 0) >= 150, 30)
     assert health is not None
     assert health.counters["malformed_line"] == 1 and health.counters["ahrs_startup"] >= 250

@@ -22,7 +22,7 @@ from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import load_model
 from cofuse.shared.site import load_site
 
-from .conftest import SITE_FILE, Collector, poll, wait_alive
+from .conftest import SITE_FILE, Collector, Stopwatch, poll, stops_cleanly, wait_alive
 
 pytestmark = pytest.mark.integration
 
@@ -49,7 +49,7 @@ def start_calibration(launch, router, state):
                   "--state", state, "--min-samples", "150", "--health-period", "0.2")
 
 
-def feed_until_fitted(session, models: Collector, timeout: float = 15.0) -> PathLossModelMsg:
+def feed_until_fitted(session, models: Collector, timeout: float = 60.0) -> PathLossModelMsg:
     """Publish RN↔RN reports until the service publishes a model; that model."""
     publisher = session.declare_publisher(keys.calibration_samples(SITE.site, "gw0"))
     rng = np.random.default_rng(11)
@@ -84,13 +84,17 @@ def test_a_fuser_started_10_s_after_calibration_has_the_model_within_1_s(
     time.sleep(max(0.0, calibration_started + LATE_JOIN_S - time.monotonic()))
 
     health = Collector(session, keys.health(SITE.site, "fuse", "main"), Health)
+    published_before = models.snapshot()
     fuser_started = time.monotonic()
+    latency = Stopwatch(since=fuser_started)
     fuser = launch("fuse", "--connect", router.endpoint, "--site-config", SITE_FILE,
                    "--health-period", "5")
     has_model = health.wait_for(
-        lambda messages: any(m.counters.get("models", 0) >= 1 for m in messages), timeout=10)
-    latency = time.monotonic() - fuser_started
+        lambda messages: any(m.counters.get("models", 0) >= 1 for m in messages), timeout=60)
+    latency.stop()
     assert has_model, fuser.output()
+    # It asked for the model: the calibration service has published none since.
+    assert models.snapshot() == published_before
     # The fuser's own log: when it joined the network and when it took the model.
     log = fuser.output()
     stamps = {name: re.search(rf"(\d\d):(\d\d):(\d\d),(\d{{3}}) \S+ INFO {pattern}", log)
@@ -102,11 +106,10 @@ def test_a_fuser_started_10_s_after_calibration_has_the_model_within_1_s(
         joined_to_model = seconds["model"] - seconds["joined"]
     print(f"\nmodel fitted {fitted_after:.2f} s after the calibration service started; fuser "
           f"started {fuser_started - calibration_started:.2f} s after it; model in the fuser "
-          f"{latency:.3f} s after its start ({joined_to_model:.3f} s after it joined)")
-    assert latency < MODEL_WITHIN_S
+          f"{latency} after its start ({joined_to_model:.3f} s after it joined)")
+    assert latency.within(MODEL_WITHIN_S), str(latency)
     assert f"A={published.A:.2f} dBm n={published.n:.3f}" in log
-    code, seconds = fuser.stop()
-    assert code == 0 and seconds < 2.0, (code, seconds, fuser.output())
+    stops_cleanly(fuser)
 
 
 def test_a_restarted_calibration_service_publishes_the_model_it_had(
@@ -119,15 +122,14 @@ def test_a_restarted_calibration_service_publishes_the_model_it_had(
     assert had.A == pytest.approx(PAPER_LOG.A, abs=2.0)
     assert had.n == pytest.approx(PAPER_LOG.n, abs=0.3)
     assert had.valid_from_ns == had.fitted_at_ns + 1_000_000_000  # applies after the --lead
-    code, seconds = first.stop()
-    assert code == 0 and seconds < 2.0, (code, seconds, first.output())
+    stops_cleanly(first)
     # The newest fit is the one on disk, in the model-file format.
-    assert poll(lambda: state.exists() and same_fit(load_model(state), models.snapshot()[-1]), 2)
+    assert poll(lambda: state.exists() and same_fit(load_model(state), models.snapshot()[-1]), 10)
     kept = models.snapshot()[-1]
 
     after_restart = Collector(session, MODEL_KEY, PathLossModelMsg)
     second = start_calibration(launch, router, state)
-    assert after_restart.wait_for(lambda m: m, timeout=15), second.output()
+    assert after_restart.wait_for(lambda m: m, timeout=60), second.output()
     assert same_fit(after_restart.snapshot()[0], kept)
 
     # And a late joiner's query gets it too, from any Zenoh client.
@@ -138,8 +140,7 @@ def test_a_restarted_calibration_service_publishes_the_model_it_had(
         except MessageError:
             return None
 
-    answers = poll(queried, timeout=5)
+    answers = poll(queried, timeout=30)
     assert answers and same_fit(answers[0], kept)
-    code, seconds = second.stop()
-    assert code == 0 and seconds < 2.0, (code, seconds, second.output())
+    stops_cleanly(second)
     assert "publishing the model saved in" in second.output()

@@ -33,7 +33,7 @@ from cofuse.shared.pathloss import PAPER_LOG, LogDistance
 from cofuse.shared.recording import load_model
 from cofuse.shared.site import load_site
 
-from .conftest import SITE_FILE, Collector, poll, wait_alive
+from .conftest import SITE_FILE, Collector, lossless_publisher, poll, wait_alive
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
@@ -56,7 +56,7 @@ class Reports:
     """Honest RN↔RN reports, one RN at a time in turn, drawn from the paper's log model."""
 
     def __init__(self, session, seed: int = 11) -> None:
-        self.publisher = session.declare_publisher(keys.calibration_samples(SITE.site, "gw0"))
+        self.publisher = lossless_publisher(session, keys.calibration_samples(SITE.site, "gw0"))
         self.rng = np.random.default_rng(seed)
         self.seq = itertools.count()
         self._next = time.monotonic()
@@ -116,8 +116,8 @@ def latest(collector: Collector) -> dict[str, int]:
 
 
 def stop(service) -> None:
-    code, seconds = service.stop()
-    assert code == 0, (code, seconds, service.output())
+    code, took = service.stop()
+    assert code == 0, (code, str(took), service.output())
 
 
 def test_a_model_fitted_a_century_ahead_does_not_hijack_the_fuser(launch, router, session,
@@ -140,7 +140,7 @@ def test_a_model_fitted_a_century_ahead_does_not_hijack_the_fuser(launch, router
                               valid_from_ns=now + CENTURY_NS)
     session.put(MODEL_KEY, encode(hijack))
     assert fuse_health.wait_for(
-        lambda h: h and h[-1].counters.get("implausible_model", 0) >= 1, 10), fuser.output()
+        lambda h: h and h[-1].counters.get("implausible_model", 0) >= 1, 30), fuser.output()
 
     # The genuine refits after it still reach the fuser.
     genuine = len([m for m in models.snapshot() if m.A != hijack.A])
@@ -169,15 +169,16 @@ def test_forged_readings_neither_take_the_model_over_nor_persist(launch, router,
     assert honest(models.snapshot()[-1]), models.snapshot()[-1]
 
     rng = np.random.default_rng(5)
-    forger = session.declare_publisher(keys.calibration_samples(SITE.site, "gw0"))
-    # Issue 9's flood verbatim: 36,000 readings in 10 messages (about 100 KB each).
-    for _ in range(10):
-        forger.put(encode(forged(copies=40, rng=rng)))
-    # The same 36,000 readings in messages small enough to be decoded (4 copies of each link).
-    for _ in range(100):
-        forger.put(encode(forged(copies=4, rng=rng)))
+    forger = lossless_publisher(session, keys.calibration_samples(SITE.site, "gw0"))
+    # Issue 9's flood verbatim: 36,000 readings in 10 messages (about 100 KB each); then the
+    # same 36,000 readings in messages small enough to be decoded (4 copies of each link). Made
+    # beforehand, so that the flood goes out as fast as this machine can send it.
+    flood = [encode(forged(copies=40, rng=rng)) for _ in range(10)] \
+        + [encode(forged(copies=4, rng=rng)) for _ in range(100)]
+    for payload in flood:
+        forger.put(payload)
     assert health.wait_for(lambda h: h and h[-1].counters.get("oversized", 0) >= 10
-                           and h[-1].counters.get("duplicate_link", 0) >= 100 * 270, 20), \
+                           and h[-1].counters.get("duplicate_link", 0) >= 100 * 270, 60), \
         (latest(health), calibration.output())
     fitted_before = len(models.snapshot())
     # Honest readings go on: the next refits are honest, and none of them fails.
@@ -196,7 +197,7 @@ def test_forged_readings_neither_take_the_model_over_nor_persist(launch, router,
     # What survives a restart is the honest model.
     again = Collector(session, MODEL_KEY, PathLossModelMsg)
     second = start_calibration(launch, router, state)
-    assert again.wait_for(lambda m: m, 20), second.output()
+    assert again.wait_for(lambda m: m, 60), second.output()
     assert honest(again.snapshot()[0])
     stop(second)
 
@@ -210,10 +211,10 @@ def test_honest_readings_win_back_a_poisoned_model_without_a_restart(launch, rou
     assert wait_alive(session, keys.alive(SITE.site, "calibrate", "main")), calibration.output()
     # The worst case: the flood comes before any honest reading, so the first fit is the forger's.
     rng = np.random.default_rng(6)
-    forger = session.declare_publisher(keys.calibration_samples(SITE.site, "gw0"))
-    for _ in range(100):
-        forger.put(encode(forged(copies=4, rng=rng)))
-    assert models.wait_for(lambda m: m, 20), (latest(health), calibration.output())
+    forger = lossless_publisher(session, keys.calibration_samples(SITE.site, "gw0"))
+    for payload in [encode(forged(copies=4, rng=rng)) for _ in range(100)]:
+        forger.put(payload)
+    assert models.wait_for(lambda m: m, 60), (latest(health), calibration.output())
     poisoned = models.snapshot()[0]
     assert not honest(poisoned)
     # 30 honest readings of each link later (3 s of reports) the model is honest again.
@@ -272,7 +273,7 @@ def test_a_corrupt_state_is_moved_aside_and_calibrate_starts_fresh(launch, route
     assert aside.read_bytes() == content
     assert f"moved it to {aside.name}" in calibration.output()
     assert Reports(session).until(lambda: models.snapshot(), 30), calibration.output()
-    assert poll(lambda: state.exists(), 5)
+    assert poll(lambda: state.exists(), 30)
     assert load_model(state).kind == "log"
     stop(calibration)
 
@@ -298,7 +299,7 @@ def test_a_kill_mid_save_leaves_a_whole_state_and_no_temporary_file(launch, rout
     stale.write_bytes(model_bytes[: len(model_bytes) // 2])
     again = Collector(session, MODEL_KEY, PathLossModelMsg)
     second = start_calibration(launch, router, state)
-    assert again.wait_for(lambda m: m, 20), second.output()
+    assert again.wait_for(lambda m: m, 60), second.output()
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == [], \
         sorted(os.listdir(tmp_path))
     assert f"removed {stale}" in second.output()
@@ -320,7 +321,7 @@ def test_oversized_payloads_are_dropped_before_decoding(launch, router, session,
                            beacon_seq=1, rn=[], rss_dbm=[], peer=["mn1b"] * readings,
                            peer_rss_dbm=[-40.0] * readings))
     assert len(huge) > 4_000_000
-    publisher = session.declare_publisher(keys.rss(SITE.site, "cart1", "gw0"))
+    publisher = lossless_publisher(session, keys.rss(SITE.site, "cart1", "gw0"))
     peak = rss_before
     for _ in range(20):
         publisher.put(huge)

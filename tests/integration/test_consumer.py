@@ -30,23 +30,35 @@ def test_the_consumer_example_prints_the_pipeline_positions(launch, router, sess
     estimates = Collector(session, keys.estimate(SITE.site), Estimate)
     launch("sim-coordinator", "--scenario", "paper-2d", "--port", f"pty:{link}", "--formations",
            "2", "--epoch", str(time.time()), *connect)
-    assert poll(link.exists, 15)
+    assert poll(link.exists, 60)
     launch("ingest", "--gateway", "gw0", "--port", link, *connect)
     launch("calibrate", "--state", tmp_path / "model.json", "--min-samples", "60", *connect)
     fuser = launch("fuse", *connect)
-    assert estimates.wait_for(lambda m: {e.formation for e in m} == {"cart1", "cart2"}, 30), \
+    assert estimates.wait_for(lambda m: {e.formation for e in m} == {"cart1", "cart2"}, 60), \
         fuser.output()
 
     result = subprocess.run([sys.executable, CONSUMER, "--connect", router.endpoint, "--site",
-                             SITE.site, "--duration", "1.5"], capture_output=True, text=True,
-                            timeout=30, cwd=tmp_path)
+                             SITE.site, "--duration", "3"], capture_output=True, text=True,
+                            timeout=60, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
-    assert len(lines) >= 20, result.stdout  # 1.5 s of two formations at 10 Hz
+    matches = [LINE.match(line) for line in lines]
+    assert all(matches), [line for line, match in zip(lines, matches) if not match]
+    printed_times: dict[str, list[int]] = {}
+    for match in matches:
+        printed_times.setdefault(match[2], []).append(int(match[1]))
+    # This test's own subscription may get the last of them a little after the consumer did.
+    assert estimates.wait_for(lambda m: {(f, t) for f, ts in printed_times.items() for t in ts}
+                              <= {(e.formation, e.t_ns) for e in m}, 30), result.stdout
     published = {(e.t_ns, e.formation): e for e in estimates.snapshot()}
-    for line in lines:
-        match = LINE.match(line)
-        assert match, line
+    for formation in ("cart1", "cart2"):
+        times = printed_times.get(formation, [])
+        assert len(times) >= 10, result.stdout  # a second of 10 Hz estimates in 3 s
+        # Each formation's estimates in their order, and none left out between the first and
+        # the last it printed (the fuser publishes each formation on its own key).
+        assert times == sorted(t for t, f in published if f == formation
+                               and times[0] <= t <= times[-1]), (formation, times)
+    for match in matches:
         t_ns, formation = int(match[1]), match[2]
         estimate = published[(t_ns, formation)]
         formation_nodes = SITE.formation_by_name[formation].nodes

@@ -27,7 +27,15 @@ from cofuse.shared.service import now_ns
 from cofuse.shared.simulate import Simulation, simulate
 from cofuse.shared.site import load_site
 
-from .conftest import SITE_FILE, Collector, poll, wait_alive, wait_health
+from .conftest import (
+    SITE_FILE,
+    Collector,
+    Publisher,
+    poll,
+    stops_cleanly,
+    wait_alive,
+    wait_health,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -49,7 +57,9 @@ def write_model(path: Path, model=PAPER_LOG) -> Path:
 @dataclass
 class SimulatedFeed:
     """cart1 walking paper-2d in the demo site, as the RSS batches and attitude samples that
-    `cofuse ingest` and `cofuse attitude` would publish, stamped from `t0_ns`."""
+    `cofuse ingest` and `cofuse attitude` would publish, stamped from `t0_ns`: the walk's
+    `seconds` up to now, so that a feed faster than real time never gets ahead of the fuser's
+    clock (it drops readings stamped more than 2 s ahead of it)."""
 
     simulation: Simulation
     t0_ns: int
@@ -60,7 +70,7 @@ class SimulatedFeed:
         simulation = simulate(scenario, truth=PAPER_LOG, period=PERIOD_S, runs=1,
                               rng=np.random.default_rng(seed), nodes=len(FORMATION.nodes),
                               duration=seconds)
-        return cls(simulation, now_ns())
+        return cls(simulation, now_ns() - round(seconds * 1e9))
 
     @property
     def rounds(self) -> int:
@@ -96,12 +106,11 @@ class SimulatedFeed:
                          for e in estimates if self.simulation.t[index[e.t_ns]] >= WARM_UP_S])
 
 
-class Publisher:
-    """Puts payloads on any key; blocking congestion control so that a burst loses nothing."""
+class PacedPublisher(Publisher):
+    """A `Publisher` that can keep a feed at a steady rate."""
 
     def __init__(self, session: zenoh.Session) -> None:
-        self.session = session
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        super().__init__(session)
         self._next = time.monotonic()
 
     def pace(self, seconds: float) -> None:
@@ -109,12 +118,6 @@ class Publisher:
         self._next = max(self._next + seconds, time.monotonic())
         while time.monotonic() < self._next:
             time.sleep(max(0.0, self._next - time.monotonic()))
-
-    def put(self, key: str, payload: bytes) -> None:
-        if key not in self._publishers:
-            self._publishers[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK)
-        self._publishers[key].put(payload)
 
 
 def start_fuser(launch, router, model_file: Path, *extra: str):
@@ -130,10 +133,10 @@ def test_fuser_tracks_a_simulated_formation_and_shrugs_off_malformed_payloads(
     estimates = Collector(session, keys.estimate(SITE.site, FORMATION.name), Estimate)
     assert wait_alive(session, keys.alive(SITE.site, "fuse", "main")), fuser.output()
     # Its subscriptions follow its token within milliseconds; the filter modules take longer.
-    assert wait_health(session, SITE.site, "fuse", "main", lambda c: True, timeout=15)
+    assert wait_health(session, SITE.site, "fuse", "main", lambda c: True, timeout=60)
 
     feed = SimulatedFeed.walk(seconds=12.0)
-    publisher = Publisher(session)
+    publisher = PacedPublisher(session)
     rss_key = keys.rss(SITE.site, FORMATION.name, "gw0")
     good = msgspec.msgpack.decode(feed.messages(0)[-1][1])
     malformed = [b"\xc1 not msgpack", b"",
@@ -151,10 +154,10 @@ def test_fuser_tracks_a_simulated_formation_and_shrugs_off_malformed_payloads(
         publisher.pace(PERIOD_S / 10)
     sent_malformed = sum(1 for k in range(feed.rounds) if k % 20 == 10)
 
-    got = estimates.wait_for(lambda m: len(m) == feed.rounds, timeout=20)
+    got = estimates.wait_for(lambda m: len(m) == feed.rounds, timeout=60)
     assert got, f"{len(estimates.snapshot())} of {feed.rounds} estimates\n{fuser.output()}"
     health = wait_health(session, SITE.site, "fuse", "main",
-                         lambda c: c.get("malformed") == sent_malformed, timeout=5)
+                         lambda c: c.get("malformed") == sent_malformed, timeout=30)
     assert health is not None, fuser.output()
     counters = health.counters
     errors = feed.errors(estimates.snapshot())
@@ -165,8 +168,7 @@ def test_fuser_tracks_a_simulated_formation_and_shrugs_off_malformed_payloads(
     assert not any(e.attitude_stale for e in estimates.snapshot())
     assert counters["dropped_late"] == 0 and counters["no_model_yet"] == 0
 
-    code, seconds = fuser.stop()
-    assert code == 0 and seconds < 2.0, (code, seconds, fuser.output())
+    stops_cleanly(fuser)
 
 
 def test_fuser_without_a_model_keeps_the_batches_for_it_and_stops_on_sigterm(launch, router,
@@ -175,7 +177,7 @@ def test_fuser_without_a_model_keeps_the_batches_for_it_and_stops_on_sigterm(lau
                    "--health-period", "0.2")
     assert wait_alive(session, keys.alive(SITE.site, "fuse", "main")), fuser.output()
     feed = SimulatedFeed.walk(seconds=1.0)
-    publisher = Publisher(session)
+    publisher = PacedPublisher(session)
 
     def fed_and_counted() -> bool:
         for key, payload in feed.messages(0):
@@ -184,6 +186,5 @@ def test_fuser_without_a_model_keeps_the_batches_for_it_and_stops_on_sigterm(lau
                            lambda c: c.get("waiting_for_model", 0) >= 2,
                            timeout=0.5) is not None
 
-    assert poll(fed_and_counted, timeout=10), fuser.output()
-    code, seconds = fuser.stop()
-    assert code == 0 and seconds < 2.0, (code, seconds, fuser.output())
+    assert poll(fed_and_counted, timeout=30), fuser.output()
+    stops_cleanly(fuser)

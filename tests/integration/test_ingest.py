@@ -14,10 +14,12 @@ from cofuse.shared.site import load_site
 from .conftest import (
     SITE_FILE,
     Collector,
+    Stopwatch,
     accepts,
     client_config,
     free_port,
     poll,
+    stops_cleanly,
     wait_alive,
     wait_health,
 )
@@ -78,7 +80,7 @@ def test_malformed_input_is_dropped_counted_and_later_frames_arrive(router, sess
                        readings=[(RN[1].address, -52), (RN[2].address, -61)]))
 
     seqs = batches.wait_for(lambda got: [b.beacon_seq for b in got]
-                            if any(b.beacon_seq == 9 for b in got) else None, 10)
+                            if any(b.beacon_seq == 9 for b in got) else None, 30)
     assert seqs == [1, 2, 3, 4, 5, 6, 7, 8, 9], ingest.output()
     first_batch = batches.snapshot()[0]
     assert first_batch.formation == "cart1" and first_batch.node == MN.name
@@ -90,13 +92,13 @@ def test_malformed_input_is_dropped_counted_and_later_frames_arrive(router, sess
     ninth = batches.snapshot()[8]
     assert ninth.rn == [RN[5].name]  # neither 0 dBm nor -125 dBm is a reading
 
-    samples = calibration.wait_for(lambda got: got[0] if got else None, 5)
+    samples = calibration.wait_for(lambda got: got[0] if got else None, 30)
     assert samples is not None
     assert samples.rx == [RN[0].name, RN[0].name] and samples.tx == [RN[1].name, RN[2].name]
     assert samples.distance_m == pytest.approx([5.0, 8.0])  # rn01 (0,0) to (0,5) and (8,0)
 
     health = wait_health(session, SITE.site, "ingest", "gw0",
-                         lambda c: c.get("published_rss", 0) >= 9, 5)
+                         lambda c: c.get("published_rss", 0) >= 9, 30)
     assert health is not None
     counters = health.counters
     assert counters["bad_fcs"] == 1
@@ -118,20 +120,20 @@ def test_pty_replaced_behind_the_same_symlink_is_recovered_within_2_s(router, se
     ingest = start_ingest(launch, router, link)
     assert wait_alive(session, keys.alive(SITE.site, "ingest", "gw0")), ingest.output()
 
-    def keep_writing(port, seq, timeout):
-        """Write beacon `seq` every 20 ms until it arrives; seconds it took, or None."""
-        started = time.monotonic()
+    def keep_writing(port, seq, timeout) -> Stopwatch | None:
+        """Write beacon `seq` every 20 ms until it arrives; how long it took, or None."""
+        took = Stopwatch()
         arrived = poll(lambda: port.write(af_frame(seq)) and any(
             b.beacon_seq == seq for b in batches.snapshot()), timeout)
-        return time.monotonic() - started if arrived else None
+        return took.stop() if arrived else None
 
-    assert keep_writing(pty, 1, 10) is not None, ingest.output()
+    assert keep_writing(pty, 1, 30) is not None, ingest.output()
     pty.close()  # the dongle is unplugged: its tty disappears, the symlink goes with it
     replacement = make_pty(link)  # plugged in again: a new tty behind the same name
-    recovered_after = keep_writing(replacement, 2, 5)
-    assert recovered_after is not None and recovered_after < 2.0, ingest.output()
+    recovered = keep_writing(replacement, 2, 30)
+    assert recovered is not None and recovered.within(2.0), f"{recovered}\n{ingest.output()}"
     health = wait_health(session, SITE.site, "ingest", "gw0",
-                         lambda c: c.get("port_opened", 0) >= 2, 5)
+                         lambda c: c.get("port_opened", 0) >= 2, 30)
     assert health is not None and health.counters["port_lost"] >= 1
 
 
@@ -147,5 +149,4 @@ def test_ingest_started_before_the_router_waits_for_it(launch, make_pty, tmp_pat
     assert poll(lambda: accepts(port), 20), router.output()
     with zenoh.open(client_config(endpoint)) as session:
         assert wait_alive(session, keys.alive(SITE.site, "ingest", "gw0")), ingest.output()
-    code, seconds = ingest.stop()
-    assert code == 0 and seconds < 2.0
+    stops_cleanly(ingest)

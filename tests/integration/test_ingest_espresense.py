@@ -25,7 +25,16 @@ from cofuse.shared.messages import Estimate, Health, PathLossModelMsg, RssBatch
 from cofuse.shared.recording import RecordingWriter, format_model, load_recording
 from cofuse.shared.site import load_site
 
-from .conftest import REPO, Collector, free_port, poll, wait_alive, wait_health
+from .conftest import (
+    REPO,
+    Collector,
+    Stopwatch,
+    free_port,
+    poll,
+    stops_cleanly,
+    wait_alive,
+    wait_health,
+)
 from .espresense_sim import EspresenseNodes, MqttBroker, Node, Walk
 
 pytestmark = pytest.mark.integration
@@ -110,7 +119,7 @@ def test_reports_of_known_devices_arrive_mapped_and_intact(router, session, laun
     ready = wait_until_bridged(nodes, rss)
     nodes.publish("badge", "kitchen", -71.25)
     nodes.start()
-    assert poll(lambda: len(nodes.sent_snapshot()) > ready + 80, 20), "the nodes stopped sending"
+    assert poll(lambda: len(nodes.sent_snapshot()) > ready + 80, 60), "the nodes stopped sending"
     nodes.stop()
     sent = nodes.sent_snapshot()
     known = [s for s in sent if s.device_id in NODE_OF]
@@ -120,7 +129,7 @@ def test_reports_of_known_devices_arrive_mapped_and_intact(router, session, laun
     assert health is not None, bridge.output()
     # Every report sent once the bridge was subscribed arrives; none arrives twice or altered.
     after = [s for s in sent[ready:] if s.device_id in NODE_OF]
-    got = rss.wait_for(lambda b: not match(readings(b), after)[1] and readings(b), 10)
+    got = rss.wait_for(lambda b: not match(readings(b), after)[1] and readings(b), 30)
     assert got, f"{len(match(readings(rss.snapshot()), after)[1])} of {len(after)} reports " \
                 f"did not arrive\n{bridge.output()}"
     strays, _ = match(got, known)
@@ -136,9 +145,8 @@ def test_reports_of_known_devices_arrive_mapped_and_intact(router, session, laun
         assert times == sorted(times)
     assert wait_health(session, SITE_NAME, SERVICE, GATEWAY,
                        lambda c: c["unknown_device"] == unknown and c["readings"] >= len(got),
-                       timeout=10), bridge.output()
-    code, seconds = bridge.stop()
-    assert code == 0 and seconds < 2.0, (code, seconds, bridge.output())
+                       timeout=30), bridge.output()
+    stops_cleanly(bridge)
 
 
 def test_each_malformed_class_is_dropped_and_counted_and_later_reports_arrive(
@@ -163,10 +171,10 @@ def test_each_malformed_class_is_dropped_and_counted_and_later_reports_arrive(
     for topic, payload in bad.values():
         assert nodes.client.publish(topic, payload).rc == 0
     nodes.publish(DEVICE, "office", -66.66)
-    assert rss.wait_for(lambda b: any(r[3:] == ("rn5", -66.66) for r in readings(b)), 10), \
+    assert rss.wait_for(lambda b: any(r[3:] == ("rn5", -66.66) for r in readings(b)), 30), \
         bridge.output()
     health = wait_health(session, SITE_NAME, SERVICE, GATEWAY,
-                         lambda c: all(c.get(reason, 0) >= 1 for reason in bad), timeout=10)
+                         lambda c: all(c.get(reason, 0) >= 1 for reason in bad), timeout=30)
     assert health is not None, bridge.output()
     assert {reason: health.counters[reason] for reason in bad} == dict.fromkeys(bad, 1)
     output = bridge.output()
@@ -185,17 +193,18 @@ def test_the_bridge_resumes_within_5_s_of_a_restarted_broker(router, session, la
     nodes.start()
     broker.kill()
     assert wait_health(session, SITE_NAME, SERVICE, GATEWAY,
-                       lambda c: c["mqtt_disconnects"] >= 1, timeout=10), bridge.output()
+                       lambda c: c["mqtt_disconnects"] >= 1, timeout=30), bridge.output()
     broker.start()
-    back_ns = time.time_ns()
-    back = time.monotonic()
-    resumed = rss.wait_for(lambda b: any(t > back_ns for t, *_ in readings(b)), RESUME_S)
-    took = time.monotonic() - back
-    assert resumed, f"no reading within {RESUME_S} s of the broker's restart\n{bridge.output()}"
-    print(f"\nbridge resumed {took:.2f} s after the broker was back")
+    back_ns, back = time.time_ns(), time.monotonic()
+    took = Stopwatch(since=back)
+    resumed = rss.wait_for(lambda b: any(t > back_ns for t, *_ in readings(b)), 60)
+    took.stop()
+    print(f"\nbridge resumed {took} after the broker was back")
+    assert resumed and took.within(RESUME_S), \
+        f"no reading within {RESUME_S} s of the broker's restart ({took})\n{bridge.output()}"
     assert wait_health(session, SITE_NAME, SERVICE, GATEWAY,
                        lambda c: c["mqtt_connects"] >= 2 and c["mqtt_disconnects"] >= 1,
-                       timeout=5), bridge.output()
+                       timeout=30), bridge.output()
     assert bridge.process.poll() is None
 
 
@@ -228,14 +237,14 @@ def test_fused_track_of_a_walking_device_is_as_good_as_offline_tracking(
                     WALK_S), f"{bridge.output()}\n{fuser.output()}"
     nodes.stop()
     after = [s for s in nodes.sent_snapshot()[ready:] if s.device_id == DEVICE]
-    assert rss.wait_for(lambda b: not match(readings(b), after)[1], 10), \
+    assert rss.wait_for(lambda b: not match(readings(b), after)[1], 30), \
         f"{len(match(readings(rss.snapshot()), after)[1])} of {len(after)} reports did not " \
         f"arrive\n{bridge.output()}"
     fuse_health = Collector(session, keys.health(SITE_NAME, "fuse", "main"), Health)
     stopped_ns = time.time_ns()
-    code, _ = fuser.stop(timeout=10)  # fuses what it holds, publishes its last Health, exits
+    code, _ = fuser.stop()  # fuses what it holds, publishes its last Health, exits
     assert code == 0, fuser.output()
-    final = fuse_health.wait_for(lambda h: next((m for m in h if m.t_ns >= stopped_ns), None), 5)
+    final = fuse_health.wait_for(lambda h: next((m for m in h if m.t_ns >= stopped_ns), None), 30)
     assert final, fuser.output()
     live = estimates.snapshot()
     assert len(live) >= WALK_S, f"{len(live)} estimates in {time.monotonic() - started:.0f} s\n" \

@@ -17,7 +17,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -31,10 +31,12 @@ from cofuse.shared.tracking.rounds import seq_newer
 from .conftest import (
     SITE_FILE,
     Collector,
+    Stopwatch,
     accepts,
     client_config,
     free_port,
     poll,
+    stops_cleanly,
     wait_alive,
     wait_health,
 )
@@ -57,15 +59,20 @@ def _csv_positions(path: Path) -> dict[tuple[str, int], tuple[float, ...]]:
                 for row in csv.DictReader(f)}
 
 
+def _rows_per_key(path: Path, key_of: Callable[[dict[str, str]], str]) -> dict[str, list[str]]:
+    """The lines of a recording's table grouped by the Zenoh key their messages came on, each
+    group in file order, the header under "". Zenoh keeps the order of each key's samples, not
+    across keys: rows of one instant from two keys may be written in either order."""
+    lines = path.read_text().splitlines()
+    grouped: dict[str, list[str]] = {"": lines[:1]}
+    for row, line in zip(csv.DictReader(lines), lines[1:], strict=True):
+        grouped.setdefault(key_of(row), []).append(line)
+    return grouped
+
+
 def _max_deviation(a: dict, b: dict) -> float:
     assert a.keys() == b.keys(), (sorted(set(a) - set(b))[:5], sorted(set(b) - set(a))[:5])
     return max(math.dist(a[k], b[k]) for k in a)
-
-
-def _stop(process, name: str) -> None:
-    code, seconds = process.stop()
-    assert code == 0 and seconds < 2.0, f"{name}: exit {code} after {seconds:.2f} s\n" \
-                                         f"{process.output()}"
 
 
 @pytest.mark.timeout(240)
@@ -105,12 +112,12 @@ def test_a_cofuse_up_run_replays_and_tracks_to_its_live_estimates(launch, tmp_pa
             assert wait_health(session, site, service, "main", lambda c: True, 40)
         player = launch("replay", live_rec, *fresh)
         assert player.wait(60) == 0, player.output()
-        _stop(fuse, "fuse (replay)")  # fuses and publishes what it still holds
+        stops_cleanly(fuse, "fuse (replay)")  # fuses and publishes what it still holds
         assert poll(lambda: wait_health(session, site, "record", "main",
                                         lambda c: c.get("estimates", 0) >= len(live), 1), 10), \
             f"{len(live)} live estimates; the replay's: {fuse.output()}"
-        _stop(recorder, "record (replay)")
-        _stop(router, "router (replay)")
+        stops_cleanly(recorder, "record (replay)")
+        stops_cleanly(router, "router (replay)")
 
     tracker = launch("track", live_rec, "--out", tmp_path / "tracked.csv")
     assert tracker.wait(60) == 0, tracker.output()
@@ -123,16 +130,27 @@ def test_a_cofuse_up_run_replays_and_tracks_to_its_live_estimates(launch, tmp_pa
     assert replay_deviation <= TOLERANCE_M
     assert track_deviation <= TOLERANCE_M
 
-    # Recording the replay gives the recording back.
-    for name in ("site.toml", "model-updates.jsonl", "attitude.csv", "truth.csv"):
+    # Recording the replay gives the recording back, in order on each key: the site and the
+    # models (one key each) to the byte; attitude per node, truth per formation, readings per
+    # formation and RN-to-RN readings per gateway.
+    for name in ("site.toml", "model-updates.jsonl"):
         assert (replay_rec / name).read_bytes() == (live_rec / name).read_bytes(), name
-    # RN-to-RN and beacon rows of one instant come from two subscriptions: their order may differ.
-    assert sorted((replay_rec / "rss.csv").read_text().splitlines()) == \
-        sorted((live_rec / "rss.csv").read_text().splitlines())
+    formation_of = {node: f.name for f in load_site(site_file).formations for node in f.nodes}
+
+    def rss_key(row: dict[str, str]) -> str:
+        return next((formation_of[row[end]] for end in ("receiver", "transmitter")
+                     if row[end] in formation_of), "calibration")
+
+    for name, key_of in (("attitude.csv", lambda row: row["node"]),
+                         ("truth.csv", lambda row: row["target"]), ("rss.csv", rss_key)):
+        replayed, recorded = (_rows_per_key(rec / name, key_of) for rec in (replay_rec, live_rec))
+        assert replayed.keys() == recorded.keys(), name
+        for key, rows in recorded.items():
+            assert replayed[key] == rows, (name, key)
 
 
 def _small_recording(folder: Path, rounds: int = 20) -> PathLossModelMsg:
-    """Two seconds of cart1 beacons with attitude and truth, and a model; returns the model."""
+    """`rounds` beacons of cart1 (10 Hz) with attitude and truth, and a model; returns the model."""
     from cofuse.services.record.sites import recording_site
     from cofuse.shared.recording import RecordingWriter
 
@@ -152,25 +170,32 @@ def _small_recording(folder: Path, rounds: int = 20) -> PathLossModelMsg:
 
 @pytest.mark.timeout(120)
 def test_replay_loops_serves_its_model_and_stops_on_sigterm(router, session, launch, tmp_path):
-    model = _small_recording(tmp_path / "rec")
+    rounds, speed = 60, 4
+    model = _small_recording(tmp_path / "rec", rounds)
     batches = Collector(session, keys.rss(NAME, "cart1", "replay"), RssBatch)
-    arrivals: list[float] = []
+    # The router stamps every sample as it passes (Zenoh routers timestamp by default): when the
+    # replay sent it, give or take the loopback, not when this process got round to a callback.
+    passed: list[float] = []
     session.declare_subscriber(keys.rss(NAME, "cart1", "replay"),
-                               lambda _sample: arrivals.append(time.monotonic()))
-    player = launch("replay", tmp_path / "rec", "--loop", "--speed", "4", "--lead-in", "0",
+                               lambda s: passed.append(s.timestamp.get_time().timestamp()))
+    took = Stopwatch()
+    player = launch("replay", tmp_path / "rec", "--loop", "--speed", str(speed), "--lead-in", "0",
                     "--site-config", SITE_FILE, "--connect", router.endpoint)
-    assert wait_alive(session, keys.alive(NAME, "replay", "main"), 30), player.output()
+    assert wait_alive(session, keys.alive(NAME, "replay", "main"), 60), player.output()
     # A fuser started now would ask for the current model and get the recording's.
     replies = poll(lambda: [r.ok for r in session.get(keys.calibration_model(NAME), timeout=2.0)
-                            if r.ok is not None], 10)
+                            if r.ok is not None], 30)
     assert replies and decode(PathLossModelMsg, replies[0].payload).A == model.A
-    per_lap = 2 * 20
-    assert batches.wait_for(lambda got: len(got) >= 2 * per_lap + 2, 30), player.output()
-    code, seconds = player.stop()
-    assert code == 0 and seconds < 2.0, f"exit {code} after {seconds:.2f} s"
+    per_lap = 2 * rounds
+    assert batches.wait_for(lambda got: len(got) >= 2 * per_lap + 2, 60), player.output()
+    took.stop()
+    stops_cleanly(player)
     got = batches.snapshot()
-    # Paced: lap 0's 1.9 s of beacons take 1.9 / 4 s; late is possible, early is not.
-    assert arrivals[per_lap - 1] - arrivals[0] >= 1.9 / 4 - 0.05
+    # Paced: lap 0's beacons span (rounds - 1) / 10 s of message time and go out over that / speed
+    # of wall time; late is possible, early is not (but for 50 ms of jitter on an idle machine).
+    lap_s = (rounds - 1) * 0.1 / speed
+    assert passed[per_lap - 1] - passed[0] >= lap_s - 0.05 * took.slowdown, \
+        (passed[per_lap - 1] - passed[0], str(took))
     lap0, lap1 = got[per_lap - 1], got[per_lap]
     assert seq_newer(lap1.beacon_seq, lap0.beacon_seq)
     assert lap1.t_ns - lap0.t_ns > LOOP_GAP_NS

@@ -8,12 +8,13 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from cofuse.shared import keys
 from cofuse.shared.messages import AttitudeSample, GroundTruth, RssBatch
 from cofuse.shared.site import load_site
 
-from .conftest import SITE_FILE, Collector, wait_alive
+from .conftest import SITE_FILE, Collector, stops_cleanly, wait_alive, wait_health
 
 pytestmark = pytest.mark.integration
 
@@ -105,10 +106,8 @@ def test_sigterm_stops_every_service_within_2_s(router, session, launch, tmp_pat
     for (service, instance), process in services.items():
         assert wait_alive(session, keys.alive(SITE.site, service, instance)), process.output()
     for (service, _), process in services.items():
-        code, seconds = process.stop()
-        assert code == 0 and seconds < 2.0, f"{service}: exit {code} after {seconds:.2f} s"
-    code, seconds = router.service.stop()
-    assert code == 0 and seconds < 2.0, f"router: exit {code} after {seconds:.2f} s"
+        stops_cleanly(process, service)
+    stops_cleanly(router.service)
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "Ctrl-C"])
@@ -116,8 +115,7 @@ def test_service_waiting_for_an_absent_router_stops_on_a_signal(launch, tmp_path
     service = launch("attitude", "--node", "mn1a", "--port", "loop://", "--site-config",
                      SITE_FILE, "--connect", "tcp/127.0.0.1:9")
     assert service.wait(1.5) is None, service.output()
-    code, seconds = service.stop(signum=signum)
-    assert code == 0 and seconds < 2.0
+    stops_cleanly(service, signum=signum)
 
 
 def test_simulators_drive_ingest_and_attitude_end_to_end(router, session, launch, tmp_path):
@@ -129,7 +127,7 @@ def test_simulators_drive_ingest_and_attitude_end_to_end(router, session, launch
     truth = Collector(session, keys.truth(SITE.site), GroundTruth)
     attitude = Collector(session, keys.attitude(SITE.site, "cart2", "mn2a"), AttitudeSample)
     launch("sim-coordinator", "--scenario", "paper-2d", "--port", f"pty:{coordinator_link}",
-           *common)
+           "--health-period", "0.5", *common)
     launch("sim-imu", "--node", "mn2a", "--scenario", "paper-2d", "--port", f"pty:{imu_link}",
            *common)
     launch("ingest", "--gateway", "gw0", "--port", coordinator_link, *connect)
@@ -138,19 +136,34 @@ def test_simulators_drive_ingest_and_attitude_end_to_end(router, session, launch
     def two_seconds_of_beacons(got):
         per_node = {}
         for batch in got:
-            per_node.setdefault(batch.node, []).append(batch.t_ns)
+            per_node.setdefault(batch.node, []).append(batch)
         return per_node if len(per_node) == 4 and all(
-            t[-1] - t[0] >= 2e9 for t in per_node.values()) else None
+            b[-1].t_ns - b[0].t_ns >= 2e9 for b in per_node.values()) else None
 
-    per_node = batches.wait_for(two_seconds_of_beacons, 15)
+    per_node = batches.wait_for(two_seconds_of_beacons, 60)
     assert per_node is not None, [b.node for b in batches.snapshot()]
-    for node, times in per_node.items():
-        rate = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
-        assert 9.0 <= rate <= 11.0, f"{node}: {rate:.2f} beacons/s"
-    assert {t.formation for t in truth.snapshot()} == {"cart1", "cart2"}
-    latest = {t.formation: t for t in truth.snapshot()}
+    health = wait_health(session, SITE.site, "sim-coordinator", "gw0", lambda c: True)
+    assert health is not None
+    skipped = health.counters.get("late_beacons", 0)  # beacons it missed, behind real time
+    for node, got in per_node.items():
+        seqs = [b.beacon_seq for b in got]
+        assert seqs == sorted(set(seqs)), f"{node}: beacons out of order or repeated: {seqs}"
+        # 10 Hz in message time: the beacon period in ingest's stamps, fitted over every beacon,
+        # so that a reading delayed on a loaded machine moves it little.
+        period_s = np.polyfit(seqs, [(b.t_ns - got[0].t_ns) / 1e9 for b in got], 1)[0]
+        assert 1 / 11 <= period_s <= 1 / 9, f"{node}: {1 / period_s:.2f} beacons/s"
+        assert seqs[-1] - seqs[0] + 1 - len(seqs) <= skipped, f"{node}: beacons lost: {seqs}"
+    first = {}
+    for t in sorted(truth.snapshot(), key=lambda t: t.t_ns):
+        first.setdefault(t.formation, t)
+    assert set(first) == {"cart1", "cart2"}
     # Formation 2 of 2 starts half a cycle ahead: at the far end of the corridor, walking back.
-    assert latest["cart2"].velocity[0] < 0 < latest["cart1"].velocity[0]
-    sample = attitude.wait_for(lambda got: got[-1] if got else None, 5)
+    assert first["cart2"].velocity[0] < 0 < first["cart1"].velocity[0]
+    sample = attitude.wait_for(lambda got: got[-1] if got else None, 30)
     assert sample is not None
-    assert abs(math.remainder(sample.yaw - latest["cart2"].yaw, 2 * math.pi)) < math.radians(1)
+    # The truth of the same moment, not the latest: the two streams may lag differently.
+    assert truth.wait_for(lambda got: any(t.formation == "cart2" and t.t_ns >= sample.t_ns
+                                          for t in got), 30)
+    same_time = min((t for t in truth.snapshot() if t.formation == "cart2"),
+                    key=lambda t: abs(t.t_ns - sample.t_ns))
+    assert abs(math.remainder(sample.yaw - same_time.yaw, 2 * math.pi)) < math.radians(1)

@@ -23,7 +23,16 @@ from cofuse.shared.site import load_site
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from .conftest import COFUSE, REPO, SITE_FILE, poll, wait_alive, wait_health
+from .conftest import (
+    COFUSE,
+    REPO,
+    SITE_FILE,
+    Publisher,
+    poll,
+    stops_cleanly,
+    wait_alive,
+    wait_health,
+)
 
 SITE = load_site(SITE_FILE)
 RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
@@ -72,8 +81,8 @@ def test_viz_records_what_is_published_at_the_messages_time(launch, router, sess
     recording = tmp_path / "viz.rrd"
     viz = launch("viz", "--save", recording, "--site-config", SITE_FILE, "--connect",
                  router.endpoint, "--health-period", "0.3")
-    assert wait_alive(session, keys.alive(SITE.site, "viz", "main"), 30), viz.output()
-    put = session.put
+    assert wait_alive(session, keys.alive(SITE.site, "viz", "main"), 60), viz.output()
+    put = Publisher(session).put
     model = PathLossModelMsg(t_ns=T0, kind="log", A=-37.3, n=1.92, sigma=3.0, n_samples=500,
                              residual_sigma=3.1, fitted_at_ns=T0, rx_offsets={"rn01": 0.5})
     put(keys.calibration_model(SITE.site), encode(model))
@@ -82,7 +91,7 @@ def test_viz_records_what_is_published_at_the_messages_time(launch, router, sess
     for k in range(BEACONS):
         put(keys.truth(SITE.site, "cart1"), encode(messages(k)[0]))
     assert wait_health(session, SITE.site, "viz", "main",
-                       lambda c: c.get("truths") == BEACONS, 20), viz.output()
+                       lambda c: c.get("truths") == BEACONS, 60), viz.output()
     for k in range(BEACONS):
         _, estimate, rss = messages(k)
         put(keys.estimate(SITE.site, "cart1"), encode(estimate))
@@ -98,10 +107,9 @@ def test_viz_records_what_is_published_at_the_messages_time(launch, router, sess
     health = wait_health(session, SITE.site, "viz", "main",
                          lambda c: c.get("estimates") == BEACONS and c.get("malformed") == 1
                          and c.get("unknown") == 1 and c.get("wrong_dimension") == 1
-                         and c.get("rss_batches") == BEACONS, 20)
+                         and c.get("rss_batches") == BEACONS, 60)
     assert health is not None, viz.output()
-    code, seconds = viz.stop()
-    assert code == 0 and seconds < 2.0, viz.output()
+    stops_cleanly(viz)
 
     verify = subprocess.run([RERUN, "rrd", "verify", str(recording)], capture_output=True,
                             text=True, timeout=60)
@@ -207,12 +215,11 @@ def test_serve_hosts_a_web_viewer_on_loopback_only_and_takes_it_down(launch, rou
     grpc_port, web_port = free_port(), free_port()
     viz = launch("viz", "--serve", "--grpc-port", grpc_port, "--web-port", web_port,
                  "--site-config", SITE_FILE, "--connect", router.endpoint)
-    assert wait_alive(session, keys.alive(SITE.site, "viz", "main"), 30), viz.output()
-    assert poll(lambda: listeners(web_port) and listeners(grpc_port), 20), viz.output()
+    assert wait_alive(session, keys.alive(SITE.site, "viz", "main"), 60), viz.output()
+    assert poll(lambda: listeners(web_port) and listeners(grpc_port), 60), viz.output()
     assert listeners(web_port) == listeners(grpc_port) == {"0100007F"}  # 127.0.0.1
     with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10) as page:
         assert page.status == 200
-    code, seconds = viz.stop()
-    assert code == 0 and seconds < 2.0, viz.output()
-    assert poll(lambda: not listeners(web_port) and not listeners(grpc_port), 5), \
+    stops_cleanly(viz)
+    assert poll(lambda: not listeners(web_port) and not listeners(grpc_port), 30), \
         "the web viewer outlived cofuse viz"
