@@ -9,7 +9,7 @@ the golden ratio's fraction g: the IMUs run independently of the radios and of e
 their phases fill the period without clusters.
 
 A round of formation k at time t waits, by the fuser's deterministic design, for every node's
-first attitude sample at or after t (shared/tracker.py, EpochAssembler): `attitude_wait_ns`.
+first attitude sample at or after t (shared/tracking/assembler.py, EpochAssembler): `attitude_wait_ns`.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ An estimate's latency is its arrival at the consumer minus its `t_ns`, the readi
 beacon round on the load generator's wall clock (same machine). It has two parts:
 
 - the **attitude wait**: the fuser holds a round until every node of the formation has reported
-  an attitude sample at or after the round's time (shared/tracker.py), so however fast the
+  an attitude sample at or after the round's time (shared/tracking/assembler.py), so however fast the
   pipeline, the estimate cannot leave before the last of those samples is read. The load
   generator's schedule says when that is (services/bench/schedule.py);
 - the **processing**: the rest — the last attitude sample's and the batches' way to the fuser,

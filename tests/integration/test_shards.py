@@ -18,7 +18,7 @@ from cofuse.services.fuse.shards import owner
 from cofuse.shared import keys
 from cofuse.shared.messages import Estimate, PathLossModelMsg, RssBatch, encode
 from cofuse.shared.pathloss import LogDistance
-from cofuse.shared.tracker import DEFAULT_RESTART_AFTER_NS
+from cofuse.shared.tracking.formation import DEFAULT_RESTART_AFTER_NS
 
 from .conftest import (
     Collector,

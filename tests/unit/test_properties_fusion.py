@@ -1,5 +1,5 @@
 """Property tests of the fuser's logic (issue 9): services/fuse/fusion.Fuser, and through it
-shared/tracker.EpochAssembler and FormationTracker, fed genuine traffic of one formation with
+shared/tracking/ (EpochAssembler, FormationTracker), fed genuine traffic of one formation with
 hostile messages interleaved, as `cofuse fuse` feeds it (one `take` per inbox item, `release_due`
 on every pass of its loop), with the receiver's clock a deterministic function of the simulated
 wall time.
@@ -18,9 +18,8 @@ beacon_seq (scanners), which the fuser groups into windows. What is claimed:
   time within the tolerance, or a genuine message delivered twice; or an attitude sample of any
   angles and plausible time. Every genuine round except those between shortly before its arrival
   and shortly after the later of its arrival and its own time is fused, at the round's time,
-  within the latency bound. One exception, by design (shared/tracker.EpochAssembler, grouping
-  "auto"): a batch without a beacon_seq moves a formation fed rounds to windows for good; its
-  rounds are then fused a window at a time (an estimate per window and lateness, not per round).
+  within the latency bound (a batch without a beacon_seq is grouped in a window of its own
+  policy, shared/tracking/assembler.py: it does not change how the rounds are grouped).
 
   The issue's bound, "no single message can stop estimates for longer than one round timeout",
   holds for such a message stamped at most about a round timeout ahead of the genuine traffic;
