@@ -291,7 +291,9 @@ def _memory(processes: dict[str, psutil.Process]) -> dict[str, float]:
 
 
 def _check_alive(supervisor: Supervisor, exempt: Child | None = None) -> None:
-    dead = [child for child in supervisor.dead() if child is not exempt]
+    # The benchmark never restarts a process (it never calls `tend`): one that died ends it.
+    dead = [child for child in supervisor.children
+            if child is not exempt and child.poll() is not None]
     if dead:
         child = dead[0]
         raise BenchError(f"{child.name} (pid {child.process.pid}) exited with code "

@@ -212,7 +212,7 @@ def test_a_fuser_killed_and_started_again_continues_its_track_from_the_routers_l
     model = write_model(tmp_path / "model.json")
     estimates = Collector(session, keys.estimate(SITE.site, FORMATION.name), Estimate)
     feed = SimulatedFeed.walk(seconds=12.0)
-    publisher = Publisher(session)
+    publisher = PacedPublisher(session)
 
     def ready_fuser():
         fuser = start_fuser(launch, router, model)
