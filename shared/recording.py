@@ -42,6 +42,9 @@ ATTITUDE_FILE = "attitude.csv"
 TRUTH_FILE = "truth.csv"
 MODEL_FILE = "model.json"
 MODEL_UPDATES_FILE = "model-updates.jsonl"
+SETTINGS_FILE = "settings.toml"
+"""Optional: the tracking settings the recorded run was fused with (shared/tracking/settings.py);
+`cofuse track` uses them when it is given none."""
 
 INT64_MAX = (1 << 63) - 1
 """The largest time or beacon_seq a recording holds (its tables are int64 columns): 2262 AD in

@@ -50,7 +50,7 @@ from cofuse.services.track.report import (
     write_rerun,
 )
 from cofuse.shared.config import ConfigError
-from cofuse.shared.recording import RecordingError, load_recording
+from cofuse.shared.recording import SETTINGS_FILE, RecordingError, load_recording
 from cofuse.shared.tracking.settings import (
     TrackingSettings,
     add_tracking_arguments,
@@ -124,6 +124,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.settings is None and (args.recording / SETTINGS_FILE).is_file():
+        # A recording may carry the settings it was fused with live (`cofuse up --record`).
+        args.settings = args.recording / SETTINGS_FILE
     try:
         settings = tracking_settings(args)
     except ConfigError as exc:

@@ -69,7 +69,6 @@ from pathlib import Path
 
 import msgspec
 import zenoh
-
 from cofuse.services.certs.generate import CertsConfig, SecureFiles, generate
 from cofuse.services.up.monitor import Monitor, status_line, status_lines
 from cofuse.services.up.plan import (
@@ -77,15 +76,23 @@ from cofuse.services.up.plan import (
     RunOptions,
     generated_site,
     plan_processes,
+    write_settings_file,
 )
-from cofuse.services.up.supervisor import LOCALHOST, Child, RestartPolicy, Supervisor, accepts, free_port
+from cofuse.services.up.supervisor import (
+    LOCALHOST,
+    Child,
+    RestartPolicy,
+    Supervisor,
+    accepts,
+    free_port,
+)
 from cofuse.services.viz.sinks import RERUN_SCHEMES
 from cofuse.shared import keys
 from cofuse.shared.config import EXIT_CONFIG, ConfigError, report_config_error
 from cofuse.shared.inbox import Inbox
 from cofuse.shared.live_sim import site_scenario
 from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
-from cofuse.shared.recording import RSS_FILE, SITE_FILE
+from cofuse.shared.recording import RSS_FILE, SETTINGS_FILE, SITE_FILE
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
 from cofuse.shared.service import (
     Counters,
@@ -327,6 +334,7 @@ def main(config: UpConfig) -> int:
                          site_file=site_file, router_port=port, epoch_s=time.time(),
                          seed=config.seed, imu_rate_hz=config.imu_rate_hz,
                          viz_args=config.viz_args, record=config.record, secure=secure)
+    settings_file = write_settings_file(run_dir)
     specs = plan_processes(site, options)
     formations = [f.name for f in site.formations[: config.formations]]
     monitor = Monitor(formations, [spec.name for spec in specs])
@@ -337,6 +345,8 @@ def main(config: UpConfig) -> int:
         print("cofuse up: no Rerun viewer (--no-viewer, or no display); --rerun-save FILE "
               "records the run", file=sys.stderr)
     failure = _run(config, site, specs, supervisor, monitor, shutdown, port, secure)
+    if config.record is not None and config.record.is_dir():
+        shutil.copyfile(settings_file, config.record / SETTINGS_FILE)  # recording-format.md
     # A process waiting for its restart when the run ended was not running to be stopped (the
     # summary says `restarting`, with the exit code of its death); one given up on is the failure.
     unclean = [c for c in supervisor.children

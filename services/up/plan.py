@@ -12,11 +12,12 @@ import string
 from dataclasses import dataclass
 from pathlib import Path
 
-
 from cofuse.services.certs.generate import SecureFiles
 from cofuse.services.certs.roles import ROLES
+from cofuse.shared.recording import SETTINGS_FILE
 from cofuse.shared.scenarios import Scenario
 from cofuse.shared.site import Formation, Gateway, MobileNode, ReferenceNode, Site
+from cofuse.shared.tracking.settings import TrackingSettings, write_settings
 
 GATEWAY = "gw0"
 RN_ADDRESS_BASE = 0x0100
@@ -88,6 +89,21 @@ def generated_site(scenario: Scenario, formations: int) -> Site:
                       formations=formation_list, gateways=[Gateway(name=GATEWAY)])
 
 
+SIMULATED_WALKER = TrackingSettings(q=0.05, robust="huber")
+"""The fuser's settings for the simulated walker of the built-in scenarios: the motion model of
+`cofuse montecarlo` (docs/estimation.md: a walker at 0.5 m/s, q = 0.05 m²/s³, Huber). The
+defaults of `cofuse fuse` and `cofuse track` were chosen by `cofuse tune` on real recordings
+(docs/tuning.md), whose motion and noise are not the simulator's; with them the paper-2d demo's
+error grows from about 0.3 m to about 0.45 m. A `--record` recording carries this file, so that
+`cofuse track` and a replay fuse it as the run did."""
+
+
+def write_settings_file(run_dir: Path) -> Path:
+    path = run_dir / SETTINGS_FILE
+    write_settings(path, SIMULATED_WALKER)
+    return path
+
+
 def plan_processes(site: Site, options: RunOptions) -> list[ProcessSpec]:
     """Every process of the run, in start order: the router, the consumers (so they are
     listening when the first data flows; the recorder among them, stopped after the fuser so it
@@ -120,6 +136,7 @@ def plan_processes(site: Site, options: RunOptions) -> list[ProcessSpec]:
         ProcessSpec("calibrate/main", ("calibrate", "--state", str(options.run_dir / "calibration.json"),
                                   *client("calibrate")), STAGE_PROCESSING),
         ProcessSpec("fuse/main", ("fuse", *[a for f in formations for a in ("--formation", f.name)],
+                             "--settings", str(options.run_dir / SETTINGS_FILE),
                              *client("fuse")), STAGE_PROCESSING),
     ]
     if options.record is not None:

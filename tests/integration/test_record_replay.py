@@ -106,7 +106,8 @@ def test_a_cofuse_up_run_replays_and_tracks_to_its_live_estimates(launch, tmp_pa
     replay_rec = tmp_path / "replayed"
     site = load_site(site_file).site
     with zenoh.open(client_config(f"tcp/127.0.0.1:{port}")) as session:
-        fuse = launch("fuse", *fresh, "--health-period", "0.5")
+        fuse = launch("fuse", *fresh, "--health-period", "0.5",
+                      "--settings", live_rec / "settings.toml")  # as the live run fused
         recorder = launch("record", "--out", replay_rec, *fresh, "--health-period", "0.5")
         for service in ("fuse", "record"):  # a Health comes once its subscriptions are made
             assert wait_health(session, site, service, "main", lambda c: True, 40)
