@@ -156,8 +156,10 @@ STOP_WITHIN_S = 2.0
 
 def stops_cleanly(service: Service, name: str = "", signum: int = signal.SIGTERM) -> None:
     code, took = service.stop(signum=signum)
+    name = name or service.args[0]
+    print(f"\n{name}: exit {code} after {took}")
     assert code == 0 and took.within(STOP_WITHIN_S), \
-        f"{name or service.args[0]}: exit {code} after {took}\n{service.output()}"
+        f"{name}: exit {code} after {took}\n{service.output()}"
 
 
 @pytest.fixture

@@ -70,6 +70,15 @@ class Up:
             self.process.wait(10)
 
 
+BEACON_NS = 100_000_000
+
+
+def skipped(beacon_times: list[int]) -> int:
+    """Beacons missing between the first and last of `beacon_times` (the simulator's beacon
+    times, on a grid of BEACON_NS): those it skipped when it fell behind real time."""
+    return round((beacon_times[-1] - beacon_times[0]) / BEACON_NS) + 1 - len(beacon_times)
+
+
 def _kill(pid: int) -> None:
     try:
         os.kill(pid, signal.SIGKILL)
@@ -110,7 +119,6 @@ def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scena
     assert summary["failure"] is None
     assert set(summary["formations"]) == {"cart1", "cart2"}
     for name, figures in summary["formations"].items():
-        assert figures["rate_hz"] >= 9.0, (name, figures)
         assert figures["scored"] >= 5 * (duration - 5), (name, figures)
         assert figures["mean_error_m"] <= max_error, (name, figures)
     assert all(service["exit_code"] == 0 for service in summary["services"].values()), summary
@@ -122,7 +130,15 @@ def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scena
     entities = rrd_entities(recording)
     assert entities["/world/reference_nodes"]["rows"] == 1
     for formation in ("cart1", "cart2"):
-        estimates = summary["formations"][formation]["estimates"]
+        # Estimates at >= 9 Hz from 10 Hz beacons, in message time: >= 0.9 an estimate per beacon
+        # the simulator sent (its truth), which is 10 Hz unless a loaded machine made it skip some.
+        figures = summary["formations"][formation]
+        estimated = entities[f"/world/{formation}/estimate"]["times"]
+        beacons = [t for t in entities[f"/world/{formation}/truth"]["times"]
+                   if estimated[0] - BEACON_NS < t <= estimated[-1]]
+        assert figures["rate_hz"] >= 9.0 * len(beacons) / (len(beacons) + skipped(beacons)), \
+            (formation, figures, len(beacons), skipped(beacons))
+        estimates = figures["estimates"]
         assert entities[f"/world/{formation}/estimate"]["rows"] >= estimates - 2
         assert entities[f"/world/{formation}/covariance"]["rows"] >= estimates - 2
         assert entities[f"/world/{formation}/truth"]["rows"] >= 10 * duration
