@@ -57,9 +57,7 @@ def write_model(path: Path, model=PAPER_LOG) -> Path:
 @dataclass
 class SimulatedFeed:
     """cart1 walking paper-2d in the demo site, as the RSS batches and attitude samples that
-    `cofuse ingest` and `cofuse attitude` would publish, stamped from `t0_ns`: the walk's
-    `seconds` up to now, so that a feed faster than real time never gets ahead of the fuser's
-    clock (it drops readings stamped more than 2 s ahead of it)."""
+    `cofuse ingest` and `cofuse attitude` would publish, stamped from `t0_ns`."""
 
     simulation: Simulation
     t0_ns: int
@@ -70,7 +68,7 @@ class SimulatedFeed:
         simulation = simulate(scenario, truth=PAPER_LOG, period=PERIOD_S, runs=1,
                               rng=np.random.default_rng(seed), nodes=len(FORMATION.nodes),
                               duration=seconds)
-        return cls(simulation, now_ns() - round(seconds * 1e9))
+        return cls(simulation, now_ns())
 
     @property
     def rounds(self) -> int:
@@ -148,10 +146,12 @@ def test_fuser_tracks_a_simulated_formation_and_shrugs_off_malformed_payloads(
             publisher.put(key, payload)
         if k % 20 == 10:
             publisher.put(rss_key, malformed[(k // 20) % len(malformed)])
-        # 10 times real time. Zenoh hands each subscription's samples to the fuser on its own
-        # thread, so attitude and RSS sent in one burst may arrive seconds apart in message
-        # time; at 10 Hz, as the hardware sends them, they arrive within a round of each other.
-        publisher.pace(PERIOD_S / 10)
+        # At 10 Hz, as the hardware sends them. Zenoh hands each subscription's samples to the
+        # fuser on its own thread, and on a loaded machine one thread can lag another by a tenth
+        # of a second: at 10 Hz that is within the 0.5 s an attitude may be from its round (a
+        # feed 10 times faster had them stale); nor does the feed run ahead of the fuser's clock
+        # (readings stamped more than 2 s ahead of it are dropped).
+        publisher.pace(PERIOD_S)
     sent_malformed = sum(1 for k in range(feed.rounds) if k % 20 == 10)
 
     got = estimates.wait_for(lambda m: len(m) == feed.rounds, timeout=60)
