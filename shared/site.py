@@ -24,6 +24,9 @@ RecordingError with the file's line.
 
 Written by msgspec's TOML encoder (`format_site`, `write_site`): floats are printed in their
 shortest round-tripping form, so a site read back is bit-identical.
+
+numpy is imported by the lookups that return arrays, not with the module: the router and ingest
+read the site file too, and start in a fraction of a second on a gateway PC without it.
 """
 
 from __future__ import annotations
@@ -32,12 +35,15 @@ import math
 from collections.abc import Iterable, Sequence
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import msgspec
 import msgspec.toml
-import numpy as np
+
 from cofuse.shared.config import ConfigError, load_toml
+
+if TYPE_CHECKING:
+    import numpy as np
 
 FORMAT_VERSION = 1
 
@@ -215,7 +221,7 @@ class Site(_Strict, dict=True, kw_only=True):
     @cached_property
     def rn_positions(self) -> np.ndarray:
         """(N, dim) surveyed positions."""
-        return np.array([rn.position for rn in self.reference_nodes], dtype=float)
+        return _array([rn.position for rn in self.reference_nodes])
 
     @property
     def has_heights(self) -> bool:
@@ -227,7 +233,7 @@ class Site(_Strict, dict=True, kw_only=True):
         """(N,) RN heights, or None."""
         if not self.has_heights:
             return None
-        return np.array([rn.height for rn in self.reference_nodes], dtype=float)
+        return _array([rn.height for rn in self.reference_nodes])
 
     @cached_property
     def mn_heights(self) -> dict[str, float] | None:
@@ -239,7 +245,7 @@ class Site(_Strict, dict=True, kw_only=True):
     @cached_property
     def outline_vertices(self) -> np.ndarray | None:
         """(V, 2) floor outline, or None."""
-        return None if self.outline is None else np.array(self.outline, dtype=float)
+        return None if self.outline is None else _array(self.outline)
 
     @cached_property
     def formation_by_name(self) -> dict[str, Formation]:
@@ -259,14 +265,14 @@ class Site(_Strict, dict=True, kw_only=True):
 
     def body_offsets(self, formation: str) -> np.ndarray:
         """(M, dim) body-frame offsets of a formation's nodes, host first."""
-        return np.array(self.formation_by_name[formation].body_offsets, dtype=float)
+        return _array(self.formation_by_name[formation].body_offsets)
 
     def node_heights(self, formation: str) -> np.ndarray | None:
         """(M,) heights of a formation's nodes (2D sites with heights), else None."""
         heights = self.mn_heights
         if heights is None:
             return None
-        return np.array([heights[n] for n in self.formation_by_name[formation].nodes])
+        return _array([heights[n] for n in self.formation_by_name[formation].nodes])
 
     def height_delta(self, formation: str) -> np.ndarray | None:
         """(M, N) each node's height minus each RN's (2D sites with heights), else None: the
@@ -295,11 +301,19 @@ class Site(_Strict, dict=True, kw_only=True):
     def link_distance(self, rn: int, mn_position: np.ndarray, mn_name: str) -> np.ndarray:
         """Distance from RN index `rn` to an MN at `mn_position` (..., dim): Euclidean, with the
         height difference added in quadrature in a 2D site with heights."""
+        import numpy as np  # see the module's docstring
+
         delta = np.asarray(mn_position, dtype=float) - self.rn_positions[rn]
         squared = np.sum(delta ** 2, axis=-1)
         if self.has_heights:
             squared = squared + (self.mn_heights[mn_name] - self.rn_heights[rn]) ** 2
         return np.sqrt(squared)
+
+
+def _array(values: object) -> np.ndarray:
+    import numpy as np  # see the module's docstring
+
+    return np.array(values, dtype=float)
 
 
 def _check_point(where: str, point: list[float], dim: int) -> None:
