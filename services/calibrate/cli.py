@@ -5,7 +5,8 @@ reference node (CalibrationSamples from `cofuse ingest`, ClusterId 0xFC02) and m
 mobile node inside one formation (the `peer` readings of RSS batches, at the rigid distance
 between the two nodes' body offsets) — keeping the newest --per-link readings of every link. Once
 it holds --min-samples readings it fits the log-distance model (robust fit, one receive offset
-per reference node) and refits after every --refit-every new readings.
+per reference node) and refits each time the readings have doubled since the last fit (its
+standard errors fall as 1/sqrt(readings)), then after every --refit-every new readings.
 
 Each model is published on cofuse/{site}/calibration/model and served there to queries (a
 queryable with complete=True), so a fuser that starts long after this service still gets the
@@ -140,7 +141,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-samples", metavar="N", type=int, default=DEFAULT_MIN_SAMPLES,
                         help="readings needed before the first fit (default: %(default)s)")
     parser.add_argument("--refit-every", metavar="N", type=int, default=DEFAULT_REFIT_EVERY,
-                        help="refit after this many new readings; after a restart, the saved "
+                        help="refit after this many new readings (sooner while the model has "
+                             "fewer readings: once they have doubled); after a restart, the saved "
                              "model is replaced only by a fit on at least as many readings "
                              "(default: %(default)s)")
     parser.add_argument("--per-link", metavar="N", type=int, default=DEFAULT_PER_LINK,
@@ -208,15 +210,21 @@ def _describe(model: PathLossModelMsg) -> str:
 def fit_due(store: SampleStore, model: PathLossModelMsg | None,
             restored: PathLossModelMsg | None, config: CalibrateConfig) -> bool:
     """Whether to fit now: the first fit once min_samples readings are held (and as many are
-    new since the last attempt), later ones every refit_every new readings — but a model saved
-    before a restart (`restored`, while it is still the current one) gives way only to a fit
-    on as many readings as it had (or as the store can hold)."""
+    new since the last attempt), later ones once the readings have doubled since the model's
+    fit, then every refit_every new readings — but a model saved before a restart (`restored`,
+    while it is still the current one) gives way only to a fit on as many readings as it had (or
+    as the store can hold).
+
+    Why doubling: a fit's standard errors fall as 1/sqrt(readings), so a first model on 100
+    readings has about twice the error of one on 400 (n off by about 0.1 against 0.05 in the
+    paper's corridor). Refitting at 100, 200, 400, ... readings replaces the roughest models
+    within seconds instead of keeping the first one until refit_every more readings came."""
     held = len(store)
     if held < config.min_samples:
         return False
     if model is None:
         return store.added_since_fit >= config.min_samples
-    if store.added_since_fit < config.refit_every:
+    if store.added_since_fit < min(config.refit_every, max(model.n_samples, 1)):
         return False
     return model is not restored or held >= min(restored.n_samples, store.capacity)
 

@@ -410,6 +410,19 @@ def test_a_restored_model_gives_way_only_to_a_fit_on_as_many_readings():
     assert cli.fit_due(samples, fitted, saved_model, settings)
 
 
+def test_a_young_model_is_refitted_once_the_readings_doubled_then_every_refit_every():
+    settings = config(min_samples=100, refit_every=500)
+    samples, _ = store()
+    add_all(samples, reports(np.random.default_rng(15), 3))  # 270 new readings
+    samples.fit(FitSettings(), t_ns=1)
+    for fitted_on, due_after in ((100, 100), (200, 200), (400, 400), (800, 500), (2000, 500)):
+        fitted = model(n_samples=fitted_on)
+        samples.added_since_fit = due_after - 1
+        assert not cli.fit_due(samples, fitted, None, settings), fitted_on
+        samples.added_since_fit = due_after
+        assert cli.fit_due(samples, fitted, None, settings), fitted_on
+
+
 def test_default_state_path_follows_xdg(monkeypatch, tmp_path):
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path))
     assert state.default_state_path("demo-2d") == tmp_path / "cofuse" / "calibration-demo-2d.json"
