@@ -7,7 +7,8 @@ Starts, on 127.0.0.1 only:
   cofuse sim-imu       (one per MN)  a simulated WT901 IMU per mobile node, into a pty
   cofuse ingest                      reads the coordinator's pty, publishes RSS batches
   cofuse attitude      (one per MN)  reads each IMU's pty, publishes attitude
-  cofuse calibrate                   fits the path-loss model from the live readings
+  cofuse calibrate                   fits the path-loss model from the live readings (one curve,
+                                     --offsets none: the simulated receivers have no offsets)
   cofuse fuse                        the cooperative EKF, one estimate per formation per beacon
   cofuse viz                         the Rerun logger (with --rerun-save, or a native viewer)
   cofuse record                      with --record REC: the whole run, live estimates included,

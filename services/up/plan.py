@@ -133,8 +133,13 @@ def plan_processes(site: Site, options: RunOptions) -> list[ProcessSpec]:
         specs.append(ProcessSpec("viz/main", ("viz", *options.viz_args, *client("viz")),
                                  STAGE_VIEWER, restart="--save" not in options.viz_args))
     specs += [
+        # The simulated receivers share one path-loss curve (sim-coordinator adds no per-node
+        # offsets), so calibrate fits that curve alone: ten receive offsets fitted from a few
+        # dozen readings per RN in the first seconds would only add ±0.5-0.8 dB of noise to the
+        # ranges. A deployment's receivers differ, and keep the default (--offsets rx).
         ProcessSpec("calibrate/main", ("calibrate", "--state", str(options.run_dir / "calibration.json"),
-                                  *client("calibrate")), STAGE_PROCESSING),
+                                       "--offsets", "none", *client("calibrate")),
+                    STAGE_PROCESSING),
         ProcessSpec("fuse/main", ("fuse", *[a for f in formations for a in ("--formation", f.name)],
                              "--settings", str(options.run_dir / SETTINGS_FILE),
                              *client("fuse")), STAGE_PROCESSING),

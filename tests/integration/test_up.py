@@ -32,11 +32,11 @@ from .test_viz import rrd_entities
 pytestmark = pytest.mark.integration
 
 RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
-# Seconds of each acceptance run. The mean error of a window scatters from run to run (the
-# calibration's receive offsets, fitted from a few dozen RN-to-RN readings per RN in the first
-# seconds, are off by ±0.5-0.8 dB and bias the ranges): 15 s scored in 2-D (mean about 0.3 m,
-# bound 0.5 m) and the acceptance's own 30 s in 3-D (mean 0.6-0.75 m, bound 1.0 m; 15 s windows
-# reached 1.08 m).
+# Seconds of each acceptance run. The mean error of a window scatters from run to run with the
+# models the calibration fits in the first seconds (it refits as its readings double; without
+# receive offsets, which the simulated receivers lack): 15 s scored in 2-D (mean 0.21-0.40 m over
+# 12 windows, bound 0.5 m) and the acceptance's own 30 s in 3-D (mean 0.6-0.75 m before those
+# changes, bound 1.0 m; 15 s windows reached 1.08 m).
 DURATION_S = {"paper-2d": 18, "paper-3d": 30}
 
 
