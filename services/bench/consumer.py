@@ -4,9 +4,10 @@ handed over) beside the estimate's formation and `t_ns` (its round's reading tim
 analysis (services/bench/stats.py) turns these into latencies; the consumer itself computes
 nothing, so it stays cheap at ten thousand estimates a second.
 
-It decodes only `formation` and `t_ns` of each Estimate (a consumer reads what it needs; the
-rest of the map is skipped), keeps the counters of each fuser's latest Health, and on SIGTERM
-writes everything it noted to --out (msgpack).
+It decodes only `formation`, `t_ns` and the reading counts of each Estimate (a consumer reads
+what it needs; the rest of the map is skipped), keeps every Health a fuser publishes (its counters
+and gauges, in arrival order: the analysis follows its queue over the run), and on SIGTERM writes
+everything it noted to --out (msgpack).
 """
 
 from __future__ import annotations
@@ -44,6 +45,18 @@ class EstimateStamp(msgspec.Struct):
 
     formation: str
     t_ns: int
+    readings_used: int
+    readings_rejected: int
+
+
+class HealthNote(msgspec.Struct, frozen=True):
+    """One Health of a fuser as it arrived: `process` is "fuse/{instance}", the benchmark's
+    name for the fuser's process."""
+
+    process: str
+    t_ns: int
+    counters: dict[str, int]
+    gauges: dict[str, float]
 
 
 class Arrivals(msgspec.Struct):
@@ -52,12 +65,16 @@ class Arrivals(msgspec.Struct):
     formation: list[str]
     t_ns: list[int]
     received_ns: list[int]
+    readings: list[int]
+    """The readings of the estimate's update (used + rejected by the robust gate): fewer than
+    its round had means a part of the round was lost."""
     malformed: int
     dropped: int
     """Estimates the consumer's own inbox dropped (counted as lost by the analysis, and
     reported apart so a consumer too slow for the load is not mistaken for a slow pipeline)."""
-    fuser_counters: dict[str, dict[str, int]] = {}
-    """The counters of each fuser's last Health (by instance), to tell where rounds were lost."""
+    fuser_health: list[HealthNote] = []
+    """Every fuser Health received, in arrival order: where rounds were lost, and the queue
+    and latency each fuser showed before it dropped anything."""
 
 
 _STAMP = msgspec.msgpack.Decoder(EstimateStamp)
@@ -70,7 +87,7 @@ def build_config(args: argparse.Namespace) -> ConsumerConfig:
 
 def main(config: ConsumerConfig) -> int:
     counters = Counters(["estimates", "malformed"])
-    arrivals = Arrivals([], [], [], 0, 0)
+    arrivals = Arrivals([], [], [], [], 0, 0)
     with ServiceRuntime(config.zenoh, config.site, SERVICE, "main", counters,
                         health_period=config.health_period) as runtime:
         if runtime.session is None:
@@ -100,7 +117,9 @@ def _note(items: list[tuple[int | None, bytes]], arrivals: Arrivals, counters: C
         try:
             if received_ns is HEALTH:
                 health = decode(Health, payload)
-                arrivals.fuser_counters[health.instance] = health.counters
+                arrivals.fuser_health.append(HealthNote(f"{health.service}/{health.instance}",
+                                                        health.t_ns, health.counters,
+                                                        health.gauges))
                 continue
             stamp = _STAMP.decode(payload)
         except (msgspec.DecodeError, MessageError) as exc:
@@ -109,4 +128,5 @@ def _note(items: list[tuple[int | None, bytes]], arrivals: Arrivals, counters: C
         arrivals.formation.append(stamp.formation)
         arrivals.t_ns.append(stamp.t_ns)
         arrivals.received_ns.append(received_ns)
+        arrivals.readings.append(stamp.readings_used + stamp.readings_rejected)
         counters.add("estimates")

@@ -18,8 +18,10 @@ routes settle), the measured window and a short tail (so the window's last round
 bracketing attitude samples); after a grace period for estimates still in flight the consumer
 and then the others are stopped by PID. An estimate of the window that arrives more than
 TAIL_S + GRACE_S = 3 s after the window's end counts as lost.
-While it runs, each process's CPU time and resident memory are sampled with psutil; the figures
-are computed by services/bench/stats.py.
+While it runs, each process's CPU time and resident memory are sampled with psutil, and the
+consumer keeps every Health of the fusers (their queue over the run); the figures are computed by
+services/bench/stats.py. Each run directory keeps `processes.json`, every process's command
+line (which router each connects to).
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ from cofuse.shared.pathloss import PAPER_LOG
 from cofuse.shared.recording import ModelFile, format_model
 from cofuse.shared.scenarios import load_scenario
 from cofuse.shared.service import Counters, ZenohSettings, open_session
-from cofuse.shared.site import write_site
+from cofuse.shared.site import Site, write_site
 
 log = logging.getLogger("cofuse.bench.pipeline")
 
@@ -119,9 +121,8 @@ def run_pipeline(config: PipelineConfig, report: Callable[[stats.PipelineRow], N
     return rows
 
 
-def write_inputs(K: int, run_dir: Path) -> tuple[Path, Path, str, list[str]]:
-    """The site file of K formations and the pinned model: (site file, model file, site name,
-    formation names)."""
+def write_inputs(K: int, run_dir: Path) -> tuple[Path, Path, Site]:
+    """The site file of K formations and the pinned model: (site file, model file, site)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     site = generated_site(load_scenario(SCENARIO), K)
     site_file = run_dir / "site.toml"
@@ -131,11 +132,12 @@ def write_inputs(K: int, run_dir: Path) -> tuple[Path, Path, str, list[str]]:
                       fitted_at_ns=0)
     model_file = run_dir / "model.json"
     model_file.write_text(format_model(model) + "\n")
-    return site_file, model_file, site.site, [f.name for f in site.formations]
+    return site_file, model_file, site
 
 
 def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
-    site_file, model_file, site, formations = write_inputs(K, run_dir)
+    site_file, model_file, site_config = write_inputs(K, run_dir)
+    site = site_config.site
     supervisor = Supervisor(run_dir / "logs")
     common = ("--site-config", str(site_file), "--health-period", f"{HEALTH_PERIOD_S:g}")
     try:
@@ -168,6 +170,8 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
                                 "--model", str(model_file), "--report", str(report_file),
                                 "--seed", str(config.seed), "--connect", load_side, *common),
             STAGE_LOAD))
+        (run_dir / "processes.json").write_bytes(msgspec.json.encode(
+            {child.name: child.spec.args for child in supervisor.children}))
         schedule = Schedule(start_ns, K, config.rate_hz, config.imu_rate_hz)
         window = measured_window(start_ns, config.warmup_s, config.duration_s)
         usage = watch_usage(supervisor, load, window,
@@ -179,19 +183,18 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
     notes = msgspec.msgpack.decode(arrivals_file.read_bytes(), type=Arrivals)
     if not load_report.finished:
         raise BenchError(f"the load generator was stopped before its end (see {load.log_path})")
-    index = {name: k for k, name in enumerate(formations)}
-
-    def fuser_total(counter: str) -> int:
-        return sum(counters.get(counter, 0) for counters in notes.fuser_counters.values())
-
+    index = {f.name: k for k, f in enumerate(site_config.formations)}
     arrival = stats.Arrival(formation=stats.formation_indices(notes.formation, index),
-                            t_ns=notes.t_ns, received_ns=notes.received_ns)
-    return stats.summarize(schedule, window, arrival, usage,
+                            t_ns=notes.t_ns, received_ns=notes.received_ns,
+                            readings=notes.readings)
+    # Every node of a formation hears every RN in the generated corridor (services/bench/load.py).
+    readings_per_round = len(site_config.formations[0].nodes) * len(site_config.reference_nodes)
+    return stats.summarize(schedule, window, arrival, usage, notes.fuser_health,
                            fusers=[child.name for child in fusers], routers=config.routers,
-                           warmup_s=config.warmup_s, consumer_dropped=notes.dropped,
-                           fuser_inbox_full=fuser_total("inbox_full"),
+                           warmup_s=config.warmup_s, readings_per_round=readings_per_round,
+                           consumer_dropped=notes.dropped,
                            rss_published=load_report.published_rss,
-                           rss_received=fuser_total("batches"),
+                           attitude_published=load_report.published_attitude,
                            load_lag_p99_ms=load_report.lag_p99_ms,
                            load_lag_max_ms=load_report.lag_max_ms,
                            load_kept_up=load_report.kept_up)
@@ -244,7 +247,8 @@ def watch_usage(supervisor: Supervisor, load: Child, window_ns: tuple[int, int],
                 ) -> stats.Usage:
     """Sample every process's CPU time and memory until the load generator exits (it is told
     to stop at `stop_ns` if it has not by then): CPU seconds over the window, memory when it
-    began and its peak during it."""
+    began and its peak from then until the generator's end (an overloaded fuser's queue goes on
+    growing in the tail)."""
     processes = {child.name: psutil.Process(child.process.pid) for child in supervisor.children}
     begin_ns, end_ns = window_ns
     cpu_begin: dict[str, float] | None = None
@@ -266,10 +270,10 @@ def watch_usage(supervisor: Supervisor, load: Child, window_ns: tuple[int, int],
             wall_begin, cpu_begin = time.monotonic(), _cpu(processes)
             after_warmup = _memory(processes)
             peak = dict(after_warmup)
-        elif cpu_begin is not None and cpu_end is None:
+        elif cpu_begin is not None:
             for name, mb in _memory(processes).items():
                 peak[name] = max(peak[name], mb)
-            if now >= end_ns:
+            if now >= end_ns and cpu_end is None:
                 wall_end, cpu_end = time.monotonic(), _cpu(processes)
         time.sleep(SAMPLE_S)
     if load.poll() != 0:
@@ -308,20 +312,65 @@ def _sleep_watching(supervisor: Supervisor, seconds: float, exempt: Child) -> No
 
 
 def format_row(row: stats.PipelineRow) -> str:
+    """The row's line of the table, then in words where rounds were lost and what the fusers'
+    Health showed before their first drop."""
     fusers_cpu = sum(v for name, v in row.cpu_fraction.items() if name.startswith("fuse/"))
     fuser_memory = [(row.memory_after_warmup_mb[n], row.memory_peak_mb[n])
                     for n in row.memory_peak_mb if n.startswith("fuse/")]
     memory = ", ".join(f"{a:.0f}→{p:.0f}" for a, p in fuser_memory)
-    return (f"{row.formations:>6} {row.offered_per_s:>9.1f} {row.delivered_per_s:>9.1f} "
-            f"{row.lost_fraction:>7.2%} {row.fuser_inbox_full:>8} {row.latency_p50_ms:>7.1f} {row.latency_p99_ms:>7.1f} "
-            f"{row.latency_max_ms:>8.1f} {row.attitude_wait_p99_ms:>8.1f} "
-            f"{row.processing_p99_ms:>8.1f} {fusers_cpu:>6.2f} {row.fuser_us_per_update:>8.1f} "
+    line = (f"{row.formations:>6} {row.offered_per_s:>9.1f} {row.delivered_per_s:>9.1f} "
+            f"{row.lost_fraction:>7.2%} {row.fuser_inbox_full:>8} {row.latency_p50_ms:>7.1f} "
+            f"{row.latency_p99_ms:>7.1f} {row.latency_max_ms:>8.1f} "
+            f"{row.attitude_wait_p99_ms:>8.1f} {row.processing_p99_ms:>8.1f} "
+            f"{row.queue_age_peak_s:>7.2f} {fusers_cpu:>6.2f} {row.fuser_us_per_update:>8.1f} "
             f"{row.load_lag_p99_ms:>7.2f}{'' if row.load_kept_up else '!'}  {memory}")
+    return "\n".join([line, *(NOTE + text for text in describe_loss(row) + describe_drops(row))])
 
 
 HEADER = (f"{'K':>6} {'offered/s':>9} {'deliv/s':>9} {'lost':>7} {'dropped':>8} {'p50 ms':>7} "
-          f"{'p99 ms':>7} {'max ms':>8} {'att p99':>8} {'proc p99':>8} {'fuseCPU':>6} {'µs/upd':>8} "
-          f"{'lag p99':>7}  fuser MB (after warm-up→peak)")
+          f"{'p99 ms':>7} {'max ms':>8} {'att p99':>8} {'proc p99':>8} {'qage s':>7} "
+          f"{'fuseCPU':>6} {'µs/upd':>8} {'lag p99':>7}  fuser MB (after warm-up→peak)")
+NOTE = "       "
+
+
+def describe_loss(row: stats.PipelineRow) -> list[str]:
+    """Where the row's rounds and messages were lost, in words (nothing when nothing was)."""
+    offered = round(row.offered_per_s * row.duration_s)
+    lost = offered - round(row.delivered_per_s * row.duration_s)
+    published = row.rss_published + row.attitude_published
+    if lost == 0 and row.lost_on_the_way == 0 and row.fuser_inbox_full == 0:
+        return []
+    lines = [f"lost {lost} of the window's {offered} rounds"
+             + (f" ({row.incomplete_rounds} of them came with a node's readings missing)"
+                if row.incomplete_rounds else "") + "."]
+    if row.lost_on_the_way < 0:
+        way = (f"the fusers received {-row.lost_on_the_way} more than were published (a "
+               f"formation subscribed by two fusers at once)")
+    else:
+        way = (f"{row.lost_on_the_way} ({row.lost_on_the_way / published:.1%}) never reached a "
+               f"fuser: lost on the way (Zenoh drops a put it cannot queue, uncounted)")
+    lines.append(f"Of the {published} messages published: {way}; the fusers' inboxes dropped "
+                 f"{row.fuser_inbox_full} and still held {row.fuser_queued_at_end} at the end.")
+    if row.consumer_dropped:
+        lines.append(f"The consumer's own inbox dropped {row.consumer_dropped} estimates.")
+    return lines
+
+
+def describe_drops(row: stats.PipelineRow) -> list[str]:
+    """The Health of each fuser that dropped, up to its first drop."""
+    lines = []
+    for name, health in row.fuser_health.items():
+        if health.first_drop_s is None:
+            continue
+        text = f"{name} first dropped by {health.first_drop_s:.1f} s into the window"
+        if health.before_drop:
+            depth = ", ".join(f"{h.depth:.0f}" for h in health.before_drop)
+            ages = ", ".join(f"{h.oldest_age_s:.2f}" for h in health.before_drop)
+            p99 = ", ".join(f"{h.latency_p99_ms:.0f}" for h in health.before_drop)
+            text += (f"; its Health before it showed inbox depth {depth}; oldest queued "
+                     f"{ages} s; latency p99 {p99} ms")
+        lines.append(text)
+    return lines
 
 
 def describe_knee(rows: list[stats.PipelineRow]) -> str:

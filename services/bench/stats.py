@@ -12,8 +12,20 @@ beacon round on the load generator's wall clock (same machine). It has two parts
   behind its schedule, reported on its own).
 
 Only rounds read inside the measured window (after the warm-up) count. Each is offered once;
-it is delivered when its estimate arrived at least once (a second arrival is a duplicate);
-lost_fraction = 1 − delivered / offered.
+it is delivered when an estimate of it that used all its readings arrived (a second arrival is a
+duplicate); lost_fraction = 1 − delivered / offered. An estimate with fewer readings than its
+round had (one node's batch lost on the way or in the fuser's inbox, the round closed without
+it) does not deliver the round: it is counted as `incomplete_rounds`, and the round as lost.
+
+Where rounds were lost is told by the messages: those the generator published, those the fusers
+took from their inboxes, dropped from them and still held in them at their last Health; what is
+left never reached a fuser (`lost_on_the_way`: Zenoh drops a put whose queue towards a slow
+subscriber is full rather than block the publisher, and nothing counts it).
+
+The fusers' Health over the run (every one the consumer received) shows what an operator would
+have seen: the age of the oldest queued message (shared/inbox.py's gauges), the latency to
+publication (p99 over the last Health period) and, for a fuser that dropped, those levels in
+the Health messages before its first drop.
 """
 
 from __future__ import annotations
@@ -21,14 +33,30 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import msgspec
 import numpy as np
 
 from cofuse.services.bench.schedule import Schedule
 
+if TYPE_CHECKING:
+    from cofuse.services.bench.consumer import HealthNote
+
 MAX_PROCESSING_P99_MS = 50.0
 """The knee's latency bound: issue 10's acceptance asks for processing p99 <= 50 ms."""
+
+# What a fuser's Health carries (docs/wire.md, services/fuse/).
+TAKEN = ("batches", "attitude_samples")
+"""Counters of the RSS batches and attitude samples the fuser took from its inbox."""
+INBOX_DROPS = ("inbox_full", "oversized_input", "oversized")
+"""Counters of messages that reached the fuser and were dropped before it took them: its inbox
+full, a payload over the inbox's byte budget or over the fuser's own size limit."""
+DEPTH, OLDEST_AGE, MAX_WAIT = "inbox_depth", "inbox_oldest_age_s", "inbox_max_wait_s"
+LATENCY_P99 = "latency_p99_ms"
+BEFORE_DROP = 5
+"""How many Health messages before a fuser's first drop the row keeps: enough to see the queue
+age grow, at one Health a second."""
 
 
 @dataclass(frozen=True)
@@ -38,11 +66,12 @@ class Arrival:
     formation: np.ndarray  # formation index in the site file
     t_ns: np.ndarray
     received_ns: np.ndarray
+    readings: np.ndarray  # readings of the estimate's update (used + rejected)
 
 
 class Usage(msgspec.Struct, frozen=True):
     """Each process's CPU seconds over the measured window and its resident memory (MB) when
-    the window began and at its peak during it."""
+    the window began and at its peak from then until the load generator ended."""
 
     wall_s: float
     cpu_s: dict[str, float]
@@ -54,10 +83,41 @@ class Usage(msgspec.Struct, frozen=True):
 class Latencies:
     offered: int
     delivered: int
+    incomplete: int
     duplicates: int
     latency_ms: np.ndarray
     attitude_wait_ms: np.ndarray
     processing_ms: np.ndarray
+
+
+class HealthLevel(msgspec.Struct, frozen=True):
+    """What one Health of a fuser showed: `t_s` is its time from the measured window's start
+    (negative: in the warm-up); `dropped` its INBOX_DROPS since the fuser started."""
+
+    t_s: float
+    depth: float
+    oldest_age_s: float
+    max_wait_s: float
+    latency_p99_ms: float
+    dropped: int
+
+
+class FuserHealth(msgspec.Struct, frozen=True):
+    """One fuser's Health over the run. The peaks are from the window's start to the end of
+    the run; the counts are its last Health's."""
+
+    healths: int
+    queue_age_peak_s: float
+    depth_peak: float
+    latency_p99_peak_ms: float
+    batches: int
+    attitude_samples: int
+    dropped: int
+    queued_at_end: int
+    first_drop_s: float | None
+    """The time of its first Health that counted a drop (the drop came after the Health before)."""
+    before_drop: list[HealthLevel]
+    """Up to BEFORE_DROP of its Health messages before that one, oldest first."""
 
 
 class PipelineRow(msgspec.Struct, frozen=True):
@@ -72,14 +132,38 @@ class PipelineRow(msgspec.Struct, frozen=True):
     delivered_per_s: float
     lost_fraction: float
     duplicates: int
+    incomplete_rounds: int
+    """Rounds of the window whose only estimates used fewer readings than the round had (a
+    node's batch lost): not delivered, counted in lost_fraction."""
     consumer_dropped: int
     fuser_inbox_full: int
-    """Messages the fusers' inboxes dropped, since they started (warm-up included)."""
+    """Messages that reached the fusers and were dropped before being fused (INBOX_DROPS of
+    their last Health), since they started (warm-up included)."""
     rss_published: int
     rss_received: int
-    """RSS batches the generator published and the fusers received (`batches` of their last
-    Health), over the whole run: fewer received is loss on the way (Zenoh drops a put whose
-    queue is full rather than block the publisher)."""
+    """RSS batches the generator published and the fusers took from their inboxes (`batches`
+    of their last Health), over the whole run."""
+    attitude_published: int
+    attitude_received: int
+    fuser_queued_at_end: int
+    """Messages still in the fusers' inboxes at their last Health (received, not yet taken)."""
+    lost_on_the_way: int
+    """Messages published (RSS and attitude) that never reached a fuser: published − taken −
+    dropped − still queued. Negative only if a formation was subscribed by two fusers at once."""
+    queue_age_peak_s: float
+    """The longest any message waited in a fuser's inbox (`inbox_max_wait_s`), from the window's
+    start to the end of the run, over all fusers."""
+    fuser_latency_p99_peak_ms: float
+    """The largest publication latency p99 a fuser's Health showed over the same span."""
+    first_drop_s: float | None
+    """When the first fuser to drop showed its first drop: that Health's time from the window's
+    start (negative: in the warm-up); None when no fuser dropped."""
+    queue_age_before_drop_s: float | None
+    latency_p99_before_drop_ms: float | None
+    """The oldest queued message's age and the latency p99 in that fuser's last Health before
+    its first drop: the warning an operator had (None without a drop or a Health before it)."""
+    fuser_health: dict[str, FuserHealth]
+    """Per fuser process: what its Health showed over the run."""
     latency_p50_ms: float
     latency_p99_ms: float
     latency_max_ms: float
@@ -101,28 +185,77 @@ class PipelineRow(msgspec.Struct, frozen=True):
     load_kept_up: bool
 
 
-def latencies(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival) -> Latencies:
-    """Offered and delivered rounds of the window, and each delivered round's latency split
-    (its first arrival's)."""
+def latencies(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival,
+              readings_per_round: int) -> Latencies:
+    """Offered, delivered and incomplete rounds of the window, and each delivered round's
+    latency split (its first complete estimate's). A round has `readings_per_round` readings."""
     begin, end = window_ns
     offered = schedule.rounds_between(begin, end)
     k = np.asarray(arrival.formation, np.intp)
     t = np.asarray(arrival.t_ns, np.int64)
     received = np.asarray(arrival.received_ns, np.int64)
+    readings = np.asarray(arrival.readings, np.int64)
     known = (k >= 0) & (k < schedule.formations)
-    k, t, received = k[known], t[known], received[known]
+    k, t, received, readings = k[known], t[known], received[known], readings[known]
     r = schedule.round_index(k, t)
     inside = (r >= 0) & (t >= begin) & (t < end)
-    k, t, r, received = k[inside], t[inside], r[inside], received[inside]
+    k, t, received, readings = k[inside], t[inside], received[inside], readings[inside]
+    rounds = r[inside] * schedule.formations + k
+    arrived = len(np.unique(rounds))
+    # A track's first estimate may pool several rounds' readings: at least a round's is whole.
+    complete = readings >= readings_per_round
+    k, t, rounds, received = k[complete], t[complete], rounds[complete], received[complete]
     by_arrival = np.argsort(received, kind="stable")
-    k, t, r, received = k[by_arrival], t[by_arrival], r[by_arrival], received[by_arrival]
-    _, first = np.unique(r * schedule.formations + k, return_index=True)
+    k, t, rounds, received = k[by_arrival], t[by_arrival], rounds[by_arrival], received[by_arrival]
+    _, first = np.unique(rounds, return_index=True)
     k, t, received = k[first], t[first], received[first]
     latency = received - t
     wait = schedule.attitude_wait_ns(k, t)
-    return Latencies(offered=offered, delivered=len(first), duplicates=int(inside.sum()) - len(first),
+    return Latencies(offered=offered, delivered=len(first), incomplete=arrived - len(first),
+                     duplicates=int(inside.sum()) - arrived,
                      latency_ms=latency / 1e6, attitude_wait_ms=wait / 1e6,
                      processing_ms=(latency - wait) / 1e6)
+
+
+def level(note: HealthNote, name: str) -> float:
+    """A level a Health shows, from its gauges (shared/inbox.py's), else from its counters,
+    where the fuser reports its latency today (docs/wire.md); NaN if it shows none."""
+    if name in note.gauges:
+        return note.gauges[name]
+    return float(note.counters.get(name, math.nan))
+
+
+def _peak(values: Iterable[float]) -> float:
+    return max((v for v in values if not math.isnan(v)), default=math.nan)
+
+
+def fuser_health(notes: Iterable[HealthNote], begin_ns: int) -> dict[str, FuserHealth]:
+    """Each fuser's Health messages (any order) summarised, by process; `begin_ns` is the
+    measured window's start."""
+    by_process: dict[str, list[HealthNote]] = {}
+    for note in notes:
+        by_process.setdefault(note.process, []).append(note)
+    return {process: _one_fuser(sorted(series, key=lambda note: note.t_ns), begin_ns)
+            for process, series in by_process.items()}
+
+
+def _one_fuser(series: list[HealthNote], begin_ns: int) -> FuserHealth:
+    levels = [HealthLevel(t_s=(note.t_ns - begin_ns) / 1e9, depth=level(note, DEPTH),
+                          oldest_age_s=level(note, OLDEST_AGE), max_wait_s=level(note, MAX_WAIT),
+                          latency_p99_ms=level(note, LATENCY_P99),
+                          dropped=sum(note.counters.get(name, 0) for name in INBOX_DROPS))
+              for note in series]
+    measured = [health for health in levels if health.t_s >= 0]
+    first = next((i for i, health in enumerate(levels) if health.dropped > 0), None)
+    last = series[-1]
+    return FuserHealth(
+        healths=len(levels), queue_age_peak_s=_peak(h.max_wait_s for h in measured),
+        depth_peak=_peak(h.depth for h in measured),
+        latency_p99_peak_ms=_peak(h.latency_p99_ms for h in measured),
+        batches=last.counters.get(TAKEN[0], 0), attitude_samples=last.counters.get(TAKEN[1], 0),
+        dropped=levels[-1].dropped, queued_at_end=round(np.nan_to_num(levels[-1].depth)),
+        first_drop_s=None if first is None else levels[first].t_s,
+        before_drop=[] if first is None else levels[max(0, first - BEFORE_DROP):first])
 
 
 def percentile(values: np.ndarray, q: float) -> float:
@@ -135,24 +268,44 @@ def largest(values: np.ndarray) -> float:
 
 
 def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, usage: Usage,
-              *, fusers: Sequence[str], routers: int, warmup_s: float, consumer_dropped: int,
-              fuser_inbox_full: int, rss_published: int, rss_received: int,
-              load_lag_p99_ms: float, load_lag_max_ms: float, load_kept_up: bool) -> PipelineRow:
-    """One row of the benchmark; `fusers` names the fuser processes in `usage`."""
-    split = latencies(schedule, window_ns, arrival)
+              health: Iterable[HealthNote], *, fusers: Sequence[str], routers: int,
+              warmup_s: float, readings_per_round: int, consumer_dropped: int,
+              rss_published: int, attitude_published: int, load_lag_p99_ms: float,
+              load_lag_max_ms: float, load_kept_up: bool) -> PipelineRow:
+    """One row of the benchmark; `fusers` names the fuser processes in `usage` and `health`."""
+    split = latencies(schedule, window_ns, arrival, readings_per_round)
     duration_s = (window_ns[1] - window_ns[0]) / 1e9
     fuser_cpu_s = sum(usage.cpu_s[name] for name in fusers)
     growth = max((usage.memory_peak_mb[name] / usage.memory_after_warmup_mb[name] - 1.0
                   for name in fusers), default=math.nan)
+    healths = {name: h for name, h in fuser_health(health, window_ns[0]).items() if name in fusers}
+    shown = healths.values()
+    rss_received = sum(h.batches for h in shown)
+    attitude_received = sum(h.attitude_samples for h in shown)
+    dropped = sum(h.dropped for h in shown)
+    queued = sum(h.queued_at_end for h in shown)
+    first = min((h for h in shown if h.first_drop_s is not None),
+                key=lambda h: h.first_drop_s, default=None)
+    warning = first.before_drop[-1] if first is not None and first.before_drop else None
     return PipelineRow(
         formations=schedule.formations, rate_hz=schedule.rate_hz,
         imu_rate_hz=schedule.imu_rate_hz, fusers=len(fusers), routers=routers,
         warmup_s=warmup_s, duration_s=duration_s,
         offered_per_s=split.offered / duration_s, delivered_per_s=split.delivered / duration_s,
         lost_fraction=1.0 - split.delivered / split.offered if split.offered else math.nan,
-        duplicates=split.duplicates, consumer_dropped=consumer_dropped,
-        fuser_inbox_full=fuser_inbox_full, rss_published=rss_published,
-        rss_received=rss_received,
+        duplicates=split.duplicates, incomplete_rounds=split.incomplete,
+        consumer_dropped=consumer_dropped, fuser_inbox_full=dropped,
+        rss_published=rss_published, rss_received=rss_received,
+        attitude_published=attitude_published, attitude_received=attitude_received,
+        fuser_queued_at_end=queued,
+        lost_on_the_way=(rss_published + attitude_published - rss_received - attitude_received
+                         - dropped - queued),
+        queue_age_peak_s=_peak(h.queue_age_peak_s for h in shown),
+        fuser_latency_p99_peak_ms=_peak(h.latency_p99_peak_ms for h in shown),
+        first_drop_s=None if first is None else first.first_drop_s,
+        queue_age_before_drop_s=None if warning is None else warning.oldest_age_s,
+        latency_p99_before_drop_ms=None if warning is None else warning.latency_p99_ms,
+        fuser_health=healths,
         latency_p50_ms=percentile(split.latency_ms, 50),
         latency_p99_ms=percentile(split.latency_ms, 99),
         latency_max_ms=largest(split.latency_ms),

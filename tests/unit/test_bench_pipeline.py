@@ -1,5 +1,6 @@
 """The pipeline benchmark's maths: its schedule, the latency split into attitude wait and
-processing, delivery and loss, the row's derived figures and the knee. No processes, no clocks."""
+processing, delivery and loss (and where it was), the fusers' Health over a run, the row's derived
+figures and the knee. No processes, no clocks."""
 
 from __future__ import annotations
 
@@ -10,11 +11,15 @@ import numpy as np
 import pytest
 
 from cofuse.services.bench import stats
+from cofuse.services.bench.consumer import HealthNote
+from cofuse.services.bench.pipeline import describe_drops, describe_loss, format_row
 from cofuse.services.bench.schedule import Schedule
 from cofuse.services.cli import main as cofuse
 
 START = 1_700_000_000_000_000_000
 MS = 1_000_000
+SECOND = 1_000_000_000
+FULL = 20  # readings of a round: 2 MNs × 10 RNs
 
 
 def brute_force_wait(schedule: Schedule, k: int, t: int) -> int:
@@ -94,10 +99,10 @@ def test_latency_splits_into_attitude_wait_and_processing_with_loss_and_duplicat
     names = ["cart1", "cart2", "cart1", "cart2", "cart1", "cart1", "cart2", "ghost"]
     arrival = stats.Arrival(
         formation=stats.formation_indices(names, {"cart1": 0, "cart2": 1}), t_ns=t,
-        received_ns=received)
-    split = stats.latencies(schedule, span, arrival)
+        received_ns=received, readings=np.full(len(t), FULL))
+    split = stats.latencies(schedule, span, arrival, FULL)
     # Round 9 is before the window and round 20 after it; "ghost" is no formation of the site.
-    assert (split.offered, split.delivered, split.duplicates) == (20, 4, 1)
+    assert (split.offered, split.delivered, split.incomplete, split.duplicates) == (20, 4, 0, 1)
     assert sorted(split.processing_ms.tolist()) == pytest.approx([5, 7, 9, 11])
     assert split.latency_ms == pytest.approx(split.attitude_wait_ms + split.processing_ms)
     expected_wait = [brute_force_wait(schedule, int(a), int(b)) / MS
@@ -109,8 +114,24 @@ def test_an_estimate_off_the_schedule_is_not_a_delivery():
     schedule = Schedule(START, 1, rate_hz=10, imu_rate_hz=10)
     t = schedule.round_time_ns([0], [10]) + 1
     split = stats.latencies(schedule, window(schedule, 1.0, 2.0),
-                            stats.Arrival(np.array([0]), t, t + 10 * MS))
+                            stats.Arrival(np.array([0]), t, t + 10 * MS, np.array([FULL])), FULL)
     assert (split.offered, split.delivered) == (10, 0)
+
+
+def test_an_estimate_missing_a_nodes_readings_does_not_deliver_its_round():
+    schedule = Schedule(START, 2, rate_hz=10, imu_rate_hz=10)
+    span = window(schedule, 1.0, 2.0)  # rounds 10..19 of both formations: 20 offered
+    k = np.array([0, 1, 1, 0])
+    r = np.array([10, 10, 10, 11])
+    t = schedule.round_time_ns(k, r)
+    received = t + schedule.attitude_wait_ns(k, t) + np.array([3, 5, 40, 7]) * MS
+    # (0, 10): one node's batch lost, the round fused with half its readings: not delivered.
+    # (1, 10): first half a round (from one fuser), then whole (another): delivered by the
+    # whole one, 40 ms. (0, 11): a track's first estimate, pooled from two rounds.
+    readings = np.array([FULL // 2, FULL // 2, FULL, 2 * FULL])
+    split = stats.latencies(schedule, span, stats.Arrival(k, t, received, readings), FULL)
+    assert (split.offered, split.delivered, split.incomplete, split.duplicates) == (20, 2, 1, 1)
+    assert sorted(split.processing_ms.tolist()) == pytest.approx([7, 40])
 
 
 def usage(**cpu: float) -> stats.Usage:
@@ -119,21 +140,96 @@ def usage(**cpu: float) -> stats.Usage:
                        memory_peak_mb={name: 100.0 + 10.0 * i for i, name in enumerate(cpu)})
 
 
+def health(process: str, t_s: float, *, depth: float = 0, age: float = 0.0,
+           wait: float | None = None, p99: int = 0, batches: int = 0, attitude: int = 0,
+           inbox_full: int = 0, **counters: int) -> HealthNote:
+    """A fuser's Health `t_s` after START, as the fuser publishes it: the inbox's levels in
+    gauges (shared/inbox.py), its latency in counters (services/fuse/cli.py)."""
+    return HealthNote(process, START + round(t_s * SECOND),
+                      {"batches": batches, "attitude_samples": attitude, "inbox_full": inbox_full,
+                       "latency_p99_ms": p99, **counters},
+                      {"inbox_depth": depth, "inbox_oldest_age_s": age,
+                       "inbox_max_wait_s": age if wait is None else wait})
+
+
+def overloaded(process: str = "fuse/f0", first_drop_at: int = 9) -> list[HealthNote]:
+    """One Health a second; the queue grows from 2 s on and the inbox is full by
+    `first_drop_at` s (its first Health counting a drop)."""
+    notes = []
+    for second in range(12):
+        growing = max(0, second - 1)
+        notes.append(health(process, second, depth=1000 * growing, age=0.25 * growing,
+                            p99=100 + 250 * growing, batches=100 * second,
+                            attitude=100 * second,
+                            inbox_full=0 if second < first_drop_at else 500 * second))
+    return notes
+
+
+def test_a_fusers_health_shows_its_queue_age_growing_before_its_first_drop():
+    notes = overloaded()
+    notes.insert(0, health("fuse/f0", 0.5, age=3.0, wait=4.0, p99=9000))  # a warm-up stall
+    random = np.random.default_rng(1).permutation(len(notes))  # arrival order is not time order
+    summary = stats.fuser_health([notes[i] for i in random], begin_ns=START + SECOND)
+    f0 = summary["fuse/f0"]
+    assert f0.healths == 13
+    # Peaks from the window's start (1 s) on: the warm-up's stall at 0.5 s is not among them.
+    assert f0.queue_age_peak_s == pytest.approx(0.25 * 10)
+    assert f0.depth_peak == 10_000 and f0.latency_p99_peak_ms == 100 + 250 * 10
+    # The first Health with a drop is at 9 s, 8 s into the window; the five before it, in order.
+    assert f0.first_drop_s == pytest.approx(8.0)
+    assert [h.t_s for h in f0.before_drop] == pytest.approx([3, 4, 5, 6, 7])
+    assert [h.oldest_age_s for h in f0.before_drop] == pytest.approx([0.75, 1.0, 1.25, 1.5, 1.75])
+    assert [h.latency_p99_ms for h in f0.before_drop] == [850, 1100, 1350, 1600, 1850]
+    assert all(h.dropped == 0 for h in f0.before_drop)
+    # The counts are the last Health's.
+    assert (f0.batches, f0.attitude_samples, f0.dropped, f0.queued_at_end) == (1100, 1100, 5500,
+                                                                               10_000)
+
+
+def test_a_fuser_that_never_dropped_or_dropped_before_its_first_health():
+    quiet = [health("fuse/f0", s, age=0.001 * s, p99=90) for s in range(5)]
+    early = [health("fuse/f1", s, inbox_full=3) for s in range(3)]
+    summary = stats.fuser_health(quiet + early, begin_ns=START)
+    assert summary["fuse/f0"].first_drop_s is None and summary["fuse/f0"].before_drop == []
+    assert summary["fuse/f0"].queue_age_peak_s == pytest.approx(0.004)
+    assert summary["fuse/f1"].first_drop_s == 0.0 and summary["fuse/f1"].before_drop == []
+
+
+def test_a_level_is_read_from_gauges_before_counters_and_is_nan_when_absent():
+    note = HealthNote("fuse/f0", START, {"latency_p99_ms": 70}, {"inbox_depth": 4.0})
+    assert stats.level(note, "inbox_depth") == 4.0
+    assert stats.level(note, "latency_p99_ms") == 70.0
+    assert math.isnan(stats.level(note, "inbox_oldest_age_s"))
+    moved = HealthNote("fuse/f0", START, {"latency_p99_ms": 70}, {"latency_p99_ms": 12.5})
+    assert stats.level(moved, "latency_p99_ms") == 12.5
+
+
+def delivered(schedule: Schedule, rounds: range) -> stats.Arrival:
+    k = np.repeat(np.arange(schedule.formations), len(rounds))
+    r = np.tile(np.asarray(rounds), schedule.formations)
+    t = schedule.round_time_ns(k, r)
+    return stats.Arrival(k, t, t + schedule.attitude_wait_ns(k, t) + 4 * MS,
+                         np.full(len(t), FULL))
+
+
+def summarize(schedule: Schedule, span: tuple[int, int], arrival: stats.Arrival,
+              notes: list[HealthNote], cpu: dict[str, float], **figures) -> stats.PipelineRow:
+    fusers = [name for name in cpu if name.startswith("fuse/")]
+    defaults = dict(routers=1, warmup_s=1.0, consumer_dropped=0, rss_published=0,
+                    attitude_published=0, load_lag_p99_ms=0.5, load_lag_max_ms=1.0,
+                    load_kept_up=True)
+    return stats.summarize(schedule, span, arrival, usage(**cpu), notes, fusers=fusers,
+                           readings_per_round=FULL, **(defaults | figures))
+
+
 def test_summarize_derives_rates_loss_cpu_shares_and_fuser_cost():
     schedule = Schedule(START, 2, rate_hz=10, imu_rate_hz=10)
     span = window(schedule, 1.0, 3.0)  # 40 rounds offered
-    k = np.repeat([0, 1], 15)
-    r = np.tile(np.arange(10, 25), 2)
-    t = schedule.round_time_ns(k, r)
-    received = t + schedule.attitude_wait_ns(k, t) + 4 * MS
-    row = stats.summarize(schedule, span, stats.Arrival(k, t, received),
-                          usage(**{"fuse/f0": 0.3, "fuse/f1": 0.5, "router/a": 0.2}),
-                          fusers=["fuse/f0", "fuse/f1"], routers=2, warmup_s=1.0,
-                          consumer_dropped=0, fuser_inbox_full=0, rss_published=60, rss_received=60,
-                          load_lag_p99_ms=0.5, load_lag_max_ms=1.0,
-                          load_kept_up=True)
+    notes = [health(f"fuse/f{i}", 3.5, batches=30, attitude=30) for i in range(2)]
+    row = summarize(schedule, span, delivered(schedule, range(10, 25)), notes,
+                    {"fuse/f0": 0.3, "fuse/f1": 0.5, "router/a": 0.2}, routers=2,
+                    rss_published=60, attitude_published=60)
     assert row.offered_per_s == 20.0 and row.delivered_per_s == 15.0
-    assert row.delivered_per_s <= row.offered_per_s
     assert row.lost_fraction == pytest.approx(1 - row.delivered_per_s / row.offered_per_s)
     assert row.processing_p99_ms == pytest.approx(4.0)
     assert row.latency_p99_ms <= row.attitude_wait_p99_ms + row.processing_p99_ms + 1e-9
@@ -141,27 +237,81 @@ def test_summarize_derives_rates_loss_cpu_shares_and_fuser_cost():
     assert row.fuser_us_per_update == pytest.approx(0.8 / 30 * 1e6)
     assert row.fuser_memory_growth == pytest.approx(0.1)  # fuse/f1: 100 MB → 110 MB
     assert (row.fusers, row.routers, row.duration_s) == (2, 2, 2.0)
+    assert (row.rss_received, row.attitude_received, row.lost_on_the_way) == (60, 60, 0)
+    assert row.first_drop_s is None and row.queue_age_before_drop_s is None
 
 
-def test_nothing_delivered_gives_total_loss_and_no_latencies():
+def test_summarize_tells_loss_on_the_way_from_loss_in_the_inbox_and_finds_the_first_drop():
+    schedule = Schedule(START, 2, rate_hz=10, imu_rate_hz=10)
+    span = window(schedule, 1.0, 11.0)
+    # f1 drops first (its first Health with a drop at 6 s), f0 later (at 9 s); a Health of a
+    # process that is no fuser of the run is ignored.
+    notes = (overloaded("fuse/f0", first_drop_at=9) + overloaded("fuse/f1", first_drop_at=6)
+             + [health("fuse/old", 5, inbox_full=99, batches=10**6)])
+    row = summarize(schedule, span, delivered(schedule, range(10, 60)), notes,
+                    {"fuse/f0": 1.0, "fuse/f1": 1.0}, rss_published=6000, attitude_published=6000)
+    assert row.lost_fraction == pytest.approx(0.5)  # 50 of the 100 rounds of each formation
+    # Each fuser's last Health: 1100 + 1100 taken, 5500 dropped, 10 000 still queued.
+    assert (row.rss_received, row.attitude_received) == (2200, 2200)
+    assert (row.fuser_inbox_full, row.fuser_queued_at_end) == (11_000, 20_000)
+    assert row.lost_on_the_way == 12_000 - 4400 - 11_000 - 20_000
+    assert row.first_drop_s == pytest.approx(5.0)
+    # f1's last Health before its drop (5 s): 4 s of growth.
+    assert row.queue_age_before_drop_s == pytest.approx(1.0)
+    assert row.latency_p99_before_drop_ms == 1100
+    assert row.queue_age_peak_s == pytest.approx(2.5)
+    assert set(row.fuser_health) == {"fuse/f0", "fuse/f1"}
+
+
+def test_the_summary_says_in_words_where_rounds_were_lost():
+    schedule = Schedule(START, 2, rate_hz=10, imu_rate_hz=10)
+    span = window(schedule, 1.0, 11.0)  # 200 rounds offered
+    notes = overloaded("fuse/f0", first_drop_at=9)
+    arrival = delivered(schedule, range(10, 100))
+    arrival.readings[:3] = FULL // 2  # three rounds came with one node's batch missing
+    row = summarize(schedule, span, arrival, notes, {"fuse/f0": 1.0},
+                    rss_published=30_000, attitude_published=10_000)
+    words = " ".join(describe_loss(row))
+    assert "lost 23 of the window's 200 rounds (3 of them came with a node's readings missing)" \
+        in words
+    # 40 000 published, 2200 taken, 5500 dropped, 10 000 queued: 22 300 never reached the fuser.
+    assert "Of the 40000 messages published: 22300 (55.8%) never reached a fuser: lost on the way" \
+        in words
+    assert "the fusers' inboxes dropped 5500 and still held 10000 at the end" in words
+    drops = describe_drops(row)  # its Health at 4..8 s: 3..7 s of growth
+    assert drops == ["fuse/f0 first dropped by 8.0 s into the window; its Health before it "
+                     "showed inbox depth 3000, 4000, 5000, 6000, 7000; oldest queued 0.75, "
+                     "1.00, 1.25, 1.50, 1.75 s; latency p99 850, 1100, 1350, 1600, 1850 ms"]
+    assert format_row(row).splitlines()[1:] == [f"       {line}"
+                                                for line in describe_loss(row) + drops]
+
+
+def test_nothing_lost_says_nothing_and_nothing_delivered_gives_total_loss():
     schedule = Schedule(START, 1, rate_hz=10, imu_rate_hz=10)
+    span = window(schedule, 0.0, 1.0)
+    quiet = [health("fuse/f0", 1.0, batches=10, attitude=10)]
+    row = summarize(schedule, span, delivered(schedule, range(10)), quiet, {"fuse/f0": 1.0},
+                    rss_published=10, attitude_published=10)
+    assert row.lost_fraction == 0.0 and describe_loss(row) == [] and describe_drops(row) == []
+    assert len(format_row(row).splitlines()) == 1
     empty = np.zeros(0, np.int64)
-    row = stats.summarize(schedule, window(schedule, 0.0, 1.0), stats.Arrival(empty, empty, empty),
-                          usage(**{"fuse/f0": 1.0}), fusers=["fuse/f0"], routers=1,
-                          warmup_s=0.0, consumer_dropped=3, fuser_inbox_full=7,
-                          rss_published=20, rss_received=0,
-                          load_lag_p99_ms=0.0,
-                          load_lag_max_ms=0.0, load_kept_up=True)
+    row = summarize(schedule, span, stats.Arrival(empty, empty, empty, empty), [],
+                    {"fuse/f0": 1.0}, consumer_dropped=3, rss_published=20)
     assert row.lost_fraction == 1.0 and row.delivered_per_s == 0.0
     assert math.isnan(row.latency_p99_ms) and math.isnan(row.fuser_us_per_update)
+    assert math.isnan(row.queue_age_peak_s) and row.lost_on_the_way == 20
+    assert "The consumer's own inbox dropped 3 estimates." in describe_loss(row)
 
 
 def row(K: int, lost: float, processing_p99: float) -> stats.PipelineRow:
     return stats.PipelineRow(
         formations=K, rate_hz=10, imu_rate_hz=10, fusers=1, routers=1, warmup_s=3,
         duration_s=20, offered_per_s=10 * K, delivered_per_s=10 * K * (1 - lost),
-        lost_fraction=lost, duplicates=0, consumer_dropped=0, fuser_inbox_full=0, rss_published=0,
-        rss_received=0, latency_p50_ms=50,
+        lost_fraction=lost, duplicates=0, incomplete_rounds=0, consumer_dropped=0,
+        fuser_inbox_full=0, rss_published=0, rss_received=0, attitude_published=0,
+        attitude_received=0, fuser_queued_at_end=0, lost_on_the_way=0, queue_age_peak_s=0,
+        fuser_latency_p99_peak_ms=0, first_drop_s=None, queue_age_before_drop_s=None,
+        latency_p99_before_drop_ms=None, fuser_health={}, latency_p50_ms=50,
         latency_p99_ms=processing_p99 + 100, latency_max_ms=500, attitude_wait_p50_ms=50,
         attitude_wait_p99_ms=99, processing_p50_ms=1, processing_p99_ms=processing_p99,
         processing_max_ms=processing_p99, cpu_fraction={}, memory_after_warmup_mb={},
@@ -193,7 +343,7 @@ def test_bad_options_are_usage_errors_before_anything_starts(args, message, caps
 def test_the_load_generator_refuses_what_it_cannot_draw(tmp_path, capsys):
     from cofuse.services.bench.pipeline import write_inputs
 
-    site_file, model_file, _, _ = write_inputs(2, tmp_path)
+    site_file, model_file, _ = write_inputs(2, tmp_path)
     common = ["bench", "load", "--start-ns", "0", "--duration", "1", "--report",
               str(tmp_path / "r.json")]
     site_3d = Path(__file__).resolve().parents[2] / "configs" / "site-3d.toml"
