@@ -324,7 +324,7 @@ def format_row(row: stats.PipelineRow) -> str:
             f"{row.attitude_wait_p99_ms:>8.1f} {row.processing_p99_ms:>8.1f} "
             f"{row.queue_age_peak_s:>7.2f} {fusers_cpu:>6.2f} {row.fuser_us_per_update:>8.1f} "
             f"{row.load_lag_p99_ms:>7.2f}{'' if row.load_kept_up else '!'}  {memory}")
-    return "\n".join([line, *(NOTE + text for text in describe_loss(row) + describe_drops(row))])
+    return "\n".join([line, *(NOTE + text for text in describe_loss(row) + describe_warnings(row))])
 
 
 HEADER = (f"{'K':>6} {'offered/s':>9} {'deliv/s':>9} {'lost':>7} {'dropped':>8} {'p50 ms':>7} "
@@ -338,39 +338,52 @@ def describe_loss(row: stats.PipelineRow) -> list[str]:
     offered = round(row.offered_per_s * row.duration_s)
     lost = offered - round(row.delivered_per_s * row.duration_s)
     published = row.rss_published + row.attitude_published
-    if lost == 0 and row.lost_on_the_way == 0 and row.fuser_inbox_full == 0:
+    on_the_way, dropped, queued = (row.lost_on_the_way, row.fuser_inbox_full,
+                                   row.fuser_queued_at_end)
+    if lost == 0 and on_the_way == 0 and dropped == 0:
         return []
-    lines = [f"lost {lost} of the window's {offered} rounds"
+    lines = [f"Lost {lost} of the window's {offered} rounds"
              + (f" ({row.incomplete_rounds} of them came with a node's readings missing)"
                 if row.incomplete_rounds else "") + "."]
-    if row.lost_on_the_way < 0:
-        way = (f"the fusers received {-row.lost_on_the_way} more than were published (a "
-               f"formation subscribed by two fusers at once)")
-    else:
-        way = (f"{row.lost_on_the_way} ({row.lost_on_the_way / published:.1%}) never reached a "
-               f"fuser: lost on the way (Zenoh drops a put it cannot queue, uncounted)")
-    lines.append(f"Of the {published} messages published: {way}; the fusers' inboxes dropped "
-                 f"{row.fuser_inbox_full} and still held {row.fuser_queued_at_end} at the end.")
+    most, place = max([(on_the_way, "on the way to the fusers"),
+                       (dropped, "in the fusers' inboxes (full)"),
+                       (queued, "still queued in the fusers' inboxes when the run ended (too "
+                                "late)")], key=lambda count_place: count_place[0])
+    where = (f"Where: mostly {place}." if most > 0 else
+             "Where: no message was lost; the rounds were late or not fused in the fusers.")
+    lines.append(f"{where} Of the {published} messages published (RSS and attitude), "
+                 + (f"{on_the_way} ({on_the_way / published:.1%}) never reached a fuser "
+                    f"(Zenoh drops a put it cannot queue, and nothing counts it)"
+                    if on_the_way >= 0 else
+                    f"the fusers received {-on_the_way} more than were published (a formation "
+                    f"subscribed by two fusers at once)")
+                 + f"; the fusers' inboxes dropped {dropped} and still held {queued} at the end.")
     if row.consumer_dropped:
         lines.append(f"The consumer's own inbox dropped {row.consumer_dropped} estimates.")
     return lines
 
 
-def describe_drops(row: stats.PipelineRow) -> list[str]:
-    """The Health of each fuser that dropped, up to its first drop."""
+def describe_warnings(row: stats.PipelineRow) -> list[str]:
+    """What the fusers' Health showed before the first drop of each and before the run's first
+    lost round: the warning an operator had."""
     lines = []
     for name, health in row.fuser_health.items():
-        if health.first_drop_s is None:
-            continue
-        text = f"{name} first dropped by {health.first_drop_s:.1f} s into the window"
-        if health.before_drop:
-            depth = ", ".join(f"{h.depth:.0f}" for h in health.before_drop)
-            ages = ", ".join(f"{h.oldest_age_s:.2f}" for h in health.before_drop)
-            p99 = ", ".join(f"{h.latency_p99_ms:.0f}" for h in health.before_drop)
-            text += (f"; its Health before it showed inbox depth {depth}; oldest queued "
-                     f"{ages} s; latency p99 {p99} ms")
-        lines.append(text)
+        if health.first_drop_s is not None:
+            lines.append(f"{name} first dropped by {health.first_drop_s:.1f} s into the window"
+                         + (f"; its Health before it showed {_levels(health.before_drop)}"
+                            if health.before_drop else "; it had published no Health before"))
+    if row.first_loss_s is not None:
+        lines.append(f"The first lost round was read {row.first_loss_s:.1f} s into the window.")
+        lines += [f"{name}'s Health before it showed {_levels(health.before_loss)}"
+                  for name, health in row.fuser_health.items() if health.before_loss]
     return lines
+
+
+def _levels(levels: list[stats.HealthLevel]) -> str:
+    depth = ", ".join(f"{h.depth:.0f}" for h in levels)
+    ages = ", ".join(f"{h.oldest_age_s:.2f}" for h in levels)
+    p99 = ", ".join(f"{h.latency_p99_ms:.0f}" for h in levels)
+    return f"inbox depth {depth}; oldest queued {ages} s; latency p99 {p99} ms"
 
 
 def describe_knee(rows: list[stats.PipelineRow]) -> str:

@@ -77,12 +77,24 @@ class Schedule:
         r = offset // self.period_ns
         return np.where((offset >= 0) & (offset % self.period_ns == 0), r, -1)
 
+    def _first_round_at_or_after(self, t_ns: int) -> Ints:
+        """(K,) each formation's first round read at or after t_ns."""
+        return np.maximum(_ceil_div(t_ns - self.start_ns - self.rss_phase_ns, self.period_ns), 0)
+
+    def _round_counts(self, begin_ns: int, end_ns: int) -> tuple[Ints, Ints]:
+        first = self._first_round_at_or_after(begin_ns)
+        return first, np.maximum(self._first_round_at_or_after(end_ns) - first, 0)
+
     def rounds_between(self, begin_ns: int, end_ns: int) -> int:
         """How many rounds (of all formations) are read in [begin_ns, end_ns)."""
-        def first_at_or_after(t: int) -> Ints:
-            return np.maximum(_ceil_div(t - self.start_ns - self.rss_phase_ns, self.period_ns), 0)
+        return int(self._round_counts(begin_ns, end_ns)[1].sum())
 
-        return int(np.sum(np.maximum(first_at_or_after(end_ns) - first_at_or_after(begin_ns), 0)))
+    def rounds_in(self, begin_ns: int, end_ns: int) -> tuple[Ints, Ints]:
+        """(formation k, round r) of every round read in [begin_ns, end_ns), by formation."""
+        first, count = self._round_counts(begin_ns, end_ns)
+        k = np.repeat(np.arange(self.formations), count)
+        within = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+        return k, np.repeat(first, count) + within
 
     def attitude_wait_ns(self, k: ArrayLike, t_ns: ArrayLike) -> Ints:
         """For rounds of formations k at times t_ns: how long after t the last of the

@@ -85,6 +85,8 @@ class Latencies:
     delivered: int
     incomplete: int
     duplicates: int
+    first_lost_ns: int | None
+    """The reading time of the window's first round not delivered; None if none was lost."""
     latency_ms: np.ndarray
     attitude_wait_ms: np.ndarray
     processing_ms: np.ndarray
@@ -118,6 +120,9 @@ class FuserHealth(msgspec.Struct, frozen=True):
     """The time of its first Health that counted a drop (the drop came after the Health before)."""
     before_drop: list[HealthLevel]
     """Up to BEFORE_DROP of its Health messages before that one, oldest first."""
+    before_loss: list[HealthLevel]
+    """Up to BEFORE_DROP of its Health messages published before the run's first lost round
+    was read (however it was lost: on the way, in an inbox, late), oldest first."""
 
 
 class PipelineRow(msgspec.Struct, frozen=True):
@@ -162,6 +167,13 @@ class PipelineRow(msgspec.Struct, frozen=True):
     latency_p99_before_drop_ms: float | None
     """The oldest queued message's age and the latency p99 in that fuser's last Health before
     its first drop: the warning an operator had (None without a drop or a Health before it)."""
+    first_loss_s: float | None
+    """The reading time of the window's first lost round, from the window's start; None when
+    nothing was lost. Loss on the way shows in no drop counter, only here."""
+    queue_age_before_loss_s: float | None
+    latency_p99_before_loss_ms: float | None
+    """The largest oldest-queued age and latency p99 in the fusers' last Health messages
+    published before that round was read (None without a loss or a Health before it)."""
     fuser_health: dict[str, FuserHealth]
     """Per fuser process: what its Health showed over the run."""
     latency_p50_ms: float
@@ -190,7 +202,6 @@ def latencies(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival,
     """Offered, delivered and incomplete rounds of the window, and each delivered round's
     latency split (its first complete estimate's). A round has `readings_per_round` readings."""
     begin, end = window_ns
-    offered = schedule.rounds_between(begin, end)
     k = np.asarray(arrival.formation, np.intp)
     t = np.asarray(arrival.t_ns, np.int64)
     received = np.asarray(arrival.received_ns, np.int64)
@@ -208,11 +219,16 @@ def latencies(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival,
     by_arrival = np.argsort(received, kind="stable")
     k, t, rounds, received = k[by_arrival], t[by_arrival], rounds[by_arrival], received[by_arrival]
     _, first = np.unique(rounds, return_index=True)
+    offered_k, offered_r = schedule.rounds_in(begin, end)
+    lost = ~np.isin(offered_r * schedule.formations + offered_k, rounds[first])
+    first_lost = (int(schedule.round_time_ns(offered_k[lost], offered_r[lost]).min())
+                  if lost.any() else None)
     k, t, received = k[first], t[first], received[first]
     latency = received - t
     wait = schedule.attitude_wait_ns(k, t)
-    return Latencies(offered=offered, delivered=len(first), incomplete=arrived - len(first),
-                     duplicates=int(inside.sum()) - arrived,
+    return Latencies(offered=len(offered_k), delivered=len(first),
+                     incomplete=arrived - len(first), duplicates=int(inside.sum()) - arrived,
+                     first_lost_ns=first_lost,
                      latency_ms=latency / 1e6, attitude_wait_ms=wait / 1e6,
                      processing_ms=(latency - wait) / 1e6)
 
@@ -229,17 +245,20 @@ def _peak(values: Iterable[float]) -> float:
     return max((v for v in values if not math.isnan(v)), default=math.nan)
 
 
-def fuser_health(notes: Iterable[HealthNote], begin_ns: int) -> dict[str, FuserHealth]:
+def fuser_health(notes: Iterable[HealthNote], begin_ns: int, first_lost_ns: int | None = None
+                 ) -> dict[str, FuserHealth]:
     """Each fuser's Health messages (any order) summarised, by process; `begin_ns` is the
-    measured window's start."""
+    measured window's start, `first_lost_ns` the first lost round's reading time (if any)."""
     by_process: dict[str, list[HealthNote]] = {}
     for note in notes:
         by_process.setdefault(note.process, []).append(note)
-    return {process: _one_fuser(sorted(series, key=lambda note: note.t_ns), begin_ns)
+    return {process: _one_fuser(sorted(series, key=lambda note: note.t_ns), begin_ns,
+                                first_lost_ns)
             for process, series in by_process.items()}
 
 
-def _one_fuser(series: list[HealthNote], begin_ns: int) -> FuserHealth:
+def _one_fuser(series: list[HealthNote], begin_ns: int, first_lost_ns: int | None
+               ) -> FuserHealth:
     levels = [HealthLevel(t_s=(note.t_ns - begin_ns) / 1e9, depth=level(note, DEPTH),
                           oldest_age_s=level(note, OLDEST_AGE), max_wait_s=level(note, MAX_WAIT),
                           latency_p99_ms=level(note, LATENCY_P99),
@@ -247,6 +266,8 @@ def _one_fuser(series: list[HealthNote], begin_ns: int) -> FuserHealth:
               for note in series]
     measured = [health for health in levels if health.t_s >= 0]
     first = next((i for i, health in enumerate(levels) if health.dropped > 0), None)
+    before_loss = ([] if first_lost_ns is None else
+                   [h for note, h in zip(series, levels) if note.t_ns < first_lost_ns])
     last = series[-1]
     return FuserHealth(
         healths=len(levels), queue_age_peak_s=_peak(h.max_wait_s for h in measured),
@@ -255,7 +276,8 @@ def _one_fuser(series: list[HealthNote], begin_ns: int) -> FuserHealth:
         batches=last.counters.get(TAKEN[0], 0), attitude_samples=last.counters.get(TAKEN[1], 0),
         dropped=levels[-1].dropped, queued_at_end=round(np.nan_to_num(levels[-1].depth)),
         first_drop_s=None if first is None else levels[first].t_s,
-        before_drop=[] if first is None else levels[max(0, first - BEFORE_DROP):first])
+        before_drop=[] if first is None else levels[max(0, first - BEFORE_DROP):first],
+        before_loss=before_loss[-BEFORE_DROP:])
 
 
 def percentile(values: np.ndarray, q: float) -> float:
@@ -278,7 +300,8 @@ def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, 
     fuser_cpu_s = sum(usage.cpu_s[name] for name in fusers)
     growth = max((usage.memory_peak_mb[name] / usage.memory_after_warmup_mb[name] - 1.0
                   for name in fusers), default=math.nan)
-    healths = {name: h for name, h in fuser_health(health, window_ns[0]).items() if name in fusers}
+    summaries = fuser_health(health, window_ns[0], split.first_lost_ns)
+    healths = {name: h for name, h in summaries.items() if name in fusers}
     shown = healths.values()
     rss_received = sum(h.batches for h in shown)
     attitude_received = sum(h.attitude_samples for h in shown)
@@ -287,6 +310,7 @@ def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, 
     first = min((h for h in shown if h.first_drop_s is not None),
                 key=lambda h: h.first_drop_s, default=None)
     warning = first.before_drop[-1] if first is not None and first.before_drop else None
+    before_loss = [h.before_loss[-1] for h in shown if h.before_loss]
     return PipelineRow(
         formations=schedule.formations, rate_hz=schedule.rate_hz,
         imu_rate_hz=schedule.imu_rate_hz, fusers=len(fusers), routers=routers,
@@ -305,6 +329,11 @@ def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, 
         first_drop_s=None if first is None else first.first_drop_s,
         queue_age_before_drop_s=None if warning is None else warning.oldest_age_s,
         latency_p99_before_drop_ms=None if warning is None else warning.latency_p99_ms,
+        first_loss_s=(None if split.first_lost_ns is None
+                      else (split.first_lost_ns - window_ns[0]) / 1e9),
+        queue_age_before_loss_s=_peak(h.oldest_age_s for h in before_loss) if before_loss else None,
+        latency_p99_before_loss_ms=(_peak(h.latency_p99_ms for h in before_loss)
+                                    if before_loss else None),
         fuser_health=healths,
         latency_p50_ms=percentile(split.latency_ms, 50),
         latency_p99_ms=percentile(split.latency_ms, 99),

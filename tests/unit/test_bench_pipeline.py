@@ -12,7 +12,7 @@ import pytest
 
 from cofuse.services.bench import stats
 from cofuse.services.bench.consumer import HealthNote
-from cofuse.services.bench.pipeline import describe_drops, describe_loss, format_row
+from cofuse.services.bench.pipeline import describe_loss, describe_warnings, format_row
 from cofuse.services.bench.schedule import Schedule
 from cofuse.services.cli import main as cofuse
 
@@ -64,6 +64,19 @@ def test_rounds_between_counts_each_round_in_the_half_open_window():
     # [start, start + 25 ms) holds only formation 0's round 0; its end is excluded.
     assert schedule.rounds_between(START, START + 25 * MS) == 1
     assert schedule.rounds_between(START - second, START) == 0
+
+
+def test_rounds_in_lists_exactly_the_rounds_rounds_between_counts():
+    schedule = Schedule(START, 4, rate_hz=10, imu_rate_hz=10)
+    begin, end = START + 130 * MS, START + 1_030 * MS
+    k, r = schedule.rounds_in(begin, end)
+    t = schedule.round_time_ns(k, r)
+    assert len(k) == schedule.rounds_between(begin, end) == 36
+    assert ((t >= begin) & (t < end)).all()
+    # Formation 0's rounds at 0.2..1.0 s, formation 3's (75 ms later) at 0.175..0.975 s.
+    assert r[k == 0].tolist() == list(range(2, 11)) and r[k == 3].tolist() == list(range(1, 10))
+    assert len(set(zip(k.tolist(), r.tolist()))) == 36
+    assert [len(a) for a in schedule.rounds_in(START, START)] == [0, 0]
 
 
 @pytest.mark.parametrize("imu_rate", [10.0, 20.0, 7.0])
@@ -131,6 +144,7 @@ def test_an_estimate_missing_a_nodes_readings_does_not_deliver_its_round():
     readings = np.array([FULL // 2, FULL // 2, FULL, 2 * FULL])
     split = stats.latencies(schedule, span, stats.Arrival(k, t, received, readings), FULL)
     assert (split.offered, split.delivered, split.incomplete, split.duplicates) == (20, 2, 1, 1)
+    assert split.first_lost_ns == t[0]  # (0, 10): the window's first round
     assert sorted(split.processing_ms.tolist()) == pytest.approx([7, 40])
 
 
@@ -263,27 +277,51 @@ def test_summarize_tells_loss_on_the_way_from_loss_in_the_inbox_and_finds_the_fi
     assert set(row.fuser_health) == {"fuse/f0", "fuse/f1"}
 
 
-def test_the_summary_says_in_words_where_rounds_were_lost():
+def test_the_summary_says_in_words_where_rounds_were_lost_and_what_health_showed_before():
     schedule = Schedule(START, 2, rate_hz=10, imu_rate_hz=10)
-    span = window(schedule, 1.0, 11.0)  # 200 rounds offered
+    span = window(schedule, 1.0, 11.0)  # rounds 10..109 of each formation: 200 offered
     notes = overloaded("fuse/f0", first_drop_at=9)
     arrival = delivered(schedule, range(10, 100))
-    arrival.readings[:3] = FULL // 2  # three rounds came with one node's batch missing
+    # Three rounds of cart2 (50..52, read from 5.05 s) came with one node's batch missing.
+    arrival.readings[90 + 40:90 + 43] = FULL // 2
     row = summarize(schedule, span, arrival, notes, {"fuse/f0": 1.0},
                     rss_published=30_000, attitude_published=10_000)
-    words = " ".join(describe_loss(row))
-    assert "lost 23 of the window's 200 rounds (3 of them came with a node's readings missing)" \
-        in words
+    loss = describe_loss(row)
+    assert loss[0] == ("Lost 23 of the window's 200 rounds (3 of them came with a node's "
+                       "readings missing).")
     # 40 000 published, 2200 taken, 5500 dropped, 10 000 queued: 22 300 never reached the fuser.
-    assert "Of the 40000 messages published: 22300 (55.8%) never reached a fuser: lost on the way" \
-        in words
-    assert "the fusers' inboxes dropped 5500 and still held 10000 at the end" in words
-    drops = describe_drops(row)  # its Health at 4..8 s: 3..7 s of growth
-    assert drops == ["fuse/f0 first dropped by 8.0 s into the window; its Health before it "
-                     "showed inbox depth 3000, 4000, 5000, 6000, 7000; oldest queued 0.75, "
-                     "1.00, 1.25, 1.50, 1.75 s; latency p99 850, 1100, 1350, 1600, 1850 ms"]
-    assert format_row(row).splitlines()[1:] == [f"       {line}"
-                                                for line in describe_loss(row) + drops]
+    assert loss[1] == ("Where: mostly on the way to the fusers. Of the 40000 messages published "
+                       "(RSS and attitude), 22300 (55.8%) never reached a fuser (Zenoh drops a "
+                       "put it cannot queue, and nothing counts it); the fusers' inboxes dropped "
+                       "5500 and still held 10000 at the end.")
+    warnings = describe_warnings(row)
+    assert warnings == [
+        # Its Health at 4..8 s: 3..7 s of growth.
+        "fuse/f0 first dropped by 8.0 s into the window; its Health before it showed inbox "
+        "depth 3000, 4000, 5000, 6000, 7000; oldest queued 0.75, 1.00, 1.25, 1.50, 1.75 s; "
+        "latency p99 850, 1100, 1350, 1600, 1850 ms",
+        "The first lost round was read 4.0 s into the window.",
+        # Its Health at 1..5 s, before 5.05 s.
+        "fuse/f0's Health before it showed inbox depth 0, 1000, 2000, 3000, 4000; oldest queued "
+        "0.00, 0.25, 0.50, 0.75, 1.00 s; latency p99 100, 350, 600, 850, 1100 ms"]
+    assert row.first_loss_s == pytest.approx(4.05)
+    assert (row.queue_age_before_loss_s, row.latency_p99_before_loss_ms) == (1.0, 1100)
+    assert format_row(row).splitlines()[1:] == [f"       {line}" for line in loss + warnings]
+
+
+def test_where_says_the_inbox_or_no_message_when_nothing_was_lost_on_the_way():
+    schedule = Schedule(START, 1, rate_hz=10, imu_rate_hz=10)
+    span = window(schedule, 1.0, 2.0)
+    notes = [health("fuse/f0", 2.5, batches=25, attitude=25, inbox_full=10)]
+    row = summarize(schedule, span, delivered(schedule, range(10, 18)), notes, {"fuse/f0": 1.0},
+                    rss_published=30, attitude_published=30)
+    assert describe_loss(row)[1].startswith("Where: mostly in the fusers' inboxes (full). Of the "
+                                            "60 messages published (RSS and attitude), 0 (0.0%)")
+    notes = [health("fuse/f0", 2.5, batches=30, attitude=30)]
+    row = summarize(schedule, span, delivered(schedule, range(10, 18)), notes, {"fuse/f0": 1.0},
+                    rss_published=30, attitude_published=30)
+    assert describe_loss(row)[1].startswith("Where: no message was lost; the rounds were late "
+                                            "or not fused in the fusers.")
 
 
 def test_nothing_lost_says_nothing_and_nothing_delivered_gives_total_loss():
@@ -292,7 +330,7 @@ def test_nothing_lost_says_nothing_and_nothing_delivered_gives_total_loss():
     quiet = [health("fuse/f0", 1.0, batches=10, attitude=10)]
     row = summarize(schedule, span, delivered(schedule, range(10)), quiet, {"fuse/f0": 1.0},
                     rss_published=10, attitude_published=10)
-    assert row.lost_fraction == 0.0 and describe_loss(row) == [] and describe_drops(row) == []
+    assert row.lost_fraction == 0.0 and describe_loss(row) == [] and describe_warnings(row) == []
     assert len(format_row(row).splitlines()) == 1
     empty = np.zeros(0, np.int64)
     row = summarize(schedule, span, stats.Arrival(empty, empty, empty, empty), [],
@@ -311,7 +349,8 @@ def row(K: int, lost: float, processing_p99: float) -> stats.PipelineRow:
         fuser_inbox_full=0, rss_published=0, rss_received=0, attitude_published=0,
         attitude_received=0, fuser_queued_at_end=0, lost_on_the_way=0, queue_age_peak_s=0,
         fuser_latency_p99_peak_ms=0, first_drop_s=None, queue_age_before_drop_s=None,
-        latency_p99_before_drop_ms=None, fuser_health={}, latency_p50_ms=50,
+        latency_p99_before_drop_ms=None, first_loss_s=None, queue_age_before_loss_s=None,
+        latency_p99_before_loss_ms=None, fuser_health={}, latency_p50_ms=50,
         latency_p99_ms=processing_p99 + 100, latency_max_ms=500, attitude_wait_p50_ms=50,
         attitude_wait_p99_ms=99, processing_p50_ms=1, processing_p99_ms=processing_p99,
         processing_max_ms=processing_p99, cpu_fraction={}, memory_after_warmup_mb={},
