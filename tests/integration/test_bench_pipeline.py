@@ -1,15 +1,18 @@
 """A very short run of `cofuse bench pipeline` through both of its routing paths (two routers,
-two fusers): the rows it writes have the documented keys and consistent numbers. Not a
-measurement: nothing here bounds a latency or a rate beyond "something came through"."""
+two fusers): a consumer on the second router receives the estimates of every formation, fused
+there from readings published on the first, and the rows it writes have the documented keys and
+consistent numbers. Not a measurement: nothing here bounds a latency or a rate beyond "every
+formation came through"."""
 
 from __future__ import annotations
 
 import json
-import subprocess
 
+import msgspec
 import pytest
 
-from .conftest import COFUSE, REPO
+from cofuse.services.bench.consumer import Arrivals
+from cofuse.shared.site import load_site
 
 pytestmark = pytest.mark.integration
 
@@ -17,36 +20,60 @@ KEYS = {"formations", "rate_hz", "imu_rate_hz", "fusers", "routers", "offered_pe
         "delivered_per_s", "lost_fraction", "latency_p50_ms", "latency_p99_ms",
         "attitude_wait_p99_ms", "processing_p99_ms", "cpu_fraction", "fuser_us_per_update",
         "memory_after_warmup_mb", "memory_peak_mb", "fuser_memory_growth", "load_kept_up",
-        "fuser_inbox_full"}
+        "fuser_inbox_full", "incomplete_rounds", "lost_on_the_way", "queue_age_peak_s",
+        "first_drop_s", "queue_age_before_drop_s", "latency_p99_before_drop_ms", "first_loss_s",
+        "fuser_health"}
+HANG_GUARD_S = 400.0
+"""Only ends the wait for a benchmark that hangs: each K takes about 15 s on an idle machine,
+and the benchmark's own bounds (two minutes for any process to become ready) come first."""
 
 
-def test_a_tiny_pipeline_run_writes_consistent_rows(tmp_path):
-    out = tmp_path / "rows.json"
-    result = subprocess.run(
-        [*COFUSE, "bench", "pipeline", "--formations", "2,3",
-         "--rate", "10", "--imu-rate", "10", "--warmup", "1", "--duration", "2", "--fusers", "2",
-         "--routers", "2", "--json", str(out), "--run-dir", str(tmp_path / "runs")],
-        cwd=REPO, capture_output=True, text=True, timeout=240)
-    assert result.returncode == 0, result.stdout + result.stderr
-    assert "knee:" in result.stdout
+def option(args: list[str], name: str) -> str:
+    return args[args.index(name) + 1]
+
+
+def test_estimates_fused_on_the_second_router_come_from_readings_on_the_first(launch, tmp_path):
+    out, runs = tmp_path / "rows.json", tmp_path / "runs"
+    bench = launch("bench", "pipeline", "--formations", "2,3", "--rate", "10", "--imu-rate", "10",
+                   "--warmup", "1", "--duration", "2", "--fusers", "2", "--routers", "2",
+                   "--json", out, "--run-dir", runs)
+    code = bench.wait(HANG_GUARD_S)
+    assert code == 0, bench.output()
+    assert "knee:" in bench.output()
     rows = json.loads(out.read_text())
     assert [row["formations"] for row in rows] == [2, 3]
     for row in rows:
+        run = runs / f"K{row['formations']}"
+        # The wiring: the generator on router a; router b connected to a; fusers and
+        # consumer on b. Every estimate the consumer noted was fused on b.
+        processes = json.loads((run / "processes.json").read_text())
+        a, b = (option(processes[f"router/{name}"], "--listen") for name in "ab")
+        assert option(processes["router/b"], "--connect") == a
+        assert option(processes["bench-load/main"], "--connect") == a
+        for name in ("fuse/f0", "fuse/f1", "bench-consumer/main"):
+            assert option(processes[name], "--connect") == b
+        # Every formation's estimates reached the consumer on b, and every one carries the
+        # reading time of a round the generator published on a (or it would not count).
+        notes = msgspec.msgpack.decode((run / "arrivals.msgpack").read_bytes(), type=Arrivals)
+        formations = {f.name for f in load_site(run / "site.toml").formations}
+        assert set(notes.formation) == formations
+        assert 0 < row["delivered_per_s"] <= row["offered_per_s"]
+        assert row["offered_per_s"] == pytest.approx(10 * row["formations"])
+        # The fusers on b received the readings published on a and together owned every formation.
+        assert 0 < row["rss_received"] <= row["rss_published"] == 40 * 2 * row["formations"]
+        last = {note.process: note.counters for note in notes.fuser_health}
+        assert set(last) == {"fuse/f0", "fuse/f1"}
+        assert sum(counters["formations_owned"] for counters in last.values()) == row["formations"]
+
         assert KEYS <= set(row)
         assert (row["fusers"], row["routers"], row["rate_hz"], row["imu_rate_hz"]) == (2, 2, 10, 10)
-        # Every round of the 2 s window is offered once: K formations at 10 Hz.
-        assert row["offered_per_s"] == pytest.approx(10 * row["formations"])
-        # Readings ingested on the first router reached the fusers and the consumer on the second.
-        assert 0 < row["delivered_per_s"] <= row["offered_per_s"]
         assert row["lost_fraction"] == pytest.approx(1 - row["delivered_per_s"] / row["offered_per_s"])
         assert 0 <= row["attitude_wait_p99_ms"] <= 100.0  # at most one IMU period at 10 Hz
         assert row["latency_p50_ms"] <= row["latency_p99_ms"]
-        assert set(row["cpu_fraction"]) == {"router/a", "router/b", "fuse/f0", "fuse/f1",
-                                            "bench-consumer/main", "bench-load/main"}
+        assert set(row["cpu_fraction"]) == set(processes)
         assert all(share >= 0 for share in row["cpu_fraction"].values())
         assert row["fuser_us_per_update"] > 0
-        # 1 s warm-up + 2 s window + 1 s tail at 10 Hz: 40 rounds of one batch per MN.
-        assert row["rss_published"] == 40 * 2 * row["formations"]
-        assert 0 < row["rss_received"] <= row["rss_published"]
+        assert set(row["fuser_health"]) == {"fuse/f0", "fuse/f1"}
+        assert all(health["healths"] >= 2 for health in row["fuser_health"].values())
         for name, peak in row["memory_peak_mb"].items():
             assert peak >= row["memory_after_warmup_mb"][name] > 0
