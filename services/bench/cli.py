@@ -53,13 +53,18 @@ for K two-node formations walking the paper-2d corridor (one RssBatch per MN per
 with its ten RN readings, and each MN's attitude), on their keys, spread over each period. Run
 once per K, fresh processes each time.
 
-Reported per K: estimates offered (rounds in the measured window) and delivered per second, the
-share lost, the messages the fusers' inboxes dropped (`inbox_full` of their Health), the latency from each round's reading time to the consumer receiving its estimate
-(p50, p99, max) split into the wait for the bracketing attitude sample (from the generator's
-schedule) and the processing after it, each process's CPU share (1.0 = one core) and memory,
-fuser CPU time per formation-update, and the generator's lag behind its schedule (`!` when it
-did not keep up). The warm-up is excluded from every figure. Then the knee: the largest K with
-nothing lost and processing p99 <= 50 ms.
+Reported per K: estimates offered (rounds in the measured window) and delivered per second (a
+round is delivered by an estimate that used all its readings), the share lost, the messages the
+fusers' inboxes dropped (`inbox_full` of their Health), the latency from each round's reading
+time to the consumer receiving its estimate (p50, p99, max) split into the wait for the
+bracketing attitude sample (from the generator's schedule) and the processing after it, the
+longest wait in a fuser's inbox (`qage`, from their Health), each process's CPU share (1.0 = one
+core) and memory, fuser CPU time per formation-update, and the generator's lag behind its
+schedule (`!` when it did not keep up). Under a row with loss, in words: where the messages were
+lost (on the way to the fusers, in their inboxes, still queued at the end), and what the fusers'
+Health showed (inbox depth, oldest queued message, latency p99) before each one's first drop and
+before the first lost round. The warm-up is excluded from every figure. Then the knee: the
+largest K with nothing lost and processing p99 <= 50 ms.
 
 The F fusers (--fusers) share the formations by rendezvous hashing over their liveliness tokens,
 as any number of `cofuse fuse` instances of a site do.

@@ -340,26 +340,33 @@ def describe_loss(row: stats.PipelineRow) -> list[str]:
     published = row.rss_published + row.attitude_published
     on_the_way, dropped, queued = (row.lost_on_the_way, row.fuser_inbox_full,
                                    row.fuser_queued_at_end)
-    if lost == 0 and on_the_way == 0 and dropped == 0:
+    estimates_lost = row.estimates_lost_on_the_way
+    if lost == 0 and on_the_way == dropped == estimates_lost == row.consumer_dropped == 0:
         return []
     lines = [f"Lost {lost} of the window's {offered} rounds"
              + (f" ({row.incomplete_rounds} of them came with a node's readings missing)"
                 if row.incomplete_rounds else "") + "."]
-    most, place = max([(on_the_way, "on the way to the fusers"),
-                       (dropped, "in the fusers' inboxes (full)"),
-                       (queued, "still queued in the fusers' inboxes when the run ended (too "
-                                "late)")], key=lambda count_place: count_place[0])
+    most, place = max([
+        (on_the_way, "on the way to the fusers"),
+        (dropped, "in the fusers' inboxes (full)"),
+        (queued, "still queued in the fusers' inboxes when the run ended (too late)"),
+        (estimates_lost, "on the way from the fusers to the consumer"),
+        (row.consumer_dropped, "in the consumer's inbox (full)")],
+        key=lambda count_place: count_place[0])
     where = (f"Where: mostly {place}." if most > 0 else
-             "Where: no message was lost; the rounds were late or not fused in the fusers.")
+             "Where: no message or estimate was lost or dropped; the rounds were not fused "
+             "(see the fusers' counters) or their estimates came after the grace period.")
     lines.append(f"{where} Of the {published} messages published (RSS and attitude), "
                  + (f"{on_the_way} ({on_the_way / published:.1%}) never reached a fuser "
                     f"(Zenoh drops a put it cannot queue, and nothing counts it)"
                     if on_the_way >= 0 else
                     f"the fusers received {-on_the_way} more than were published (a formation "
                     f"subscribed by two fusers at once)")
-                 + f"; the fusers' inboxes dropped {dropped} and still held {queued} at the end.")
-    if row.consumer_dropped:
-        lines.append(f"The consumer's own inbox dropped {row.consumer_dropped} estimates.")
+                 + f"; the fusers' inboxes dropped {dropped} and still held {queued} at the end;"
+                 f" of the {row.estimates_published} estimates they published, at least "
+                 f"{estimates_lost} never reached the consumer"
+                 + (f", whose inbox dropped {row.consumer_dropped}" if row.consumer_dropped
+                    else "") + ".")
     return lines
 
 

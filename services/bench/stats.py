@@ -20,7 +20,8 @@ it) does not deliver the round: it is counted as `incomplete_rounds`, and the ro
 Where rounds were lost is told by the messages: those the generator published, those the fusers
 took from their inboxes, dropped from them and still held in them at their last Health; what is
 left never reached a fuser (`lost_on_the_way`: Zenoh drops a put whose queue towards a slow
-subscriber is full rather than block the publisher, and nothing counts it).
+subscriber is full rather than block the publisher, and nothing counts it). Likewise for the
+estimates between the fusers and the consumer.
 
 The fusers' Health over the run (every one the consumer received) shows what an operator would
 have seen: the age of the oldest queued message (shared/inbox.py's gauges), the latency to
@@ -49,6 +50,8 @@ MAX_PROCESSING_P99_MS = 50.0
 # What a fuser's Health carries (docs/wire.md, services/fuse/).
 TAKEN = ("batches", "attitude_samples")
 """Counters of the RSS batches and attitude samples the fuser took from its inbox."""
+ESTIMATES = "estimates"
+"""Counter of the estimates the fuser published."""
 INBOX_DROPS = ("inbox_full", "oversized_input", "oversized")
 """Counters of messages that reached the fuser and were dropped before it took them: its inbox
 full, a payload over the inbox's byte budget or over the fuser's own size limit."""
@@ -114,6 +117,7 @@ class FuserHealth(msgspec.Struct, frozen=True):
     latency_p99_peak_ms: float
     batches: int
     attitude_samples: int
+    estimates: int
     dropped: int
     queued_at_end: int
     first_drop_s: float | None
@@ -155,6 +159,14 @@ class PipelineRow(msgspec.Struct, frozen=True):
     lost_on_the_way: int
     """Messages published (RSS and attitude) that never reached a fuser: published − taken −
     dropped − still queued. Negative only if a formation was subscribed by two fusers at once."""
+    estimates_published: int
+    """Estimates the fusers published (`estimates` of their last Health), over the whole run."""
+    estimates_received: int
+    """Estimates the consumer noted, over the whole run (the window's and the others)."""
+    estimates_lost_on_the_way: int
+    """At least this many estimates the fusers published never reached the consumer: published
+    − noted − dropped by the consumer's inbox, or 0 (a fuser publishing after its last Health the
+    consumer saw makes it a lower bound)."""
     queue_age_peak_s: float
     """The longest any message waited in a fuser's inbox (`inbox_max_wait_s`), from the window's
     start to the end of the run, over all fusers."""
@@ -274,6 +286,7 @@ def _one_fuser(series: list[HealthNote], begin_ns: int, first_lost_ns: int | Non
         depth_peak=_peak(h.depth for h in measured),
         latency_p99_peak_ms=_peak(h.latency_p99_ms for h in measured),
         batches=last.counters.get(TAKEN[0], 0), attitude_samples=last.counters.get(TAKEN[1], 0),
+        estimates=last.counters.get(ESTIMATES, 0),
         dropped=levels[-1].dropped, queued_at_end=round(np.nan_to_num(levels[-1].depth)),
         first_drop_s=None if first is None else levels[first].t_s,
         before_drop=[] if first is None else levels[max(0, first - BEFORE_DROP):first],
@@ -307,6 +320,7 @@ def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, 
     attitude_received = sum(h.attitude_samples for h in shown)
     dropped = sum(h.dropped for h in shown)
     queued = sum(h.queued_at_end for h in shown)
+    estimates = sum(h.estimates for h in shown)
     first = min((h for h in shown if h.first_drop_s is not None),
                 key=lambda h: h.first_drop_s, default=None)
     warning = first.before_drop[-1] if first is not None and first.before_drop else None
@@ -324,6 +338,8 @@ def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, 
         fuser_queued_at_end=queued,
         lost_on_the_way=(rss_published + attitude_published - rss_received - attitude_received
                          - dropped - queued),
+        estimates_published=estimates, estimates_received=len(arrival.t_ns),
+        estimates_lost_on_the_way=max(0, estimates - len(arrival.t_ns) - consumer_dropped),
         queue_age_peak_s=_peak(h.queue_age_peak_s for h in shown),
         fuser_latency_p99_peak_ms=_peak(h.latency_p99_peak_ms for h in shown),
         first_drop_s=None if first is None else first.first_drop_s,

@@ -293,7 +293,8 @@ def test_the_summary_says_in_words_where_rounds_were_lost_and_what_health_showed
     assert loss[1] == ("Where: mostly on the way to the fusers. Of the 40000 messages published "
                        "(RSS and attitude), 22300 (55.8%) never reached a fuser (Zenoh drops a "
                        "put it cannot queue, and nothing counts it); the fusers' inboxes dropped "
-                       "5500 and still held 10000 at the end.")
+                       "5500 and still held 10000 at the end; of the 0 estimates they published, "
+                       "at least 0 never reached the consumer.")
     warnings = describe_warnings(row)
     assert warnings == [
         # Its Health at 4..8 s: 3..7 s of growth.
@@ -317,11 +318,27 @@ def test_where_says_the_inbox_or_no_message_when_nothing_was_lost_on_the_way():
                     rss_published=30, attitude_published=30)
     assert describe_loss(row)[1].startswith("Where: mostly in the fusers' inboxes (full). Of the "
                                             "60 messages published (RSS and attitude), 0 (0.0%)")
-    notes = [health("fuse/f0", 2.5, batches=30, attitude=30)]
-    row = summarize(schedule, span, delivered(schedule, range(10, 18)), notes, {"fuse/f0": 1.0},
-                    rss_published=30, attitude_published=30)
-    assert describe_loss(row)[1].startswith("Where: no message was lost; the rounds were late "
-                                            "or not fused in the fusers.")
+    # The fuser published 30 estimates, the consumer noted 8 and its inbox dropped 4: 18 were
+    # lost on their way to it.
+    arrival = delivered(schedule, range(10, 18))
+    notes = [health("fuse/f0", 2.5, batches=30, attitude=30, estimates=30)]
+    row = summarize(schedule, span, arrival, notes, {"fuse/f0": 1.0}, rss_published=30,
+                    attitude_published=30, consumer_dropped=4)
+    assert (row.estimates_published, row.estimates_received) == (30, 8)
+    assert row.estimates_lost_on_the_way == 18
+    assert describe_loss(row)[1] == (
+        "Where: mostly on the way from the fusers to the consumer. Of the 60 messages published "
+        "(RSS and attitude), 0 (0.0%) never reached a fuser (Zenoh drops a put it cannot queue, "
+        "and nothing counts it); the fusers' inboxes dropped 0 and still held 0 at the end; of "
+        "the 30 estimates they published, at least 18 never reached the consumer, whose inbox "
+        "dropped 4.")
+    # A fuser that goes on publishing after its last Health the consumer saw: no negative loss.
+    notes = [health("fuse/f0", 2.5, batches=30, attitude=30, estimates=8)]
+    row = summarize(schedule, span, arrival, notes, {"fuse/f0": 1.0}, rss_published=30,
+                    attitude_published=30)
+    assert row.estimates_lost_on_the_way == 0
+    assert describe_loss(row)[1].startswith("Where: no message or estimate was lost or dropped; "
+                                            "the rounds were not fused")
 
 
 def test_nothing_lost_says_nothing_and_nothing_delivered_gives_total_loss():
@@ -338,7 +355,7 @@ def test_nothing_lost_says_nothing_and_nothing_delivered_gives_total_loss():
     assert row.lost_fraction == 1.0 and row.delivered_per_s == 0.0
     assert math.isnan(row.latency_p99_ms) and math.isnan(row.fuser_us_per_update)
     assert math.isnan(row.queue_age_peak_s) and row.lost_on_the_way == 20
-    assert "The consumer's own inbox dropped 3 estimates." in describe_loss(row)
+    assert describe_loss(row)[1].endswith("never reached the consumer, whose inbox dropped 3.")
 
 
 def row(K: int, lost: float, processing_p99: float) -> stats.PipelineRow:
@@ -347,7 +364,8 @@ def row(K: int, lost: float, processing_p99: float) -> stats.PipelineRow:
         duration_s=20, offered_per_s=10 * K, delivered_per_s=10 * K * (1 - lost),
         lost_fraction=lost, duplicates=0, incomplete_rounds=0, consumer_dropped=0,
         fuser_inbox_full=0, rss_published=0, rss_received=0, attitude_published=0,
-        attitude_received=0, fuser_queued_at_end=0, lost_on_the_way=0, queue_age_peak_s=0,
+        attitude_received=0, fuser_queued_at_end=0, lost_on_the_way=0, estimates_published=0,
+        estimates_received=0, estimates_lost_on_the_way=0, queue_age_peak_s=0,
         fuser_latency_p99_peak_ms=0, first_drop_s=None, queue_age_before_drop_s=None,
         latency_p99_before_drop_ms=None, first_loss_s=None, queue_age_before_loss_s=None,
         latency_p99_before_loss_ms=None, fuser_health={}, latency_p50_ms=50,
