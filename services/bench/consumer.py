@@ -58,6 +58,11 @@ class HealthNote(msgspec.Struct, frozen=True):
     counters: dict[str, int]
     gauges: dict[str, float]
 
+    @classmethod
+    def of(cls, health: Health) -> HealthNote:
+        return cls(f"{health.service}/{health.instance}", health.t_ns, health.counters,
+                   health.gauges)
+
 
 class Arrivals(msgspec.Struct):
     """What the consumer writes: column k is one estimate."""
@@ -116,10 +121,7 @@ def _note(items: list[tuple[int | None, bytes]], arrivals: Arrivals, counters: C
     for received_ns, payload in items:
         try:
             if received_ns is HEALTH:
-                health = decode(Health, payload)
-                arrivals.fuser_health.append(HealthNote(f"{health.service}/{health.instance}",
-                                                        health.t_ns, health.counters,
-                                                        health.gauges))
+                arrivals.fuser_health.append(HealthNote.of(decode(Health, payload)))
                 continue
             stamp = _STAMP.decode(payload)
         except (msgspec.DecodeError, MessageError) as exc:

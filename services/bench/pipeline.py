@@ -16,8 +16,9 @@ log-distance model, then starts
 The generator runs a warm-up (excluded from every figure: the first rounds start tracks, the
 routes settle), the measured window and a short tail (so the window's last rounds get their
 bracketing attitude samples); after a grace period for estimates still in flight the consumer
-and then the others are stopped by PID. An estimate of the window that arrives more than
-TAIL_S + GRACE_S = 3 s after the window's end counts as lost.
+and then the others are stopped by PID, and the benchmark's own Zenoh session takes the Health
+each fuser publishes as it stops (all it received). An estimate of the window that arrives more
+than TAIL_S + GRACE_S = 3 s after the window's end counts as lost.
 While it runs, each process's CPU time and resident memory are sampled with psutil, and the
 consumer keeps every Health of the fusers (their queue over the run); the figures are computed by
 services/bench/stats.py. Each run directory keeps `processes.json`, every process's command
@@ -40,7 +41,7 @@ import msgspec
 import psutil
 
 from cofuse.services.bench import stats
-from cofuse.services.bench.consumer import Arrivals
+from cofuse.services.bench.consumer import Arrivals, HealthNote
 from cofuse.services.bench.load import LoadReport
 from cofuse.services.bench.schedule import Schedule, measured_window
 from cofuse.services.up.plan import ProcessSpec, generated_site
@@ -70,6 +71,7 @@ GRACE_S = 2.0
 OVERRUN_S = 30.0  # a generator this far behind its schedule is stopped: the run is not usable
 SAMPLE_S = 0.2  # how often CPU and memory are read
 STOP_TIMEOUT_S = 15.0
+FINAL_HEALTH_S = 5.0  # for a stopped fuser's last Health to come through the router
 # Process stop order: the consumer stops before the fusers, so estimates a stopping fuser
 # flushes long after their time are not counted as delivered.
 STAGE_LOAD, STAGE_CONSUMER, STAGE_FUSERS, STAGE_ROUTERS = range(4)
@@ -159,24 +161,26 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
         with open_session(ZenohSettings(mode="client", connect=(fuser_side,)),
                           threading.Event()) as session:
             wait_ready(session, site, expected, supervisor)
-        start_ns = time.time_ns() + round((LOAD_LEAD_S + K * LOAD_LEAD_PER_FORMATION_S) * 1e9)
-        report_file = run_dir / "load.json"
-        load = supervisor.start(ProcessSpec(
-            "bench-load/main", ("bench", "load", "--start-ns", str(start_ns),
-                                "--rate", f"{config.rate_hz:g}",
-                                "--imu-rate", f"{config.imu_rate_hz:g}",
-                                "--warmup", f"{config.warmup_s:g}",
-                                "--duration", f"{config.duration_s:g}", "--tail", f"{TAIL_S:g}",
-                                "--model", str(model_file), "--report", str(report_file),
-                                "--seed", str(config.seed), "--connect", load_side, *common),
-            STAGE_LOAD))
-        (run_dir / "processes.json").write_bytes(msgspec.json.encode(
-            {child.name: child.spec.args for child in supervisor.children}))
-        schedule = Schedule(start_ns, K, config.rate_hz, config.imu_rate_hz)
-        window = measured_window(start_ns, config.warmup_s, config.duration_s)
-        usage = watch_usage(supervisor, load, window,
-                            stop_ns=window[1] + round((TAIL_S + OVERRUN_S) * 1e9))
-        _sleep_watching(supervisor, GRACE_S, exempt=load)
+            start_ns = time.time_ns() + round((LOAD_LEAD_S + K * LOAD_LEAD_PER_FORMATION_S) * 1e9)
+            report_file = run_dir / "load.json"
+            load = supervisor.start(ProcessSpec(
+                "bench-load/main", ("bench", "load", "--start-ns", str(start_ns),
+                                    "--rate", f"{config.rate_hz:g}",
+                                    "--imu-rate", f"{config.imu_rate_hz:g}",
+                                    "--warmup", f"{config.warmup_s:g}",
+                                    "--duration", f"{config.duration_s:g}",
+                                    "--tail", f"{TAIL_S:g}", "--model", str(model_file),
+                                    "--report", str(report_file), "--seed", str(config.seed),
+                                    "--connect", load_side, *common),
+                STAGE_LOAD))
+            (run_dir / "processes.json").write_bytes(msgspec.json.encode(
+                {child.name: child.spec.args for child in supervisor.children}))
+            schedule = Schedule(start_ns, K, config.rate_hz, config.imu_rate_hz)
+            window = measured_window(start_ns, config.warmup_s, config.duration_s)
+            usage = watch_usage(supervisor, load, window,
+                                stop_ns=window[1] + round((TAIL_S + OVERRUN_S) * 1e9))
+            _sleep_watching(supervisor, GRACE_S, exempt=load)
+            final_health = stop_for_final_health(session, site, supervisor, fusers)
     finally:
         supervisor.stop(STOP_TIMEOUT_S)
     load_report = msgspec.json.decode(report_file.read_bytes(), type=LoadReport)
@@ -189,7 +193,7 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
                             readings=notes.readings)
     # Every node of a formation hears every RN in the generated corridor (services/bench/load.py).
     readings_per_round = len(site_config.formations[0].nodes) * len(site_config.reference_nodes)
-    return stats.summarize(schedule, window, arrival, usage, notes.fuser_health,
+    return stats.summarize(schedule, window, arrival, usage, notes.fuser_health, final_health,
                            fusers=[child.name for child in fusers], routers=config.routers,
                            warmup_s=config.warmup_s, readings_per_round=readings_per_round,
                            consumer_dropped=notes.dropped,
@@ -241,6 +245,40 @@ def wait_ready(session, site: str, expected: set[str], supervisor: Supervisor) -
                 seen.add(f"{health.service}/{health.instance}")
     finally:
         subscriber.undeclare()
+
+
+def stop_for_final_health(session, site: str, supervisor: Supervisor, fusers: list[Child]
+                          ) -> dict[str, HealthNote]:
+    """Stop the generator, the consumer and then the fusers; each fuser's last Health, the one
+    it publishes as it stops, once its inbox is drained: all it received, by the end. (The
+    consumer, stopped first so that late estimates do not count, cannot see it.) A fuser whose
+    last Health does not come within FINAL_HEALTH_S is left out."""
+    inbox: Inbox = Inbox(Counters(), capacity=10_000)
+    subscriber = session.declare_subscriber(keys.health(site, "fuse"),
+                                            lambda sample: inbox.offer_payload(None, sample))
+    final: dict[str, HealthNote] = {}
+    try:
+        supervisor.stop(STOP_TIMEOUT_S, stages=(STAGE_LOAD, STAGE_CONSUMER))
+        stopping_ns = time.time_ns()
+        supervisor.stop(STOP_TIMEOUT_S, stages=(STAGE_FUSERS,))
+        # A fuser's Health arrives in order (one key each): the last is its stop's.
+        deadline = time.monotonic() + FINAL_HEALTH_S
+        names = {child.name for child in fusers}
+        while time.monotonic() < deadline and not all(
+                name in final and final[name].t_ns >= stopping_ns for name in names):
+            for _, payload in inbox.take(1000, timeout=0.1):
+                try:
+                    note = HealthNote.of(decode(Health, payload))
+                except MessageError:
+                    continue
+                final[note.process] = note
+    finally:
+        subscriber.undeclare()
+    final = {name: note for name, note in final.items() if note.t_ns >= stopping_ns}
+    for name in sorted(names - set(final)):
+        log.warning("no Health from %s as it stopped: its counts are those of the last Health "
+                    "the consumer saw", name)
+    return final
 
 
 def watch_usage(supervisor: Supervisor, load: Child, window_ns: tuple[int, int], stop_ns: int

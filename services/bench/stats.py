@@ -109,7 +109,9 @@ class HealthLevel(msgspec.Struct, frozen=True):
 
 class FuserHealth(msgspec.Struct, frozen=True):
     """One fuser's Health over the run. The peaks are from the window's start to the end of
-    the run; the counts are its last Health's."""
+    the run. The counts of messages (`batches` to `queued_at_end`) are from the Health it
+    published as it stopped, when there is one (all it received by then); `estimates` is from
+    the last Health the consumer saw, so that it compares with the estimates the consumer got."""
 
     healths: int
     queue_age_peak_s: float
@@ -151,14 +153,16 @@ class PipelineRow(msgspec.Struct, frozen=True):
     rss_published: int
     rss_received: int
     """RSS batches the generator published and the fusers took from their inboxes (`batches`
-    of their last Health), over the whole run."""
+    of the Health each published as it stopped, see FuserHealth), over the whole run."""
     attitude_published: int
     attitude_received: int
     fuser_queued_at_end: int
-    """Messages still in the fusers' inboxes at their last Health (received, not yet taken)."""
+    """Messages still in the fusers' inboxes at their last Health (received, not yet taken;
+    0 from a fuser's Health at its stop, which drains its inbox)."""
     lost_on_the_way: int
-    """Messages published (RSS and attitude) that never reached a fuser: published − taken −
-    dropped − still queued. Negative only if a formation was subscribed by two fusers at once."""
+    """Messages published (RSS and attitude) that never reached a fuser by its stop: published
+    − taken − dropped − still queued. Negative only if a formation was subscribed by two fusers
+    at once."""
     estimates_published: int
     """Estimates the fusers published (`estimates` of their last Health), over the whole run."""
     estimates_received: int
@@ -257,20 +261,22 @@ def _peak(values: Iterable[float]) -> float:
     return max((v for v in values if not math.isnan(v)), default=math.nan)
 
 
-def fuser_health(notes: Iterable[HealthNote], begin_ns: int, first_lost_ns: int | None = None
-                 ) -> dict[str, FuserHealth]:
-    """Each fuser's Health messages (any order) summarised, by process; `begin_ns` is the
-    measured window's start, `first_lost_ns` the first lost round's reading time (if any)."""
-    by_process: dict[str, list[HealthNote]] = {}
+def fuser_health(notes: Iterable[HealthNote], begin_ns: int, first_lost_ns: int | None = None,
+                 final: Mapping[str, HealthNote] | None = None) -> dict[str, FuserHealth]:
+    """Each fuser's Health messages (any order, as the consumer saw them) summarised, by
+    process; `begin_ns` is the measured window's start, `first_lost_ns` the first lost round's
+    reading time (if any), `final` the Health each fuser published as it stopped (if known)."""
+    final = final or {}
+    by_process: dict[str, list[HealthNote]] = {process: [] for process in final}
     for note in notes:
         by_process.setdefault(note.process, []).append(note)
-    return {process: _one_fuser(sorted(series, key=lambda note: note.t_ns), begin_ns,
-                                first_lost_ns)
+    return {process: _one_fuser(sorted(series, key=lambda note: note.t_ns) or [final[process]],
+                                begin_ns, first_lost_ns, final.get(process))
             for process, series in by_process.items()}
 
 
-def _one_fuser(series: list[HealthNote], begin_ns: int, first_lost_ns: int | None
-               ) -> FuserHealth:
+def _one_fuser(series: list[HealthNote], begin_ns: int, first_lost_ns: int | None,
+               final: HealthNote | None) -> FuserHealth:
     levels = [HealthLevel(t_s=(note.t_ns - begin_ns) / 1e9, depth=level(note, DEPTH),
                           oldest_age_s=level(note, OLDEST_AGE), max_wait_s=level(note, MAX_WAIT),
                           latency_p99_ms=level(note, LATENCY_P99),
@@ -280,14 +286,15 @@ def _one_fuser(series: list[HealthNote], begin_ns: int, first_lost_ns: int | Non
     first = next((i for i, health in enumerate(levels) if health.dropped > 0), None)
     before_loss = ([] if first_lost_ns is None else
                    [h for note, h in zip(series, levels) if note.t_ns < first_lost_ns])
-    last = series[-1]
+    last = series[-1] if final is None else final
     return FuserHealth(
         healths=len(levels), queue_age_peak_s=_peak(h.max_wait_s for h in measured),
         depth_peak=_peak(h.depth for h in measured),
         latency_p99_peak_ms=_peak(h.latency_p99_ms for h in measured),
         batches=last.counters.get(TAKEN[0], 0), attitude_samples=last.counters.get(TAKEN[1], 0),
-        estimates=last.counters.get(ESTIMATES, 0),
-        dropped=levels[-1].dropped, queued_at_end=round(np.nan_to_num(levels[-1].depth)),
+        estimates=series[-1].counters.get(ESTIMATES, 0),
+        dropped=sum(last.counters.get(name, 0) for name in INBOX_DROPS),
+        queued_at_end=round(np.nan_to_num(level(last, DEPTH))),
         first_drop_s=None if first is None else levels[first].t_s,
         before_drop=[] if first is None else levels[max(0, first - BEFORE_DROP):first],
         before_loss=before_loss[-BEFORE_DROP:])
@@ -303,17 +310,19 @@ def largest(values: np.ndarray) -> float:
 
 
 def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, usage: Usage,
-              health: Iterable[HealthNote], *, fusers: Sequence[str], routers: int,
+              health: Iterable[HealthNote], final_health: Mapping[str, HealthNote], *,
+              fusers: Sequence[str], routers: int,
               warmup_s: float, readings_per_round: int, consumer_dropped: int,
               rss_published: int, attitude_published: int, load_lag_p99_ms: float,
               load_lag_max_ms: float, load_kept_up: bool) -> PipelineRow:
-    """One row of the benchmark; `fusers` names the fuser processes in `usage` and `health`."""
+    """One row of the benchmark; `fusers` names the fuser processes in `usage` and `health`,
+    `final_health` has the Health each published as it stopped (see FuserHealth)."""
     split = latencies(schedule, window_ns, arrival, readings_per_round)
     duration_s = (window_ns[1] - window_ns[0]) / 1e9
     fuser_cpu_s = sum(usage.cpu_s[name] for name in fusers)
     growth = max((usage.memory_peak_mb[name] / usage.memory_after_warmup_mb[name] - 1.0
                   for name in fusers), default=math.nan)
-    summaries = fuser_health(health, window_ns[0], split.first_lost_ns)
+    summaries = fuser_health(health, window_ns[0], split.first_lost_ns, final_health)
     healths = {name: h for name, h in summaries.items() if name in fusers}
     shown = healths.values()
     rss_received = sum(h.batches for h in shown)

@@ -59,8 +59,10 @@ def test_estimates_fused_on_the_second_router_come_from_readings_on_the_first(la
         assert set(notes.formation) == formations
         assert 0 < row["delivered_per_s"] <= row["offered_per_s"]
         assert row["offered_per_s"] == pytest.approx(10 * row["formations"])
-        # The fusers on b received the readings published on a and together owned every formation.
-        assert 0 < row["rss_received"] <= row["rss_published"] == 40 * 2 * row["formations"]
+        # The fusers on b received every reading published on a (by the Health each published
+        # as it stopped) and together owned every formation.
+        assert row["rss_received"] == row["rss_published"] == 40 * 2 * row["formations"]
+        assert row["lost_on_the_way"] == 0
         last = {note.process: note.counters for note in notes.fuser_health}
         assert set(last) == {"fuse/f0", "fuse/f1"}
         assert sum(counters["formations_owned"] for counters in last.values()) == row["formations"]

@@ -232,7 +232,8 @@ def summarize(schedule: Schedule, span: tuple[int, int], arrival: stats.Arrival,
     defaults = dict(routers=1, warmup_s=1.0, consumer_dropped=0, rss_published=0,
                     attitude_published=0, load_lag_p99_ms=0.5, load_lag_max_ms=1.0,
                     load_kept_up=True)
-    return stats.summarize(schedule, span, arrival, usage(**cpu), notes, fusers=fusers,
+    final = figures.pop("final", {})
+    return stats.summarize(schedule, span, arrival, usage(**cpu), notes, final, fusers=fusers,
                            readings_per_round=FULL, **(defaults | figures))
 
 
@@ -275,6 +276,30 @@ def test_summarize_tells_loss_on_the_way_from_loss_in_the_inbox_and_finds_the_fi
     assert row.latency_p99_before_drop_ms == 1100
     assert row.queue_age_peak_s == pytest.approx(2.5)
     assert set(row.fuser_health) == {"fuse/f0", "fuse/f1"}
+
+
+def test_the_health_a_fuser_publishes_as_it_stops_counts_what_it_received_by_then():
+    schedule = Schedule(START, 1, rate_hz=10, imu_rate_hz=10)
+    span = window(schedule, 1.0, 2.0)
+    # The consumer's last Health of f0 (at 2.5 s) still had 40 messages to come through Zenoh
+    # and 6 queued; the one at its stop (3.5 s) has them all taken, and 4 more estimates
+    # (published after the consumer stopped: they cannot count against it).
+    seen = [health("fuse/f0", 2.5, depth=6, batches=12, attitude=12, estimates=10)]
+    final = {"fuse/f0": health("fuse/f0", 3.5, batches=30, attitude=30, estimates=14)}
+    arrival = delivered(schedule, range(10, 20))
+    row = summarize(schedule, span, arrival, seen, {"fuse/f0": 1.0}, rss_published=30,
+                    attitude_published=30, final=final)
+    assert (row.rss_received, row.attitude_received, row.fuser_queued_at_end) == (30, 30, 0)
+    assert row.lost_on_the_way == 0
+    assert (row.estimates_published, row.estimates_lost_on_the_way) == (10, 0)
+    assert row.fuser_health["fuse/f0"].healths == 1  # the series is the consumer's
+    without = summarize(schedule, span, arrival, seen, {"fuse/f0": 1.0}, rss_published=30,
+                        attitude_published=30)
+    assert (without.rss_received, without.fuser_queued_at_end, without.lost_on_the_way) == (
+        12, 6, 60 - 24 - 6)
+    # A fuser the consumer never heard from is summarised from its last Health alone.
+    alone = stats.fuser_health([], START, final=final)
+    assert alone["fuse/f0"].batches == 30 and alone["fuse/f0"].healths == 1
 
 
 def test_the_summary_says_in_words_where_rounds_were_lost_and_what_health_showed_before():
