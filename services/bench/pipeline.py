@@ -391,9 +391,10 @@ def describe_loss(row: stats.PipelineRow) -> list[str]:
         (estimates_lost, "on the way from the fusers to the consumer"),
         (row.consumer_dropped, "in the consumer's inbox (full)")],
         key=lambda count_place: count_place[0])
-    where = (f"Where: mostly {place}." if most > 0 else
-             "Where: no message or estimate was lost or dropped; the rounds were not fused "
-             "(see the fusers' counters) or their estimates came after the grace period.")
+    # The message counts cover the whole run (warm-up and tail included), not only the window.
+    where = (f"Over the whole run the loss was mostly {place}." if most > 0 else
+             "Over the whole run no message or estimate was lost or dropped: the rounds were not "
+             "fused (see the fusers' counters) or their estimates came after the grace period.")
     lines.append(f"{where} Of the {published} messages published (RSS and attitude), "
                  + (f"{on_the_way} ({on_the_way / published:.1%}) never reached a fuser "
                     f"(Zenoh drops a put it cannot queue, and nothing counts it)"

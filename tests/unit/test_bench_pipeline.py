@@ -315,7 +315,8 @@ def test_the_summary_says_in_words_where_rounds_were_lost_and_what_health_showed
     assert loss[0] == ("Lost 23 of the window's 200 rounds (3 of them came with a node's "
                        "readings missing).")
     # 40 000 published, 2200 taken, 5500 dropped, 10 000 queued: 22 300 never reached the fuser.
-    assert loss[1] == ("Where: mostly on the way to the fusers. Of the 40000 messages published "
+    assert loss[1] == ("Over the whole run the loss was mostly on the way to the fusers. Of the "
+                       "40000 messages published "
                        "(RSS and attitude), 22300 (55.8%) never reached a fuser (Zenoh drops a "
                        "put it cannot queue, and nothing counts it); the fusers' inboxes dropped "
                        "5500 and still held 10000 at the end; of the 0 estimates they published, "
@@ -341,8 +342,9 @@ def test_where_says_the_inbox_or_no_message_when_nothing_was_lost_on_the_way():
     notes = [health("fuse/f0", 2.5, batches=25, attitude=25, inbox_full=10)]
     row = summarize(schedule, span, delivered(schedule, range(10, 18)), notes, {"fuse/f0": 1.0},
                     rss_published=30, attitude_published=30)
-    assert describe_loss(row)[1].startswith("Where: mostly in the fusers' inboxes (full). Of the "
-                                            "60 messages published (RSS and attitude), 0 (0.0%)")
+    assert describe_loss(row)[1].startswith(
+        "Over the whole run the loss was mostly in the fusers' inboxes (full). Of the 60 messages "
+        "published (RSS and attitude), 0 (0.0%)")
     # The fuser published 30 estimates, the consumer noted 8 and its inbox dropped 4: 18 were
     # lost on their way to it.
     arrival = delivered(schedule, range(10, 18))
@@ -352,18 +354,18 @@ def test_where_says_the_inbox_or_no_message_when_nothing_was_lost_on_the_way():
     assert (row.estimates_published, row.estimates_received) == (30, 8)
     assert row.estimates_lost_on_the_way == 18
     assert describe_loss(row)[1] == (
-        "Where: mostly on the way from the fusers to the consumer. Of the 60 messages published "
-        "(RSS and attitude), 0 (0.0%) never reached a fuser (Zenoh drops a put it cannot queue, "
-        "and nothing counts it); the fusers' inboxes dropped 0 and still held 0 at the end; of "
-        "the 30 estimates they published, at least 18 never reached the consumer, whose inbox "
+        "Over the whole run the loss was mostly on the way from the fusers to the consumer. Of "
+        "the 60 messages published (RSS and attitude), 0 (0.0%) never reached a fuser (Zenoh "
+        "drops a put it cannot queue, and nothing counts it); the fusers' inboxes dropped 0 and "
+        "still held 0 at the end; of the 30 estimates they published, at least 18 never reached the consumer, whose inbox "
         "dropped 4.")
     # A fuser that goes on publishing after its last Health the consumer saw: no negative loss.
     notes = [health("fuse/f0", 2.5, batches=30, attitude=30, estimates=8)]
     row = summarize(schedule, span, arrival, notes, {"fuse/f0": 1.0}, rss_published=30,
                     attitude_published=30)
     assert row.estimates_lost_on_the_way == 0
-    assert describe_loss(row)[1].startswith("Where: no message or estimate was lost or dropped; "
-                                            "the rounds were not fused")
+    assert describe_loss(row)[1].startswith("Over the whole run no message or estimate was lost "
+                                            "or dropped: the rounds were not fused")
 
 
 def test_nothing_lost_says_nothing_and_nothing_delivered_gives_total_loss():
