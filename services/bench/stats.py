@@ -108,8 +108,9 @@ class HealthLevel(msgspec.Struct, frozen=True):
 
 
 class FuserHealth(msgspec.Struct, frozen=True):
-    """One fuser's Health over the run. The peaks are from the window's start to the end of
-    the run. The counts of messages (`batches` to `queued_at_end`) are from the Health it
+    """One fuser's Health over the run. The peaks are of its Health messages published in the
+    measured window (after it, rounds whose attitude never comes are released late by the
+    fuser's wall-clock rule, which says nothing about load). The counts of messages (`batches` to `queued_at_end`) are from the Health it
     published as it stopped, when there is one (all it received by then); `estimates` is from
     the last Health the consumer saw, so that it compares with the estimates the consumer got."""
 
@@ -172,10 +173,10 @@ class PipelineRow(msgspec.Struct, frozen=True):
     − noted − dropped by the consumer's inbox, or 0 (a fuser publishing after its last Health the
     consumer saw makes it a lower bound)."""
     queue_age_peak_s: float
-    """The longest any message waited in a fuser's inbox (`inbox_max_wait_s`), from the window's
-    start to the end of the run, over all fusers."""
+    """The longest any message waited in a fuser's inbox (`inbox_max_wait_s`) by the fusers'
+    Health published in the measured window."""
     fuser_latency_p99_peak_ms: float
-    """The largest publication latency p99 a fuser's Health showed over the same span."""
+    """The largest publication latency p99 in the same Health messages."""
     first_drop_s: float | None
     """When the first fuser to drop showed its first drop: that Health's time from the window's
     start (negative: in the warm-up); None when no fuser dropped."""
@@ -261,28 +262,30 @@ def _peak(values: Iterable[float]) -> float:
     return max((v for v in values if not math.isnan(v)), default=math.nan)
 
 
-def fuser_health(notes: Iterable[HealthNote], begin_ns: int, first_lost_ns: int | None = None,
+def fuser_health(notes: Iterable[HealthNote], window_ns: tuple[int, int],
+                 first_lost_ns: int | None = None,
                  final: Mapping[str, HealthNote] | None = None) -> dict[str, FuserHealth]:
     """Each fuser's Health messages (any order, as the consumer saw them) summarised, by
-    process; `begin_ns` is the measured window's start, `first_lost_ns` the first lost round's
+    process; `window_ns` is the measured window, `first_lost_ns` the first lost round's
     reading time (if any), `final` the Health each fuser published as it stopped (if known)."""
     final = final or {}
     by_process: dict[str, list[HealthNote]] = {process: [] for process in final}
     for note in notes:
         by_process.setdefault(note.process, []).append(note)
     return {process: _one_fuser(sorted(series, key=lambda note: note.t_ns) or [final[process]],
-                                begin_ns, first_lost_ns, final.get(process))
+                                window_ns, first_lost_ns, final.get(process))
             for process, series in by_process.items()}
 
 
-def _one_fuser(series: list[HealthNote], begin_ns: int, first_lost_ns: int | None,
+def _one_fuser(series: list[HealthNote], window_ns: tuple[int, int], first_lost_ns: int | None,
                final: HealthNote | None) -> FuserHealth:
-    levels = [HealthLevel(t_s=(note.t_ns - begin_ns) / 1e9, depth=level(note, DEPTH),
+    begin, end = window_ns
+    levels = [HealthLevel(t_s=(note.t_ns - begin) / 1e9, depth=level(note, DEPTH),
                           oldest_age_s=level(note, OLDEST_AGE), max_wait_s=level(note, MAX_WAIT),
                           latency_p99_ms=level(note, LATENCY_P99),
                           dropped=sum(note.counters.get(name, 0) for name in INBOX_DROPS))
               for note in series]
-    measured = [health for health in levels if health.t_s >= 0]
+    measured = [h for note, h in zip(series, levels) if begin <= note.t_ns <= end]
     first = next((i for i, health in enumerate(levels) if health.dropped > 0), None)
     before_loss = ([] if first_lost_ns is None else
                    [h for note, h in zip(series, levels) if note.t_ns < first_lost_ns])
@@ -322,7 +325,7 @@ def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, 
     fuser_cpu_s = sum(usage.cpu_s[name] for name in fusers)
     growth = max((usage.memory_peak_mb[name] / usage.memory_after_warmup_mb[name] - 1.0
                   for name in fusers), default=math.nan)
-    summaries = fuser_health(health, window_ns[0], split.first_lost_ns, final_health)
+    summaries = fuser_health(health, window_ns, split.first_lost_ns, final_health)
     healths = {name: h for name, h in summaries.items() if name in fusers}
     shown = healths.values()
     rss_received = sum(h.batches for h in shown)

@@ -182,11 +182,15 @@ def overloaded(process: str = "fuse/f0", first_drop_at: int = 9) -> list[HealthN
 def test_a_fusers_health_shows_its_queue_age_growing_before_its_first_drop():
     notes = overloaded()
     notes.insert(0, health("fuse/f0", 0.5, age=3.0, wait=4.0, p99=9000))  # a warm-up stall
+    # After the window: the last rounds released by the wall-clock rule, and a stop.
+    notes.append(health("fuse/f0", 12.5, p99=20_000, batches=1200, attitude=1200,
+                        inbox_full=5500))
     random = np.random.default_rng(1).permutation(len(notes))  # arrival order is not time order
-    summary = stats.fuser_health([notes[i] for i in random], begin_ns=START + SECOND)
+    summary = stats.fuser_health([notes[i] for i in random],
+                                 window_ns=(START + SECOND, START + 11 * SECOND))
     f0 = summary["fuse/f0"]
-    assert f0.healths == 13
-    # Peaks from the window's start (1 s) on: the warm-up's stall at 0.5 s is not among them.
+    assert f0.healths == 14
+    # Peaks of the Health in the window (1..11 s): not the warm-up's stall nor the end's release.
     assert f0.queue_age_peak_s == pytest.approx(0.25 * 10)
     assert f0.depth_peak == 10_000 and f0.latency_p99_peak_ms == 100 + 250 * 10
     # The first Health with a drop is at 9 s, 8 s into the window; the five before it, in order.
@@ -196,14 +200,13 @@ def test_a_fusers_health_shows_its_queue_age_growing_before_its_first_drop():
     assert [h.latency_p99_ms for h in f0.before_drop] == [850, 1100, 1350, 1600, 1850]
     assert all(h.dropped == 0 for h in f0.before_drop)
     # The counts are the last Health's.
-    assert (f0.batches, f0.attitude_samples, f0.dropped, f0.queued_at_end) == (1100, 1100, 5500,
-                                                                               10_000)
+    assert (f0.batches, f0.attitude_samples, f0.dropped, f0.queued_at_end) == (1200, 1200, 5500, 0)
 
 
 def test_a_fuser_that_never_dropped_or_dropped_before_its_first_health():
     quiet = [health("fuse/f0", s, age=0.001 * s, p99=90) for s in range(5)]
     early = [health("fuse/f1", s, inbox_full=3) for s in range(3)]
-    summary = stats.fuser_health(quiet + early, begin_ns=START)
+    summary = stats.fuser_health(quiet + early, (START, START + 10 * SECOND))
     assert summary["fuse/f0"].first_drop_s is None and summary["fuse/f0"].before_drop == []
     assert summary["fuse/f0"].queue_age_peak_s == pytest.approx(0.004)
     assert summary["fuse/f1"].first_drop_s == 0.0 and summary["fuse/f1"].before_drop == []
@@ -298,7 +301,7 @@ def test_the_health_a_fuser_publishes_as_it_stops_counts_what_it_received_by_the
     assert (without.rss_received, without.fuser_queued_at_end, without.lost_on_the_way) == (
         12, 6, 60 - 24 - 6)
     # A fuser the consumer never heard from is summarised from its last Health alone.
-    alone = stats.fuser_health([], START, final=final)
+    alone = stats.fuser_health([], (START, START + SECOND), final=final)
     assert alone["fuse/f0"].batches == 30 and alone["fuse/f0"].healths == 1
 
 
