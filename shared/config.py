@@ -33,6 +33,12 @@ def report_config_error(prog: str, error: ConfigError) -> int:
 
 T = TypeVar("T")
 
+PARSE_ERRORS = (ValueError, RecursionError)
+"""What a TOML or JSON5 parser raises on a file it cannot read as one: its own decode error
+(tomllib's TOMLDecodeError, json5's and msgspec's errors are ValueErrors), UnicodeDecodeError (a
+ValueError too) for bytes that are not UTF-8, int()'s ValueError for an integer of more than 4300
+digits, and RecursionError for arrays or tables nested deeper than the interpreter follows."""
+
 
 def load_toml(path: str | Path, config_type: type[T]) -> T:
     """Decode the TOML file `path` strictly into `config_type`; ConfigError names file and key."""
@@ -43,7 +49,7 @@ def load_toml(path: str | Path, config_type: type[T]) -> T:
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
     try:
         raw = tomllib.loads(text.decode("utf-8"))
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+    except PARSE_ERRORS as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     try:
         return msgspec.convert(raw, config_type)

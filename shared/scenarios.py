@@ -33,6 +33,7 @@ from typing import Literal
 
 import msgspec
 import numpy as np
+from cofuse.shared.config import PARSE_ERRORS
 from cofuse.shared.geometry import world_offsets
 from scipy.interpolate import make_interp_spline
 
@@ -288,7 +289,7 @@ def scenario_from_toml(path: Path) -> Scenario:
         raise ScenarioError(f"{path}: cannot read scenario file: {error.strerror}") from None
     try:
         spec = msgspec.toml.decode(raw, type=ScenarioFile)
-    except (msgspec.ValidationError, msgspec.DecodeError) as error:
+    except (msgspec.ValidationError, *PARSE_ERRORS) as error:  # DecodeError is a ValueError
         raise ScenarioError(f"{path}: {error}") from None
     try:
         return Scenario(

@@ -23,7 +23,7 @@ import json5
 import msgspec
 import zenoh
 
-from cofuse.shared.config import ConfigError
+from cofuse.shared.config import PARSE_ERRORS, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -73,12 +73,12 @@ def merged(base: dict, override: dict) -> dict:
 def read_config_file(path: str) -> dict:
     """The JSON5 object in `path`; ConfigError naming the file if it is unreadable or not one."""
     try:
-        text = Path(path).read_text()
+        data = Path(path).read_bytes()
     except OSError as error:
         raise ConfigError(f"{path}: {error.strerror or error}") from None
     try:
-        document = json5.loads(text)
-    except ValueError as error:
+        document = json5.loads(data.decode("utf-8"))
+    except PARSE_ERRORS as error:
         raise ConfigError(f"{path}: not a JSON5 file: {error}") from None
     if not isinstance(document, dict):
         raise ConfigError(f"{path}: a Zenoh configuration is a JSON5 object {{...}}, not "
