@@ -24,6 +24,8 @@ No transport code: pass the receiver's `now_ns` in.
 
 from __future__ import annotations
 
+import argparse
+
 NS_PER_S = 1_000_000_000
 MAX_AHEAD_NS = 60 * NS_PER_S
 """A time at most this far ahead of the receiver's clock is plausible (see the module text)."""
@@ -57,3 +59,13 @@ def check_times(now_ns: int, **times: int | None) -> str | None:
         if t_ns is not None and (problem := check_time(t_ns, now_ns)) is not None:
             return f"`{name}` is {problem}"
     return None
+
+
+def add_clock_check_argument(parser: argparse.ArgumentParser, what: str) -> None:
+    """--clock-check / --no-clock-check (default on) of a service that applies these rules to
+    `what` it receives."""
+    parser.add_argument("--clock-check", action=argparse.BooleanOptionalAction, default=True,
+                        help=f"drop {what} stamped more than 2 s ahead of this host's clock or "
+                             "more than a year behind it (counted as ahead_of_clock / "
+                             "behind_clock); --no-clock-check for a replay of an old recording, "
+                             "which keeps its recorded times")

@@ -50,6 +50,7 @@ import zenoh
 from cofuse.services.fuse.current_model import CurrentModel
 from cofuse.services.fuse.shards import ShardMap
 from cofuse.shared import keys
+from cofuse.shared.clock import add_clock_check_argument
 from cofuse.shared.config import ConfigError
 from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import PathLossModelMsg, encode
@@ -118,11 +119,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "writes and `cofuse calibrate --state` keeps) and ignore the "
                              "calibration service's")
     add_tracking_arguments(parser, live=True)
-    parser.add_argument("--clock-check", action=argparse.BooleanOptionalAction, default=True,
-                        help="drop readings and attitude stamped more than 2 s ahead of this "
-                             "host's clock or more than a year behind it (counted as "
-                             "ahead_of_clock / behind_clock); --no-clock-check for a replay of "
-                             "an old recording, which keeps its recorded times")
+    add_clock_check_argument(parser, "readings and attitude")
     add_service_arguments(parser, instance="fuser")
 
 

@@ -20,7 +20,12 @@ recording's site.toml. `cofuse track REC` then runs the live fuser's code over t
 
 Stops after --duration seconds, or on SIGTERM/Ctrl-C, writing out what it holds and exiting 0.
 Malformed messages, or ones naming nodes the site does not have, are dropped, counted in the
-Health counters on cofuse/{site}/health/record/{instance} and logged once per kind.
+Health counters on cofuse/{site}/health/record/{instance} and logged once per kind; so are
+messages stamped too far from this host's clock (the fuser's rules, shared/clock.py): a model
+more than a minute ahead or a year behind (`implausible_model`, or a forged one would shut out
+every genuine refit), anything else more than 2 s ahead (`ahead_of_clock`: such a row would be
+replayed years later and end its table's reordering) or a year behind (`behind_clock`). --no-clock-check records
+the replay of an old recording.
 
 examples:
   cofuse record --out runs/2024-05-02-corridor --site-config configs/site.toml
@@ -50,6 +55,7 @@ from cofuse.services.record.recorder import (
 )
 from cofuse.services.record.sites import recording_site
 from cofuse.shared import keys
+from cofuse.shared.clock import add_clock_check_argument
 from cofuse.shared.config import ConfigError
 from cofuse.shared.inbox import Inbox
 from cofuse.shared.recording import RSS_FILE, SITE_FILE, RecordingWriter
@@ -58,6 +64,7 @@ from cofuse.shared.service import (
     ServiceRuntime,
     ZenohSettings,
     add_service_arguments,
+    now_ns,
     run_service,
     zenoh_settings,
 )
@@ -83,6 +90,8 @@ class RecordConfig(msgspec.Struct, frozen=True):
     reorder_window_ns: int = int(DEFAULT_REORDER_WINDOW_S * 1e9)
     instance: str = "main"
     health_period: float = 2.0
+    clock_check: bool = True
+    """Drop messages stamped too far from this host's clock (recorder.py, shared/clock.py)."""
 
 
 def _seconds(text: str) -> float:
@@ -111,6 +120,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how far out of time order rows may arrive and still be written "
                              "in order; later ones are dropped and counted (default: "
                              "%(default)s)")
+    add_clock_check_argument(parser, "messages (a model: more than a minute ahead, counted as "
+                                     "implausible_model)")
     add_service_arguments(parser, instance="recorder")
 
 
@@ -127,7 +138,8 @@ def build_config(args: argparse.Namespace) -> RecordConfig:
     return RecordConfig(zenoh=zenoh_settings(args), site=site, out=out, duration=args.duration,
                         estimates=args.estimates,
                         reorder_window_ns=round(args.reorder_window * 1e9),
-                        instance=args.instance, health_period=args.health_period)
+                        instance=args.instance, health_period=args.health_period,
+                        clock_check=args.clock_check)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -163,7 +175,8 @@ def _record(config: RecordConfig, runtime: ServiceRuntime, counters: Counters) -
     with RecordingWriter(config.out, site, beacon_seq=True,
                          reorder_window_ns=config.reorder_window_ns) as writer:
         estimates = EstimateLog(config.out / ESTIMATES_FILE) if config.estimates else None
-        recorder = Recorder(writer, counters, estimates)
+        recorder = Recorder(writer, counters, estimates,
+                            clock=now_ns if config.clock_check else None)
         subscriptions = {RSS: keys.rss(site.site), CALIBRATION: keys.calibration_samples(site.site),
                          ATTITUDE: keys.attitude(site.site), TRUTH: keys.truth(site.site),
                          MODEL: keys.calibration_model(site.site)}

@@ -19,15 +19,26 @@ the format cannot (an RSS outside [-120, 0) dBm, a wrong dimension) is dropped w
 a batch — counted by reason and logged once. Models are kept only when fitted later than the
 current one (`fitted_at_ns`), as the fuser does, so a model that reaches the recorder twice (a
 query answer and a publication) is written once.
+
+Times are checked against this host's clock by the fuser's rules (shared/clock.py), because one
+far-off time would otherwise spoil the rest of the recording: a model "fitted" 100 years ahead
+would make every genuine refit after it `models_not_newer`, and a row stamped years ahead would
+be written (a replay would wait years for it) and would end its table's reordering: every later
+row arriving out of order would be `late_rows`. A model with a
+time more than a minute ahead (or a year behind) is dropped as `implausible_model`; any other
+message stamped more than 2 s ahead as `ahead_of_clock`, more than a year behind as
+`behind_clock`.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
+from cofuse.shared.clock import MAX_BEHIND_NS, READING_MAX_AHEAD_NS, check_time, check_times
 from cofuse.shared.messages import (
     AttitudeSample,
     CalibrationSamples,
@@ -91,7 +102,11 @@ class Recorder:
     """Writes the messages of a live pipeline into `writer` (opened with beacon_seq=True)."""
 
     def __init__(self, writer: RecordingWriter, counters: Counters,
-                 estimates: EstimateLog | None = None) -> None:
+                 estimates: EstimateLog | None = None, *,
+                 clock: Callable[[], int] | None = None) -> None:
+        self.clock = clock
+        """This host's clock (ns since the epoch) that message times are checked against (see
+        the module text); None: no check (a replay of an old recording keeps its times)."""
         self.writer = writer
         self.site: Site = writer.site
         self.counters = counters
@@ -113,7 +128,9 @@ class Recorder:
         except MessageError as exc:
             self.counters.drop("malformed", str(exc))
             return
-        problem = getattr(self, f"_write_{kind}")(message)
+        problem = self._implausible_time(kind, message)
+        if problem is None:
+            problem = getattr(self, f"_write_{kind}")(message)
         if problem is not None:
             reason, detail = problem
             self.counters.drop(reason, detail)
@@ -122,6 +139,25 @@ class Recorder:
             self.counters.drop("late_rows", "a row arrived later than --reorder-window behind "
                                             "the newest one", n=late - self._late_rows)
             self._late_rows = late
+
+    def _implausible_time(self, kind: str, message) -> tuple[str, str] | None:
+        """(reason, detail) if `message`'s times are too far from this host's clock, else None."""
+        if self.clock is None:
+            return None
+        now_ns = self.clock()
+        if kind == MODEL:
+            problem = check_times(now_ns, t_ns=message.t_ns, fitted_at_ns=message.fitted_at_ns,
+                                  valid_from_ns=message.valid_from_ns)
+            return None if problem is None else (
+                "implausible_model", f"a path-loss model whose {problem}")
+        times = [message.t_ns, *message.reading_times()] if kind == RSS else [message.t_ns]
+        newest, oldest = max(times), min(times)
+        if newest - now_ns > READING_MAX_AHEAD_NS:
+            return "ahead_of_clock", f"{COUNTED[kind]} stamped " + check_time(
+                newest, now_ns, max_ahead_ns=READING_MAX_AHEAD_NS)
+        if now_ns - oldest > MAX_BEHIND_NS:
+            return "behind_clock", f"{COUNTED[kind]} stamped " + check_time(oldest, now_ns)
+        return None
 
     # Each _write_* returns None, or (reason, detail) when the message was not written.
 

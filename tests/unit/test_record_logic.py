@@ -111,12 +111,12 @@ def live_traffic(rounds: int = 40, seed: int = 3) -> list[tuple[str, msgspec.Str
 
 
 def record(folder: Path, traffic, initial_model: PathLossModelMsg | None = None,
-           estimates: bool = False) -> Counters:
+           estimates: bool = False, clock=None) -> Counters:
     counters = Counters()
     folder.mkdir(parents=True, exist_ok=True)
     log = EstimateLog(folder / "estimates.csv") if estimates else None
     with RecordingWriter(folder, SITE, beacon_seq=True, reorder_window_ns=PERIOD) as writer:
-        recorder = Recorder(writer, counters, log)
+        recorder = Recorder(writer, counters, log, clock=clock)
         if initial_model is not None:
             recorder.take(MODEL, encode(initial_model))
         for kind, message in traffic:
@@ -193,6 +193,50 @@ def test_a_fit_valid_from_a_later_round_is_an_update_even_before_the_first_readi
     assert rec.model is None
     assert [m.valid_from_ns for m in rec.model_updates] == [T0 + 3 * PERIOD]
     assert '"valid_from_ns":' in (tmp_path / "rec" / "model-updates.jsonl").read_text()
+
+
+YEAR_NS = 365 * 24 * 3600 * 10**9
+
+
+def test_times_far_from_this_hosts_clock_are_dropped_and_spoil_nothing(tmp_path):
+    """Issue 9: a model "fitted" 100 years ahead made every genuine refit after it
+    `models_not_newer`, and a row stamped ten years ahead went into the recording (a replay
+    waits ten years for it) and ended its table's reordering (every later row out of order was
+    `late_rows`). Checked against this host's clock (here: the end of the
+    traffic), they are dropped and counted, and the recording is the genuine traffic's."""
+    genuine = live_traffic()
+    first_rss = next(m for kind, m in genuine if kind == RSS)
+    first_attitude = next(m for kind, m in genuine if kind == ATTITUDE)
+    first_truth = next(m for kind, m in genuine if kind == TRUTH)
+    ahead = 10 * YEAR_NS
+    forged = [(MODEL, model(T0 + PERIOD, T0 + 100 * YEAR_NS, A=-20.0)),
+              (RSS, msgspec.structs.replace(first_rss, t_ns=first_rss.t_ns + ahead,
+                                            beacon_seq=1)),
+              (RSS, msgspec.structs.replace(first_rss, rss_t_ns=[T0 + ahead] * len(first_rss.rn))),
+              (ATTITUDE, msgspec.structs.replace(first_attitude, t_ns=T0 + ahead)),
+              (TRUTH, msgspec.structs.replace(first_truth, t_ns=T0 - 2 * YEAR_NS))]
+    traffic = genuine[:3] + forged + genuine[3:]
+    initial = model(T0 - 10**9, T0)
+    now = T0 + 40 * PERIOD
+
+    counters = record(tmp_path / "checked", traffic, initial_model=initial, clock=lambda: now)
+    record(tmp_path / "genuine", genuine, initial_model=initial, clock=lambda: now)
+    checked, clean = load_recording(tmp_path / "checked"), load_recording(tmp_path / "genuine")
+    assert list(rss_batches(checked)) == list(rss_batches(clean))
+    assert {n: a.t_ns.tolist() for n, a in checked.attitude.items()} == \
+        {n: a.t_ns.tolist() for n, a in clean.attitude.items()}
+    assert {n: t.t_ns.tolist() for n, t in checked.truth.items()} == \
+        {n: t.t_ns.tolist() for n, t in clean.truth.items()}
+    assert [m.A for m in checked.model_updates] == [-38.5]
+    assert (counters["implausible_model"], counters["ahead_of_clock"],
+            counters["behind_clock"]) == (1, 3, 1)
+    assert counters["late_rows"] == 0 and counters["models_not_newer"] == 0
+
+    # Without the check (--no-clock-check), the forged times take the recording over.
+    unchecked = record(tmp_path / "unchecked", traffic, initial_model=initial)
+    assert [m.A for m in load_recording(tmp_path / "unchecked").model_updates] == [-20.0]
+    assert unchecked["models_not_newer"] == 1
+    assert load_recording(tmp_path / "unchecked").rss.t_ns.max() >= T0 + ahead
 
 
 def test_receive_offsets_of_mobile_nodes_are_not_recorded(tmp_path):
