@@ -6,7 +6,8 @@ shared/service.py), so each callback only `offer`s the sample's payload bytes (n
 about 2 MB). The main loop `get`s or `take`s them. The inbox is bounded twice, by a number of
 items and by payload bytes, and drops — never blocks — what does not fit: a full inbox counts
 `reason` (default `inbox_full`); a single item larger than the whole byte budget counts
-`oversized_input` whatever the queue holds. Drops go through Counters.drop, so the first of each
+`oversized_input` whatever the queue holds; with `max_payload_bytes`, `offer_payload` drops a
+larger sample as `oversized` before its bytes are copied out of Zenoh's buffer. Drops go through Counters.drop, so the first of each
 kind is logged.
 
 It keeps each item's enqueue time (monotonic), so it knows not only its depth but how long its
@@ -48,6 +49,7 @@ class Inbox(Generic[T]):
 
     def __init__(self, counters: Counters, capacity: int, max_bytes: int = DEFAULT_MAX_BYTES, *,
                  name: str = "inbox", reason: str = "inbox_full",
+                 max_payload_bytes: int | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if capacity < 1 or max_bytes < 1:
             raise ValueError(f"an inbox needs capacity >= 1 and max_bytes >= 1, got {capacity}, "
@@ -57,6 +59,8 @@ class Inbox(Generic[T]):
         self.max_bytes = max_bytes
         self.name = name
         self.reason = reason
+        self.max_payload_bytes = max_payload_bytes
+        """The largest sample `offer_payload` takes (None: any that fits the byte budget)."""
         self._clock = clock
         self._items: deque[tuple[float, T, int]] = deque()
         self._bytes = 0
@@ -83,7 +87,13 @@ class Inbox(Generic[T]):
         return fits
 
     def offer_payload(self, tag: object, sample) -> bool:
-        """Queue `(tag, payload bytes)` of a Zenoh sample (the bytes, not the Sample)."""
+        """Queue `(tag, payload bytes)` of a Zenoh sample (the bytes, not the Sample), unless
+        it is over `max_payload_bytes` (dropped, counted as `oversized`, never copied)."""
+        size = len(sample.payload)
+        if self.max_payload_bytes is not None and size > self.max_payload_bytes:
+            self.counters.drop("oversized", f"a {size}-byte payload; the {self.name}'s limit "
+                                            f"is {self.max_payload_bytes}")
+            return False
         data = sample.payload.to_bytes()
         return self.offer((tag, data), len(data))
 

@@ -21,11 +21,12 @@ recording's site.toml. `cofuse track REC` then runs the live fuser's code over t
 Stops after --duration seconds, or on SIGTERM/Ctrl-C, writing out what it holds and exiting 0.
 Malformed messages, or ones naming nodes the site does not have, are dropped, counted in the
 Health counters on cofuse/{site}/health/record/{instance} and logged once per kind; so are
-messages stamped too far from this host's clock (the fuser's rules, shared/clock.py): a model
-more than a minute ahead or a year behind (`implausible_model`, or a forged one would shut out
-every genuine refit), anything else more than 2 s ahead (`ahead_of_clock`: such a row would be
-replayed years later and end its table's reordering) or a year behind (`behind_clock`). --no-clock-check records
-the replay of an old recording.
+payloads over 64 KiB (`oversized`, before they are decoded) and messages stamped too far from
+this host's clock (the fuser's rules, shared/clock.py): a model more than a minute ahead or a
+year behind (`implausible_model`, or a forged one would shut out every genuine refit), anything
+else more than 2 s ahead (`ahead_of_clock`: such a row would be replayed years later and end its
+table's reordering) or a year behind (`behind_clock`). --no-clock-check records the replay of an
+old recording.
 
 examples:
   cofuse record --out runs/2024-05-02-corridor --site-config configs/site.toml
@@ -74,6 +75,10 @@ log = logging.getLogger("cofuse.record")
 
 SERVICE = "record"
 INBOX_CAPACITY = 100_000  # a minute of a large site's traffic, should the disk stall
+MAX_PAYLOAD_BYTES = 64 * 1024
+"""As the fuser's: a coordinator round of 2 nodes heard by 1 000 RNs is about 20 KiB. A larger
+payload is dropped before it is copied or decoded (counted as `oversized`): a well-formed 14 MB
+batch would otherwise be written as a million rows."""
 POLL_S = 0.05  # the longest the loop waits for a message: bounds the shutdown latency
 MODEL_QUERY_TIMEOUT_S = 2.0
 MODEL_RETRY_S = 1.0  # ask for the current model this often until one is known
@@ -163,7 +168,7 @@ def main(config: RecordConfig) -> int:
 def _record(config: RecordConfig, runtime: ServiceRuntime, counters: Counters) -> int:
     site = config.site
     session = runtime.session
-    inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY))
+    inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY, max_payload_bytes=MAX_PAYLOAD_BYTES))
 
     def enqueue(kind: str):
         return lambda sample: inbox.offer_payload(kind, sample)

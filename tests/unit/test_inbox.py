@@ -26,7 +26,11 @@ class Payload:
         self.data = data
 
     def to_bytes(self) -> bytes:
+        self.copied = True
         return self.data
+
+    def __len__(self) -> int:
+        return len(self.data)
 
 
 class Sample:
@@ -66,6 +70,15 @@ def test_an_item_larger_than_the_whole_budget_is_oversized_even_when_empty():
     assert not inbox.offer("huge", 11)
     assert counters["oversized_input"] == 1 and counters["inbox_full"] == 0
     assert len(inbox) == 0
+
+
+def test_a_payload_over_the_payload_limit_is_oversized_and_never_copied():
+    counters = Counters()
+    inbox = Inbox(counters, capacity=100, max_payload_bytes=4)
+    huge = Sample(b"12345")
+    assert not inbox.offer_payload("rss", huge)
+    assert counters["oversized"] == 1 and not hasattr(huge.payload, "copied")
+    assert inbox.offer_payload("rss", Sample(b"1234")) and len(inbox) == 1
 
 
 def test_oldest_age_and_max_wait_follow_the_enqueue_times():
