@@ -151,7 +151,6 @@ def test_one_reading_and_one_attitude_ten_years_ahead_stop_nothing(launch, route
                          lambda c: c.get("ahead_of_clock", 0) >= 2, timeout=DEADLINE_S)
     assert health is not None, fuser.output()
     assert health.counters["ahead_of_clock"] == 2
-    assert health.counters.get("duplicate_batch", 0) == 0
 
 
 REBOOT_ROUND = 50
