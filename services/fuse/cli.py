@@ -309,10 +309,13 @@ def main(config: FuseConfig) -> int:
             if not names:
                 return
             for reply in session.get(keys.estimate(site.site), timeout=RESUME_QUERY_TIMEOUT_S):
-                if reply.ok is not None:
-                    parsed = keys.parse(str(reply.ok.key_expr))
-                    if parsed.formation in names:
-                        fuser.resume(reply.ok.payload.to_bytes())
+                if reply.ok is None:
+                    continue
+                if len(reply.ok.payload) > MAX_PAYLOAD_BYTES:  # a storage that keeps any size
+                    counters.drop("oversized", "a stored estimate over "
+                                               f"{MAX_PAYLOAD_BYTES} bytes")
+                elif keys.parse(str(reply.ok.key_expr)).formation in names:
+                    fuser.resume(reply.ok.payload.to_bytes())
 
         def publish(estimates) -> None:
             for estimate in estimates:

@@ -10,7 +10,9 @@ its storage manager and a memory volume (configs/zenoh/router.json5); the Python
 plugins (NOTES.md), hence this.
 
 Bounded: at most `capacity` keys (a site's formations); a new key beyond it is not stored and is
-counted. Payloads are kept as received, unparsed: a consumer decodes (and validates) them.
+counted (`cache_full`); a payload over MAX_ESTIMATE_BYTES is not stored either (`oversized`), so
+that no client can make the router hold megabytes per key and hand them to every fuser that
+resumes. Payloads are kept as received, unparsed: a consumer decodes (and validates) them.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ from cofuse.shared.service import Counters
 KEY = "cofuse/*/estimate/*"
 DEFAULT_CAPACITY = 100_000
 """Formations of all sites on one router: a campus has tens of thousands (docs/scaling.md)."""
+MAX_ESTIMATE_BYTES = 16 * 1024
+"""An Estimate of a 3D formation of 10 nodes is under 1 KiB (a 6x6 covariance and a position per
+node); 16 KiB holds formations of over a hundred nodes."""
 
 
 class EstimateCache:
@@ -39,7 +44,10 @@ class EstimateCache:
 
     def _store(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        if key in self._latest or len(self._latest) < self.capacity:
+        if len(sample.payload) > MAX_ESTIMATE_BYTES:
+            self.counters.drop("oversized", f"an estimate payload over {MAX_ESTIMATE_BYTES} "
+                                            f"bytes on {key}")
+        elif key in self._latest or len(self._latest) < self.capacity:
             self._latest[key] = sample.payload.to_bytes()
         else:
             self.counters.drop("cache_full", f"more than {self.capacity} estimate keys")

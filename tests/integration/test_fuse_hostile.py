@@ -17,7 +17,8 @@ on wall-clock time: every wait polls with a deadline.
 7. Twenty well-formed 14 MB RssBatch payloads on one formation's RSS key: dropped as
    `oversized` before they are copied or decoded (services/fuse/cli.py), the fuser's resident
    memory stays within 50 MB of what it was before them (it went from 116 to 350 MB), and both
-   formations keep their estimates.
+   formations keep their estimates. The router's cache of the last estimates, which a resuming
+   fuser reads, keeps no oversized payload either.
 """
 
 from __future__ import annotations
@@ -30,9 +31,10 @@ import psutil
 import pytest
 from cofuse.shared import keys
 from cofuse.shared.messages import AttitudeSample, Estimate, RssBatch, decode, encode
+from cofuse.shared.service import now_ns
 from cofuse.shared.tracking.settings import TrackingSettings
 
-from .conftest import SITE_FILE, Collector, wait_alive, wait_health
+from .conftest import SITE_FILE, Collector, Publisher, poll, wait_alive, wait_health
 from .test_fuse import (
     FORMATION,
     PERIOD_S,
@@ -301,3 +303,31 @@ def test_twenty_14_mb_batches_are_dropped_before_decoding_in_bounded_memory(
     assert c.get("malformed", 0) == 0 and c.get("oversized_input", 0) == 0
     assert c["batches"] == sum(2 * feed.rounds for feed in feeds)
     assert peak - before <= MEMORY_SLACK
+
+
+def test_the_routers_estimate_cache_keeps_no_oversized_payload(router, session):
+    """What a resuming fuser reads (the router's last estimate per formation, services/router/
+    cache.py) is bounded in bytes too: a 1 MB payload on an estimate key is not kept."""
+    estimate = Estimate(t_ns=now_ns(), formation="cart2", position=[1.0, 2.0],
+                        velocity=[0.0, 0.0], covariance=[1.0 if i % 5 == 0 else 0.0
+                                                         for i in range(16)],
+                        covariance_dim=4, node=list(SITE.formation_by_name["cart2"].nodes),
+                        node_position=[[1.0, 2.0], [1.5, 2.0]], readings_used=10,
+                        readings_rejected=0, attitude_age_ns=0)
+    publisher = Publisher(session)
+
+    def sent_and_counted():
+        # Again until the router's cache, subscribed after it began to listen, has seen both.
+        publisher.put(keys.estimate(SITE.site, "cart1"), b"\x00" * 2**20)
+        publisher.put(keys.estimate(SITE.site, "cart2"), encode(estimate))
+        return wait_health(session, SITE.site, "router", "main",
+                           lambda c: c.get("oversized", 0) >= 1
+                           and c.get("cached_estimates", 0) >= 1, timeout=1.0)
+
+    health = poll(sent_and_counted, DEADLINE_S)
+    assert health is not None, router.service.output()
+    assert health.counters["cached_estimates"] == 1
+    cached = {str(reply.ok.key_expr): reply.ok.payload.to_bytes()
+              for reply in session.get(keys.estimate(SITE.site), timeout=2.0)
+              if reply.ok is not None}
+    assert cached == {keys.estimate(SITE.site, "cart2"): encode(estimate)}
