@@ -17,7 +17,8 @@ and, without Zenoh, `--screenshot RECORDING.rrd IMAGE.png` renders a recording i
 headless (Vulkan via Mesa's lavapipe works: Debian's mesa-vulkan-drivers and libvulkan1) and
 writes the picture, e.g. docs/rerun-demo.png from `cofuse up --rerun-save`.
 
-Malformed messages are dropped, counted in the Health counters and logged once per kind.
+Malformed messages, and payloads over 64 KiB (before they are decoded), are dropped, counted in
+the Health counters and logged once per kind.
 
 examples:
   cofuse viz --site-config configs/site.toml --save out/run.rrd
@@ -72,6 +73,9 @@ log = logging.getLogger("cofuse.viz")
 SERVICE = "viz"
 APPLICATION_ID = "cofuse"
 INBOX_CAPACITY = 10_000
+MAX_PAYLOAD_BYTES = 64 * 1024
+"""As the fuser's: no message the logger draws comes near it; a larger payload is dropped
+before it is copied or decoded (`oversized`)."""
 POLL_S = 0.05
 MODEL_QUERY_TIMEOUT_S = 2.0
 EXIT_SINK = 2
@@ -184,7 +188,8 @@ def main(config: VizConfig) -> int:
             if runtime.session is None:
                 return 0
             session = runtime.session
-            inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY))
+            inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY,
+                                        max_payload_bytes=MAX_PAYLOAD_BYTES))
 
             def enqueue(sample) -> None:
                 inbox.offer_payload(str(sample.key_expr), sample)
