@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Callable
 from pathlib import Path
 
@@ -22,6 +23,16 @@ settings.load_profile("ci")
 # COFUSE_DATA, else has only the small fixtures.
 DATA_ROOT = Path(os.environ.get("COFUSE_DATA")
                  or Path(__file__).resolve().parents[3] / "shared" / "data")
+
+
+@pytest.fixture(autouse=True)
+def _stop_handlers_restored():
+    """A test that runs a service's `cli.main` leaves its stop handlers installed in this process:
+    put the test process's own back, so no test depends on which ran before it."""
+    previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    yield
+    for signum, handler in previous.items():
+        signal.signal(signum, handler)
 
 
 @pytest.fixture

@@ -6,7 +6,6 @@ never a traceback: the site file and tracking settings (shared/config.load_toml)
 
 from __future__ import annotations
 
-import signal
 from pathlib import Path
 
 import pytest
@@ -65,16 +64,6 @@ def test_a_hostile_scenario_file_is_a_scenario_error_naming_it(tmp_path, case):
     assert str(error.value).startswith(f"{path}: ")
 
 
-@pytest.fixture
-def signal_handlers():
-    """`cli.main` of a service installs its stop handlers: put the test process's back."""
-    previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
-    yield
-    for signum, handler in previous.items():
-        signal.signal(signum, handler)
-
-
-@pytest.mark.usefixtures("signal_handlers")
 @pytest.mark.parametrize("option, name, files", [
     ("--site-config", "site.toml", hostile_toml()),
     ("--settings", "settings.toml", hostile_toml()),
