@@ -41,6 +41,22 @@ def world_offsets(body_offsets: ArrayLike, attitude: ArrayLike) -> NDArray[np.fl
     return np.einsum("...ab,mb->...ma", rotation_matrices(attitude), body)
 
 
+def world_offsets_many(body_offsets: Array, attitude: Array) -> NDArray[np.float64]:
+    """(K, M, D) body-frame offsets of K formations and their (K, 3) attitudes → (K, M, D)
+    world-frame offsets, each `world_offsets(body_offsets[k], attitude[k])` with the same
+    floating-point operations (the fuser's stacked update and `cofuse track`'s one formation at
+    a time agree bit for bit)."""
+    if body_offsets.shape[-1] == 2:
+        yaw = attitude[:, 2]
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        bx, by = body_offsets[..., 0], body_offsets[..., 1]
+        out = np.empty(body_offsets.shape)
+        out[..., 0] = c * bx - s * by
+        out[..., 1] = s * bx + c * by
+        return out
+    return np.stack([world_offsets(b, a) for b, a in zip(body_offsets, attitude)])
+
+
 def node_positions(host: ArrayLike, offsets_world: ArrayLike) -> NDArray[np.float64]:
     """(..., D) host positions and (..., M, D) world offsets → (..., M, D) node positions."""
     host = np.asarray(host, dtype=np.float64)

@@ -135,12 +135,16 @@ class RssBatch(_Message, kw_only=True):
         super().__post_init__()
         if self.beacon_seq is not None:
             _non_negative("beacon_seq", self.beacon_seq)
-        _same_length(rn=self.rn, rss_dbm=self.rss_dbm)
+        # Each check's cheap test first: a fuser validates thousands of these a second.
+        if len(self.rn) != len(self.rss_dbm):
+            _same_length(rn=self.rn, rss_dbm=self.rss_dbm)
         if self.rss_t_ns:
             _same_length(rn=self.rn, rss_t_ns=self.rss_t_ns)
-            for i, t in enumerate(self.rss_t_ns):
-                _time(f"rss_t_ns[{i}]", t)
-        _same_length(peer=self.peer, peer_rss_dbm=self.peer_rss_dbm)
+            if not 0 <= min(self.rss_t_ns) <= max(self.rss_t_ns) <= MAX_TIME_NS:
+                for i, t in enumerate(self.rss_t_ns):
+                    _time(f"rss_t_ns[{i}]", t)
+        if len(self.peer) != len(self.peer_rss_dbm):
+            _same_length(peer=self.peer, peer_rss_dbm=self.peer_rss_dbm)
         _finite("rss_dbm", self.rss_dbm)
         _finite("peer_rss_dbm", self.peer_rss_dbm)
 
@@ -321,10 +325,12 @@ class Estimate(_Message, kw_only=True):
         _finite("position", self.position)
         _finite("velocity", self.velocity)
         _finite("covariance", self.covariance)
-        _same_length(node=self.node, node_position=self.node_position)
+        if len(self.node) != len(self.node_position):
+            _same_length(node=self.node, node_position=self.node_position)
         _positions("node_position", self.node_position, dim)
-        _non_negative("readings_used", self.readings_used)
-        _non_negative("readings_rejected", self.readings_rejected)
+        if self.readings_used < 0 or self.readings_rejected < 0:
+            _non_negative("readings_used", self.readings_used)
+            _non_negative("readings_rejected", self.readings_rejected)
 
 
 class GroundTruth(_Message, kw_only=True):

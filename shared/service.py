@@ -148,7 +148,15 @@ class Counters:
         self._values: dict[str, int] = dict.fromkeys(names, 0)
         self._logged: set[str] = set()
         self._merged: dict[int, dict[str, int]] = {}
+        self._sources: list[Callable[[], None]] = []
         self._lock = threading.Lock()
+
+    def add_source(self, fold: Callable[[], None]) -> None:
+        """Call `fold` before every read (`[]`, `snapshot`): a service that counts its hot path
+        in plain attributes (the fuser, thousands of messages a second) folds them in with
+        `add`/`drop` then, not under the lock once per message. Reads happen on the thread that
+        owns those attributes (the main loop, which also publishes Health)."""
+        self._sources.append(fold)
 
     def add(self, name: str, n: int = 1) -> None:
         with self._lock:
@@ -182,10 +190,14 @@ class Counters:
                     self.drop(name, n=delta)
 
     def __getitem__(self, name: str) -> int:
+        for fold in self._sources:
+            fold()
         with self._lock:
             return self._values.get(name, 0)
 
     def snapshot(self) -> dict[str, int]:
+        for fold in self._sources:
+            fold()
         with self._lock:
             return dict(self._values)
 

@@ -36,6 +36,8 @@ the rounds in between used the previous model, unlike in `cofuse track`).
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
@@ -93,18 +95,27 @@ class FormationFusion:
                                         height_delta=site.height_delta(formation.name),
                                         formation=formation.name, start=parts.start,
                                         outline=FloorOutline.of(site.outline_vertices))
-        self._idle_deadline: float | None = None
+        self.idle_deadline: float | None = None
+        """When the open round or window is closed for want of batches (monotonic s)."""
         self._last_batch = 0.0
-        self._reported = dict.fromkeys(formation_counts(self.assembler, self.tracker), 0)
+        self.epochs = 0
+        """Epochs assembled (the `epochs` counter, folded in by `report`)."""
+        self.attitude_stale = 0
+        self._reported = dict.fromkeys(self._counts(), 0)
         self.pending: deque[Epoch] = deque()
         """Epochs released and not yet fused, oldest first."""
+        self.release_key: int | None = None
+        """The attitude clock past which its oldest held round stops waiting, as the Fuser's
+        release queue has it (None: not queued)."""
+        self.idle_key: float | None = None
+        """The idle deadline as the Fuser's idle queue has it (None: not queued)."""
 
     # Each of these queues the epochs it releases in `pending`; the Fuser fuses the pending
     # epochs of all its formations together (step_many).
 
     def add(self, batch: RssBatch, now: float) -> None:
         """Take `batch`; `now` (monotonic seconds) starts the idle timer."""
-        self._idle_deadline = now + self.epoch_timeout_s
+        self.idle_deadline = now + self.epoch_timeout_s
         self._last_batch = now
         self.pending.extend(self.assembler.add(batch))
 
@@ -114,22 +125,30 @@ class FormationFusion:
         if self.assembler.held:
             self.pending.extend(self.assembler.release(clock_ns))
 
+    def release_after(self) -> int | None:
+        """The attitude clock past which the oldest held round stops waiting (None: none
+        held)."""
+        assembler = self.assembler
+        if not assembler.held or assembler.attitude is None:
+            return None
+        return assembler.oldest_held_ns + assembler.attitude.max_age_ns
+
     def close_if_idle(self, now: float) -> None:
         """Once no batch came for `epoch_timeout_s`: close an open coordinator round, however
         incomplete, and the windows whose end plus lateness the reading clock would have passed
         by now (windows wait for sparse scanners' next reports, however long the timeout)."""
-        if self._idle_deadline is None or now < self._idle_deadline:
+        if self.idle_deadline is None or now < self.idle_deadline:
             return
         idle_ns = round((now - self._last_batch) * 1e9)
         self.pending.extend(self.assembler.close_idle(idle_ns))
-        self._idle_deadline = None if not self.assembler.is_open else now + self.epoch_timeout_s
+        self.idle_deadline = None if not self.assembler.is_open else now + self.epoch_timeout_s
 
     def release_all(self) -> None:
         if self.assembler.held:
             self.pending.extend(self.assembler.release_all())
 
     def flush(self) -> None:
-        self._idle_deadline = None
+        self.idle_deadline = None
         self.pending.extend(self.assembler.flush())
 
     def next_epoch(self) -> Epoch | None:
@@ -137,7 +156,7 @@ class FormationFusion:
         nothing is pending (epochs before the first model are dropped, counted)."""
         while self.pending:
             epoch = self.pending.popleft()
-            self.counters.add("epochs")
+            self.epochs += 1
             model = self.models.at(epoch.t_ns)
             if model is None:
                 self.counters.drop("rounds_before_model", f"formation {self.name}: a round "
@@ -156,12 +175,17 @@ class FormationFusion:
             # One node needs no attitude: its position is the host's whatever it is.
             return msgspec.structs.replace(message, attitude_stale=False)
         if message.attitude_stale:
-            self.counters.add("attitude_stale")
+            self.attitude_stale += 1
         return message
+
+    def _counts(self) -> dict[str, int]:
+        counts = formation_counts(self.assembler, self.tracker)
+        counts["epochs"], counts["attitude_stale"] = self.epochs, self.attitude_stale
+        return counts
 
     def report(self) -> None:
         """Count what the grouping and the track did since the last report."""
-        for name, total in formation_counts(self.assembler, self.tracker).items():
+        for name, total in self._counts().items():
             delta = total - self._reported[name]
             if delta:
                 self._reported[name] = total
@@ -207,6 +231,18 @@ class Fuser:
         self._clock_moved_at: float | None = None
         self._touched: set[FormationFusion] = set()
         """Formations given input since they were last fused."""
+        self._unreported: set[FormationFusion] = set()
+        """Formations whose counts changed since they were last folded into `counters`."""
+        self._batches = self._attitude_samples = 0
+        self._reported_inputs = (0, 0)
+        # What time alone releases, by due time: idle deadlines (monotonic s) and attitude
+        # clocks past which a held round stops waiting, each entry (due, order, formation); an
+        # entry whose due differs from its formation's key is stale and skipped. A pass then
+        # costs what is due, not a visit of every formation.
+        self._idle: list[tuple[float, int, FormationFusion]] = []
+        self._releases: list[tuple[int, int, FormationFusion]] = []
+        self._order = itertools.count()
+        counters.add_source(self.report)
 
     def own(self, formation: Formation) -> None:
         """Fuse `formation` from now on (a fresh track unless `resume` gives it one)."""
@@ -220,7 +256,9 @@ class Fuser:
         with it, counted in `handed_over`: its new owner continues from the last estimate."""
         dropped = self.formations.pop(name, None)
         if dropped is not None:
+            dropped.report()
             self._touched.discard(dropped)
+            self._unreported.discard(dropped)
             self.counters.add("handed_over")
 
     def resume(self, payload: object) -> bool:
@@ -277,7 +315,7 @@ class Fuser:
         return self._fuse_pending()
 
     def _rss(self, payload: object, now: float) -> None:
-        self.counters.add("batches")
+        self._batches += 1
         try:
             batch = decode(RssBatch, payload)
         except MessageError as exc:
@@ -287,15 +325,17 @@ class Fuser:
         if formation is None:
             self.counters.drop("unknown_formation", f"RSS batch of {batch.formation!r}")
             return
-        times = batch.reading_times()
+        times = batch.rss_t_ns
         if not self._plausible(max(times, default=batch.t_ns), min(times, default=batch.t_ns),
-                               f"RSS batch of {batch.node!r}"):
+                               "RSS batch", batch.node):
             return
         formation.add(batch, now)
+        self._queue_idle(formation)
+        self._queue_release(formation)
         self._touched.add(formation)
 
     def _attitude(self, payload: object, now: float) -> None:
-        self.counters.add("attitude_samples")
+        self._attitude_samples += 1
         try:
             sample = decode(AttitudeSample, payload)
         except MessageError as exc:
@@ -306,25 +346,26 @@ class Fuser:
             self.counters.drop("unknown_formation",
                                f"attitude of {sample.node!r} in {sample.formation!r}")
             return
-        if not self._plausible(sample.t_ns, sample.t_ns, f"attitude of {sample.node!r}"):
+        if not self._plausible(sample.t_ns, sample.t_ns, "attitude", sample.node):
             return
         self.attitude.add(sample.node, sample.t_ns, sample.roll, sample.pitch, sample.yaw)
         self._tick_clock(sample.t_ns, now)
         formation.release(self.clock_ns)
+        self._queue_release(formation)
         self._touched.add(formation)
 
-    def _plausible(self, newest_ns: int, oldest_ns: int, what: str) -> bool:
+    def _plausible(self, newest_ns: int, oldest_ns: int, kind: str, node: str) -> bool:
         """Whether the times of an input are within the tolerance of the receiver's clock; an
         input that is not is dropped whole (counted) before it reaches any round or clock."""
         if self.clock is None:
             return True
         now_ns = self.clock()
         if newest_ns - now_ns > READING_MAX_AHEAD_NS:
-            self.counters.drop("ahead_of_clock", f"{what} stamped "
+            self.counters.drop("ahead_of_clock", f"{kind} of {node!r} stamped "
                                f"{(newest_ns - now_ns) * 1e-9:.3g} s ahead of this host's clock")
             return False
         if now_ns - oldest_ns > MAX_BEHIND_NS:
-            self.counters.drop("behind_clock", f"{what} stamped "
+            self.counters.drop("behind_clock", f"{kind} of {node!r} stamped "
                                f"{(now_ns - oldest_ns) * 1e-9:.3g} s behind this host's clock")
             return False
         return True
@@ -333,17 +374,45 @@ class Fuser:
         """What time alone releases: idle rounds closed, rounds whose attitude waited past the
         maximum age by the attitude clock, and — after `attitude_wait_s` of wall time without a
         newer attitude sample — every waiting round."""
+        idle = self._idle
+        while idle and idle[0][0] <= now:
+            due, _, formation = heapq.heappop(idle)
+            if formation.idle_key != due or self.formations.get(formation.name) is not formation:
+                continue
+            formation.idle_key = None
+            formation.close_if_idle(now)
+            self._queue_idle(formation)
+            self._queue_release(formation)
+            self._touched.add(formation)
         silent = (self._clock_moved_at is not None
                   and now - self._clock_moved_at >= self.attitude_wait_s)
-        for formation in self.formations.values():
-            formation.close_if_idle(now)
+        releases = self._releases
+        while releases and (silent or (self.clock_ns is not None
+                                       and releases[0][0] < self.clock_ns)):
+            due, _, formation = heapq.heappop(releases)
+            if (formation.release_key != due
+                    or self.formations.get(formation.name) is not formation):
+                continue
+            formation.release_key = None
             if silent:
                 formation.release_all()
             else:
                 formation.release(self.clock_ns)
-            if formation.pending:
-                self._touched.add(formation)
+                self._queue_release(formation)
+            self._touched.add(formation)
         return self._fuse_pending()
+
+    def _queue_idle(self, formation: FormationFusion) -> None:
+        due = formation.idle_deadline
+        if due is not None and (formation.idle_key is None or due < formation.idle_key):
+            formation.idle_key = due
+            heapq.heappush(self._idle, (due, next(self._order), formation))
+
+    def _queue_release(self, formation: FormationFusion) -> None:
+        due = formation.release_after()
+        if due is not None and due != formation.release_key:
+            formation.release_key = due
+            heapq.heappush(self._releases, (due, next(self._order), formation))
 
     def flush(self) -> list[Estimate]:
         """Every open and waiting round, fused with what has arrived (the fuser is stopping)."""
@@ -365,10 +434,23 @@ class Fuser:
                 if message is not None:
                     estimates.append(message)
             waiting = [f for f in waiting if f.pending]
-        for formation in self._touched:
-            formation.report()
+        self._unreported |= self._touched
         self._touched.clear()
         return estimates
+
+    def report(self) -> None:
+        """Fold what the formations counted since the last call into `counters` (which calls
+        this before every read): the hot path counts in plain attributes, not under the
+        counters' lock once per message."""
+        batches, samples = self._reported_inputs
+        if self._batches != batches:
+            self.counters.add("batches", self._batches - batches)
+        if self._attitude_samples != samples:
+            self.counters.add("attitude_samples", self._attitude_samples - samples)
+        self._reported_inputs = (self._batches, self._attitude_samples)
+        for formation in self._unreported:
+            formation.report()
+        self._unreported.clear()
 
     def _tick_clock(self, t_ns: int, now: float) -> None:
         if self.clock_ns is None or t_ns > self.clock_ns:

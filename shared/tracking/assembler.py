@@ -3,6 +3,7 @@ and the wait for each epoch's attitude, all in message time."""
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,6 +24,10 @@ from cofuse.shared.tracking.rounds import (
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
+
+RN_LIST_CACHE = 64
+"""Distinct RN lists whose indices an assembler keeps: a coordinator sends one list, a set of
+scanners a few; forged ones cannot grow it beyond this."""
 
 
 @dataclass(frozen=True)
@@ -132,14 +137,21 @@ class EpochAssembler:
         self.rounds: SequenceRounds | None = None
         self.windows: WindowRounds | None = None
         """The policies in use, made when a batch of their shape first comes."""
+        self._rn_lists: dict[tuple[str, ...], tuple[NDArray[np.int64], bool, bool]] = {}
+        """RN list of a batch → (RN indices, -1 unknown; all known; none twice)."""
         self._held: deque[Round] = deque()
         """Closed rounds waiting for their attitude, oldest first."""
-        self._last_carrier: Array | None = None
+        self._last_carrier: tuple[float, float, float] | None = None
 
     @property
     def held(self) -> int:
         """Closed rounds waiting for their attitude."""
         return len(self._held)
+
+    @property
+    def oldest_held_ns(self) -> int:
+        """The time of the oldest round waiting for its attitude (needs `held`)."""
+        return self._held[0].t_ns
 
     @property
     def round_counters(self) -> RoundCounters:
@@ -159,32 +171,61 @@ class EpochAssembler:
         if node is None or batch.formation != self.formation:
             self.counters.unknown_node += 1
             return []
-        rn, rss, times = self._readings(batch)
+        rn, rss, times, unique = self._readings(batch)
         policy = self._policy_for(batch)
         if policy is None:
             self.counters.no_beacon_seq += len(rn)
             return []
         if isinstance(policy, SequenceRounds):
-            rounds = policy.add(node, int(batch.beacon_seq), rn, rss, times, int(batch.t_ns))
+            rounds = policy.add(node, int(batch.beacon_seq), rn, rss, times, int(batch.t_ns),
+                                unique)
         else:
-            rounds = policy.add(node, rn, rss, times)
+            if isinstance(times, int):
+                times = np.full(len(rn), times, dtype=np.int64)
+            rounds = policy.add(node, rn, np.asarray(rss, dtype=np.float64), times)
+        if not rounds:
+            return []
         self._held.extend(rounds)
         return self.release()
 
-    def _readings(self, batch: BeaconBatch) -> tuple[NDArray[np.int64], Array, NDArray[np.int64]]:
-        """The batch's readings of known RNs within the physical range: (RN index, dBm, t_ns)."""
-        index = self._rn_index
-        rn = np.fromiter((index.get(name, -1) for name in batch.rn), dtype=np.int64,
-                         count=len(batch.rn))
-        rss = np.asarray(batch.rss_dbm, dtype=np.float64)
-        t_ns = np.asarray(batch.reading_times(), dtype=np.int64)
-        known = rn >= 0
-        valid = known & (rss >= -120.0) & (rss < 0.0)  # NaN compares False: not valid
+    def _readings(self, batch: BeaconBatch
+                  ) -> tuple[NDArray[np.int64], Array | list[float], int | NDArray[np.int64], bool]:
+        """The batch's readings of known RNs within the physical range: (RN index, dBm, t_ns —
+        one time when every reading was taken at the batch's —, whether no RN is there twice).
+
+        A receiver sends the same RN list batch after batch, so its indices are looked up once
+        per list; the range is checked in one pass over the list in the common case that every
+        reading is in it."""
+        names = tuple(batch.rn)
+        known = self._rn_lists.get(names)
+        if known is None:
+            if len(self._rn_lists) >= RN_LIST_CACHE:
+                self._rn_lists.clear()  # a stream of forged lists: start over, stay bounded
+            index = self._rn_index
+            rn = np.fromiter((index.get(name, -1) for name in names), dtype=np.int64,
+                             count=len(names))
+            known = self._rn_lists[names] = (rn, bool((rn >= 0).all()),
+                                             len(set(names)) == len(names))
+        rn, all_known, unique = known
+        rss = batch.rss_dbm
+        listed = batch.reading_times()
+        times: int | NDArray[np.int64] = batch.t_ns
+        if listed and listed.count(listed[0]) != len(listed):
+            times = np.asarray(listed, dtype=np.int64)
+        elif listed:
+            times = int(listed[0])
+        if (all_known and rss and all(map(math.isfinite, rss))
+                and min(rss) >= -120.0 and max(rss) < 0.0):
+            return rn, rss, times, unique
+        rss = np.asarray(rss, dtype=np.float64)
+        valid = (rn >= 0) & (rss >= -120.0) & (rss < 0.0)  # NaN compares False: not valid
         if not valid.all():
-            self.counters.unknown_rn += int(np.count_nonzero(~known))
-            self.counters.bad_reading += int(np.count_nonzero(known & ~valid))
-            rn, rss, t_ns = rn[valid], rss[valid], t_ns[valid]
-        return rn, rss, t_ns
+            self.counters.unknown_rn += int(np.count_nonzero(rn < 0))
+            self.counters.bad_reading += int(np.count_nonzero((rn >= 0) & ~valid))
+            rn, rss = rn[valid], rss[valid]
+            if not isinstance(times, int):
+                times = times[valid]
+        return rn, rss, times, unique
 
     def _policy_for(self, batch: BeaconBatch) -> SequenceRounds | WindowRounds | None:
         """The policy of the batch's shape (auto), or the one asked for; None when a batch
@@ -249,7 +290,7 @@ class EpochAssembler:
             return True
         if clock_ns is not None and clock_ns > t_ns + buffer.max_age_ns:
             return True
-        return all(buffer.has_sample_from(n, t_ns) for n in self.nodes if buffer.knows(n))
+        return buffer.reported_from(self.nodes, t_ns)
 
     def _epoch(self, held: Round) -> Epoch:
         attitude, stale, age = self._attitude_at(held.t_ns)
@@ -258,15 +299,15 @@ class EpochAssembler:
 
     def _attitude_at(self, t_ns: int) -> tuple[Array | None, bool, int]:
         buffer = self.attitude
-        if buffer is None or not any(buffer.knows(n) for n in self.nodes):
+        if buffer is None or not buffer.knows_any(self.nodes):
             return None, True, -1
-        fresh = [buffer.nearest(n, t_ns) for n in self.nodes]
+        fresh = [buffer.nearest_value(n, t_ns) for n in self.nodes]
         carrier = next((f for f in fresh if f is not None), None)
         if carrier is None:
             last = self._last_carrier
             fallback = np.zeros(3) if last is None else last
             return np.tile(fallback, (len(self.nodes), 1)), True, -1
+        rows = np.array([carrier[0]] + [f[0] if f is not None else carrier[0]
+                                        for f in fresh[1:]])
         self._last_carrier = carrier[0]
-        rows = np.array([f[0] if f is not None else carrier[0] for f in fresh])
-        rows[0] = carrier[0]
         return rows, False, int(carrier[1])

@@ -4,6 +4,8 @@ attitude follows is EpochAssembler's, shared/tracking/assembler.py)."""
 from __future__ import annotations
 
 import bisect
+import math
+from collections.abc import Iterable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,14 +41,23 @@ class AttitudeBuffer:
         """Samples with a non-finite angle, dropped."""
 
     def add(self, node: str, t_ns: int, roll: float, pitch: float, yaw: float) -> None:
-        if not np.all(np.isfinite((roll, pitch, yaw))):
+        if not (math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(yaw)):
             self.rejected += 1
             return
-        times = self._times.setdefault(node, [])
-        values = self._values.setdefault(node, [])
-        at = bisect.bisect_right(times, t_ns)
-        times.insert(at, int(t_ns))
-        values.insert(at, (float(roll), float(pitch), float(yaw)))
+        times = self._times.get(node)
+        if times is None:
+            times = self._times[node] = []
+            self._values[node] = []
+        values = self._values[node]
+        t_ns = int(t_ns)
+        value = (float(roll), float(pitch), float(yaw))
+        if not times or t_ns >= times[-1]:  # the usual case: samples arrive in time order
+            times.append(t_ns)
+            values.append(value)
+        else:
+            at = bisect.bisect_right(times, t_ns)
+            times.insert(at, t_ns)
+            values.insert(at, value)
         if len(times) > self.capacity:
             del times[0], values[0]
 
@@ -59,21 +70,39 @@ class AttitudeBuffer:
         times = self._times.get(node)
         return bool(times) and times[-1] >= t_ns
 
+    def reported_from(self, nodes: Iterable[str], t_ns: int) -> bool:
+        """Whether every node of `nodes` that has an IMU (has delivered a sample) has delivered
+        one at or after t_ns (`has_sample_from` of each)."""
+        for node in nodes:
+            times = self._times.get(node)
+            if times and times[-1] < t_ns:
+                return False
+        return True
+
+    def knows_any(self, nodes: Iterable[str]) -> bool:
+        return any(self._times.get(node) for node in nodes)
+
     def nearest(self, node: str, t_ns: int) -> tuple[Array, int] | None:
         """(roll, pitch, yaw) of the sample nearest to t_ns among the two that bracket it (the
         latest before t_ns and the first at or after it) and its age |t − t_sample|, or None
         when neither is within the maximum age. A tie goes to the earlier sample."""
+        found = self.nearest_value(node, t_ns)
+        return None if found is None else (np.array(found[0]), found[1])
+
+    def nearest_value(self, node: str, t_ns: int
+                      ) -> tuple[tuple[float, float, float], int] | None:
+        """`nearest`, the angles as a tuple."""
         times = self._times.get(node)
         if not times:
             return None
         at = bisect.bisect_left(times, t_ns)
-        best = None
-        for i in (at - 1, at):
-            if 0 <= i < len(times):
-                age = abs(t_ns - times[i])
-                if best is None or age < best[1]:
-                    best = (i, age)
-        i, age = best
+        if at == len(times):
+            i, age = at - 1, t_ns - times[at - 1]
+        elif at == 0:
+            i, age = 0, times[0] - t_ns
+        else:  # a tie goes to the earlier sample
+            before, after = t_ns - times[at - 1], times[at] - t_ns
+            i, age = (at - 1, before) if before <= after else (at, after)
         if age > self.max_age_ns:
             return None
-        return np.array(self._values[node][i]), age
+        return self._values[node][i], age

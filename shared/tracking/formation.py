@@ -246,10 +246,12 @@ class FormationTracker:
         return self.finish(epoch, int(report.used[0]), int(report.rejected[0]),
                            float(report.nis[0]))
 
-    def prepare(self, epoch: Epoch) -> UpdatePlan | TrackEstimate | None:
+    def prepare(self, epoch: Epoch, offsets_world: Array | None = None
+                ) -> UpdatePlan | TrackEstimate | None:
         """Everything of `step` before the EKF update: the guards, and a track's (re)start. An
         UpdatePlan when the epoch is an ordinary update of a running track, else what `step`
-        returns for it."""
+        returns for it. `offsets_world`: the epoch's world offsets when the caller computed
+        them (`step_many`, for many formations at once)."""
         if self.last_t_ns is not None and epoch.t_ns < self.last_t_ns:
             self.counters.dropped_old += 1
             return None
@@ -265,7 +267,10 @@ class FormationTracker:
         if not np.isfinite(z).any():
             self.counters.silent += 1
             return None
-        self.offsets_world = geometry.world_offsets(self.body_offsets, epoch.carrier_attitude)
+        if offsets_world is None:
+            offsets_world = geometry.world_offsets_many(self.body_offsets[None],
+                                                        epoch.carrier_attitude[None])[0]
+        self.offsets_world = offsets_world
         if self.engine is not None and epoch.t_ns - self.last_t_ns > self.restart_after_ns:
             self.counters.restarts += 1
             self._stop_track("silence")
@@ -273,10 +278,13 @@ class FormationTracker:
             return self._start(epoch)
         return UpdatePlan(z)
 
-    def finish(self, epoch: Epoch, used: int, rejected: int, nis: float
-               ) -> TrackEstimate | None:
-        """Everything of `step` after the EKF update of an UpdatePlan."""
-        if not (np.isfinite(self.engine.x).all() and np.isfinite(self.engine.P).all()):
+    def finish(self, epoch: Epoch, used: int, rejected: int, nis: float,
+               finite: bool | None = None) -> TrackEstimate | None:
+        """Everything of `step` after the EKF update of an UpdatePlan; `finite`: whether the
+        updated state and covariance are finite, when the caller checked (`step_many`)."""
+        if finite is None:
+            finite = bool(np.isfinite(self.engine.x).all() and np.isfinite(self.engine.P).all())
+        if not finite:
             self.counters.diverged += 1
             self._stop_track("diverged")
             return None
@@ -351,16 +359,15 @@ def step_many(work: Sequence[tuple[FormationTracker, Epoch]]) -> list[TrackEstim
     stack of alike formations: the same filter settings, model in force and shape (M, N, slant
     ranges or not). Formations are stacked with their own state, covariance, time step, attitude
     offsets, per-node model offsets and heights, so the estimates are those of `step`, bit for
-    bit (tests/unit/test_tracker.py), at a fraction of the cost per formation."""
+    bit (tests/unit/test_tracker.py), at a fraction of the cost per formation. The attitude
+    offsets and the finiteness checks are computed for a whole stack too."""
     out: list[TrackEstimate | None] = [None] * len(work)
+    offsets = _offsets_of(work)
     stacks: dict[tuple, list[int]] = {}
     plans: dict[int, UpdatePlan] = {}
     for k, (tracker, epoch) in enumerate(work):
-        plan = tracker.prepare(epoch)
-        if isinstance(plan, UpdatePlan) and not (np.isfinite(tracker.engine.x).all()
-                                                 and np.isfinite(tracker.engine.P).all()):
-            out[k] = tracker.finish(epoch, 0, 0, float("nan"))  # counted as diverged
-        elif isinstance(plan, UpdatePlan):
+        plan = tracker.prepare(epoch, offsets[k])
+        if isinstance(plan, UpdatePlan):
             plans[k] = plan
             m = tracker.measurement
             key = (id(tracker.settings), id(tracker.model) if tracker.model is not None
@@ -369,13 +376,21 @@ def step_many(work: Sequence[tuple[FormationTracker, Epoch]]) -> list[TrackEstim
         else:
             out[k] = plan
     for members in stacks.values():
+        x = np.concatenate([work[k][0].engine.x for k in members])
+        P = np.concatenate([work[k][0].engine.P for k in members])
+        finite = np.isfinite(x).all(axis=1) & np.isfinite(P).all(axis=(1, 2))
+        if not finite.all():  # a state gone bad before the update: counted as diverged
+            for k in np.asarray(members)[~finite].tolist():
+                out[k] = work[k][0].finish(work[k][1], 0, 0, float("nan"), finite=False)
+            members = np.asarray(members)[finite].tolist()
+            x, P = x[finite], P[finite]
+            if not members:
+                continue
         trackers = [work[k][0] for k in members]
         epochs = [work[k][1] for k in members]
         first = trackers[0]
         m = first.measurement
         T = np.array([(e.t_ns - t.last_t_ns) * 1e-9 for t, e in zip(trackers, epochs)])
-        x = np.concatenate([t.engine.x for t in trackers])
-        P = np.concatenate([t.engine.P for t in trackers])
         bias = None if m.bias is None else np.stack([t.measurement.bias for t in trackers])
         heights = getattr(m, "height_delta", None)
         if heights is not None:
@@ -384,13 +399,31 @@ def step_many(work: Sequence[tuple[FormationTracker, Epoch]]) -> list[TrackEstim
         engine = BatchedEngine(first.settings, stacked, x, P)
         engine.predict(T)
         z = np.concatenate([plans[k].z for k in members])
-        offsets = np.stack([t.offsets_world for t in trackers])
+        offsets_world = np.stack([t.offsets_world for t in trackers])
         with np.errstate(all="ignore"):  # a diverging update is caught in finish()
-            report = engine.update(z, offsets)
+            report = engine.update(z, offsets_world)
+        finite = (np.isfinite(engine.x).all(axis=1)
+                  & np.isfinite(engine.P).all(axis=(1, 2))).tolist()
+        used, rejected, nis = report.used.tolist(), report.rejected.tolist(), report.nis.tolist()
         for i, (k, tracker, epoch) in enumerate(zip(members, trackers, epochs)):
             tracker.engine.x[0] = engine.x[i]
             tracker.engine.P[0] = engine.P[i]
             tracker.last_t_ns = epoch.t_ns
-            out[k] = tracker.finish(epoch, int(report.used[i]), int(report.rejected[i]),
-                                    float(report.nis[i]))
+            out[k] = tracker.finish(epoch, used[i], rejected[i], nis[i], finite[i])
+    return out
+
+
+def _offsets_of(work: Sequence[tuple[FormationTracker, Epoch]]) -> list[Array]:
+    """The world offsets of each epoch's formation at its attitude, computed per stack of
+    formations with the same body shape."""
+    out: list[Array | None] = [None] * len(work)
+    shapes: dict[tuple[int, int], list[int]] = {}
+    for k, (tracker, _) in enumerate(work):
+        shapes.setdefault(tracker.body_offsets.shape, []).append(k)
+    for members in shapes.values():
+        bodies = np.stack([work[k][0].body_offsets for k in members])
+        attitudes = np.stack([work[k][1].carrier_attitude for k in members])
+        offsets = geometry.world_offsets_many(bodies, attitudes)
+        for i, k in enumerate(members):
+            out[k] = offsets[i]
     return out

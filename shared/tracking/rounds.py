@@ -97,48 +97,93 @@ class RoundCounters:
 
 
 class _Accumulator:
-    """Sums and counts of one round's readings, per link."""
+    """Sums and counts of one round's readings, per link.
+
+    A coordinator round's usual shape — one batch per node, no link twice — is kept as the
+    batches' own columns and laid out in (M, N) arrays once, when the round closes: a fuser
+    takes thousands of batches a second, and array work per batch costs more than the rest of
+    its grouping. A node's second batch, or a batch that repeats a link, folds them into sums
+    and counts, which combine any number of readings per link."""
 
     def __init__(self, M: int, N: int) -> None:
-        self.total = np.zeros((M, N))
-        self.count = np.zeros((M, N), dtype=np.int64)
+        self.M, self.N = M, N
+        self.rows: dict[int, tuple[NDArray[np.int64], Array | list[float]]] = {}
+        """Node → (RN indices, dBm) of its one batch, while no link has a second reading."""
+        self.total: Array | None = None
+        self.count: NDArray[np.int64] | None = None
         self.t_max = -1
         self.t_base: int | None = None
         self.t_sum = 0
+        self.n = 0
+        """Readings taken."""
         self.nodes: set[int] = set()
 
-    def add(self, node: int, rn: NDArray[np.int64], rss: Array, t_ns: NDArray[np.int64],
-            counters: RoundCounters) -> None:
-        counts = self.count[node]
-        new_links = np.count_nonzero(counts[rn] == 0)
-        if len(set(rn.tolist())) == len(rn):
-            self.total[node, rn] += rss
-            counts[rn] += 1
-            started = new_links
-        else:  # one batch repeats a link (a scanner reporting twice in one message)
-            before = counts.copy()
-            np.add.at(self.total, (node, rn), rss)
-            np.add.at(counts, rn, 1)
-            started = np.count_nonzero((before == 0) & (counts > 0))
-        counters.combined += len(rn) - int(started)
-        counters.readings += len(rn)
+    def add(self, node: int, rn: NDArray[np.int64], rss: Array | list[float],
+            t_ns: int | NDArray[np.int64], counters: RoundCounters, unique: bool = False
+            ) -> None:
+        """Take one batch's readings of `node`: RN indices `rn`, dBm `rss`, taken at `t_ns`
+        (one time for all, or one each); `unique` says that `rn` has no index twice."""
+        n = len(rn)
+        if self.total is None and unique and node not in self.nodes:
+            self.rows[node] = (rn, rss)
+        else:
+            self._fold()
+            counts = self.count[node]
+            if unique or len(set(rn.tolist())) == n:
+                started = np.count_nonzero(counts[rn] == 0)
+                self.total[node, rn] += rss
+                counts[rn] += 1
+            else:  # one batch repeats a link (a scanner reporting twice in one message)
+                before = counts.copy()
+                np.add.at(self.total, (node, rn), rss)
+                np.add.at(counts, rn, 1)
+                started = np.count_nonzero((before == 0) & (counts > 0))
+            counters.combined += n - int(started)
+        counters.readings += n
+        self.n += n
         self.nodes.add(node)
-        if len(t_ns):
-            self.t_max = max(self.t_max, int(t_ns.max()))
-            if self.t_base is None:
-                self.t_base = int(t_ns[0])
-            # Offsets from the first reading, summed as Python ints: a sum of epoch nanoseconds
-            # overflows int64, and so does one of offsets when a reading is years from the first.
+        if not n:
+            return
+        if isinstance(t_ns, int):
+            newest = first = t_ns
+        else:
+            newest, first = int(t_ns.max()), int(t_ns[0])
+        self.t_max = max(self.t_max, newest)
+        if self.t_base is None:
+            self.t_base = first
+        # Offsets from the first reading, summed as Python ints: a sum of epoch nanoseconds
+        # overflows int64, and so does one of offsets when a reading is years from the first.
+        if isinstance(t_ns, int):
+            self.t_sum += (t_ns - self.t_base) * n
+        else:
             self.t_sum += sum((t_ns - self.t_base).tolist())
+
+    def _fold(self) -> None:
+        """Lay the batches kept as columns out as sums and counts."""
+        if self.total is None:
+            self.total = np.zeros((self.M, self.N))
+            self.count = np.zeros((self.M, self.N), dtype=np.int64)
+            for node, (rn, rss) in self.rows.items():
+                self.total[node, rn] = rss
+                self.count[node, rn] = 1
+            self.rows.clear()
 
     def mean_time(self) -> int:
         """The mean of the readings' times (the latest batch time when there are none)."""
-        n = int(self.count.sum())
-        return self.t_base + self.t_sum // n if n else self.t_max
+        return self.t_base + self.t_sum // self.n if self.n else self.t_max
 
-    def mean(self) -> Array:
+    def result(self) -> tuple[Array, NDArray[np.int64]]:
+        """(mean dBm per link, NaN where not heard; readings per link)."""
+        if self.total is None:
+            z = np.full((self.M, self.N), np.nan)
+            count = np.zeros((self.M, self.N), dtype=np.int64)
+            for node, (rn, rss) in self.rows.items():
+                z[node, rn] = rss
+                count[node, rn] = 1
+            return z, count
         with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(self.count > 0, self.total / np.maximum(self.count, 1), np.nan)
+            z = np.where(self.count > 0, self.total / np.maximum(self.count, 1), np.nan)
+        return z, self.count
 
 
 class SequenceRounds:
@@ -156,29 +201,36 @@ class SequenceRounds:
     def is_open(self) -> bool:
         return self._open is not None
 
-    def add(self, node: int, seq: int, rn: NDArray[np.int64], rss: Array,
-            t_ns: NDArray[np.int64], batch_t_ns: int) -> list[Round]:
+    def add(self, node: int, seq: int, rn: NDArray[np.int64], rss: Array | list[float],
+            t_ns: int | NDArray[np.int64], batch_t_ns: int, unique: bool = False
+            ) -> list[Round]:
+        """Take one batch of `node` in round `seq` (readings `rn`, `rss` taken at `t_ns`, one
+        time or one each; `unique`: no RN twice); the rounds it closed."""
         seq %= SEQ_MODULUS
         out: list[Round] = []
-        if self._open is not None and seq != self._seq:
+        acc = self._open
+        if acc is not None and seq != self._seq:
             if seq_newer(seq, self._seq):
                 out += self.close()
-            elif batch_t_ns > self._open.t_max:
+            elif batch_t_ns > acc.t_max:
                 self.counters.sequence_restarts += 1
                 out += self.close()
             else:
                 self.counters.late += len(rn)
                 return out
-        if self._open is None:
+            acc = None
+        if acc is None:
             if self._closed is not None and not seq_newer(seq, self._closed[0]):
                 if batch_t_ns <= self._closed[1]:
                     self.counters.late += len(rn)
                     return out
                 self.counters.sequence_restarts += 1
-            self._open, self._seq = _Accumulator(self.M, self.N), seq
-        self._open.add(node, rn, rss, t_ns, self.counters)
-        self._open.t_max = max(self._open.t_max, batch_t_ns)
-        if len(self._open.nodes) == self.M:
+            acc = self._open = _Accumulator(self.M, self.N)
+            self._seq = seq
+        acc.add(node, rn, rss, t_ns, self.counters, unique)
+        if batch_t_ns > acc.t_max:
+            acc.t_max = batch_t_ns
+        if len(acc.nodes) == self.M:
             out += self.close()
         return out
 
@@ -191,7 +243,7 @@ class SequenceRounds:
         self.counters.partial_rounds += not complete
         self._closed = (self._seq, acc.t_max)
         self._open = self._seq = None
-        return [Round(acc.mean_time(), self._closed[0], acc.mean(), acc.count, complete)]
+        return [Round(acc.mean_time(), self._closed[0], *acc.result(), complete)]
 
 
 @dataclass
@@ -258,7 +310,7 @@ class WindowRounds:
         out = []
         for k in sorted(k for k in self._windows if k < index):
             acc = self._windows.pop(k)
-            out.append(Round(acc.mean_time(), None, acc.mean(), acc.count))
+            out.append(Round(acc.mean_time(), None, *acc.result()))
         return out
 
 
