@@ -93,11 +93,12 @@ class _Message(msgspec.Struct, kw_only=True):
     t_ns: int
 
     def __post_init__(self) -> None:
-        known = _known_schema(type(self))
+        known = _KNOWN_SCHEMA.get(type(self)) or _known_schema(type(self))
         if self.schema > known:
             raise MessageError(f"`schema` is {self.schema}; this cofuse knows "
                                f"{type(self).__name__} up to schema {known} (upgrade it)")
-        _time("t_ns", self.t_ns)
+        if not 0 <= self.t_ns <= MAX_TIME_NS:
+            _time("t_ns", self.t_ns)
 
 
 class RssBatch(_Message, kw_only=True):

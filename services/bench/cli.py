@@ -3,6 +3,10 @@
   cofuse bench engine [--json PATH]   one formation update (predict + update, M = 2, N = 10,
                                       20 readings): filterpy engine vs batched engine at
                                       K = 1, 10, 100, 1000, 10000 formations
+  cofuse bench fuser --formations K[,K...] [--duration S] [--imu-rate HZ] [--json PATH]
+                                      the fuser's CPU time per formation-update on the load
+                                      generator's message stream, without transport, and its
+                                      ratio to the batched engine's
   cofuse bench pipeline --formations K[,K...] [--rate HZ] [--imu-rate HZ] [--duration S]
                         [--fusers F] [--routers 1|2] [--json PATH]
                                       the live pipeline as separate processes (router(s),
@@ -69,6 +73,21 @@ example:
 """
 
 
+FUSER_HELP = """\
+The fuser's own CPU cost per formation-update, without Zenoh: the message stream that `cofuse
+bench pipeline`'s load generator publishes for K two-node formations (RssBatch per MN per round
+with ten RN readings, each MN's attitude), encoded as on the wire, fed to one Fuser
+(services/fuse/fusion.py) in bursts of --burst-ms of message time as the live fuser drains its
+inbox. A formation-update is one estimate; its cost covers decoding, grouping, the attitude
+lookup, the batched EKF and building the Estimate. The warm-up (every track's start) is fed
+first and left out. Also printed: the batched engine's predict + update per formation at the
+same K (as `cofuse bench engine` measures it) and the ratio of the two.
+
+example:
+  cofuse bench fuser --formations 100,500 --duration 5 --imu-rate 10
+"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     benchmarks = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     engine = benchmarks.add_parser("engine", help="filterpy vs batched EKF engine, µs per formation update",
@@ -78,6 +97,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated numbers of formations K per batch (default 1,10,100,1000,10000)")
     engine.add_argument("--budget", type=float, default=1.0,
                         help="seconds of timed steps per engine and K; at least two steps are always run (default 1)")
+
+    fuser = benchmarks.add_parser("fuser", help="the fuser's CPU time per formation-update, without transport",
+                                  description=FUSER_HELP,
+                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    fuser.add_argument("--formations", type=_ks, required=True, metavar="K[,K...]",
+                       help="numbers of formations to measure, e.g. 100,500")
+    fuser.add_argument("--duration", type=float, default=5.0, metavar="S",
+                       help="seconds of message time measured, after the warm-up (default %(default)s)")
+    fuser.add_argument("--warmup", type=float, default=2.0, metavar="S",
+                       help="seconds of message time fed first, left out of the figure: the "
+                            "tracks start in it (default %(default)s)")
+    fuser.add_argument("--rate", type=float, default=10.0, metavar="HZ",
+                       help="beacon rounds per second of every formation (default %(default)s)")
+    fuser.add_argument("--imu-rate", type=float, default=10.0, metavar="HZ",
+                       help="attitude samples per second of every MN (default %(default)s)")
+    fuser.add_argument("--burst-ms", type=float, default=20.0, metavar="MS",
+                       help="message time per Fuser.take call, as the live loop drains its "
+                            "inbox (default %(default)s)")
+    fuser.add_argument("--json", type=Path, metavar="PATH", help="write the rows to this file")
 
     pipeline = benchmarks.add_parser("pipeline", help="the live pipeline as processes under K formations",
                                      description=PIPELINE_HELP,
@@ -136,6 +174,8 @@ def run(args: argparse.Namespace) -> int:
         return _run_engine(args)
     if args.benchmark == "pipeline":
         return _run_pipeline(args)
+    if args.benchmark == "fuser":
+        return _run_fuser(args)
     from cofuse.shared.service import run_service
 
     if args.benchmark == "load":
@@ -180,6 +220,27 @@ def _write_json(path: Path, rows: list) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(msgspec.json.format(msgspec.json.encode(rows), indent=2) + b"\n")
     print(f"wrote {len(rows)} rows to {path}")
+
+
+def _run_fuser(args: argparse.Namespace) -> int:
+    from cofuse.services.bench import fuser
+
+    try:
+        config = msgspec.convert(dict(
+            formations=args.formations, duration_s=args.duration, warmup_s=args.warmup,
+            rate_hz=args.rate, imu_rate_hz=args.imu_rate, burst_ms=args.burst_ms,
+            json_path=None if args.json is None else str(args.json)), fuser.FuserBenchConfig)
+    except (ValueError, msgspec.ValidationError) as error:
+        return _usage_error(args, error)
+    print(f"fuser without transport: {config.rate_hz:g} Hz rounds, attitude "
+          f"{config.imu_rate_hz:g} Hz, 2 MNs x 10 RNs per formation, bursts of "
+          f"{config.burst_ms:g} ms; warm-up {config.warmup_s:g} s excluded, "
+          f"{config.duration_s:g} s measured; CPU time per formation-update")
+    print(fuser.HEADER, flush=True)
+    rows = fuser.run_fuser_bench(config, lambda row: print(fuser.format_row(row), flush=True))
+    if config.json_path is not None:
+        _write_json(Path(config.json_path), rows)
+    return 0
 
 
 def _run_pipeline(args: argparse.Namespace) -> int:

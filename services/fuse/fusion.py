@@ -42,7 +42,6 @@ import logging
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 
-import msgspec
 import numpy as np
 from cofuse.shared.clock import MAX_BEHIND_NS, READING_MAX_AHEAD_NS
 from cofuse.shared.geometry import FloorOutline
@@ -98,6 +97,8 @@ class FormationFusion:
         self.idle_deadline: float | None = None
         """When the open round or window is closed for want of batches (monotonic s)."""
         self._last_batch = 0.0
+        self._like: Estimate | None = None
+        """The last Estimate made, which the next is copied from (TrackEstimate.to_message)."""
         self.epochs = 0
         """Epochs assembled (the `epochs` counter, folded in by `report`)."""
         self.attitude_stale = 0
@@ -170,10 +171,12 @@ class FormationFusion:
         """The wire Estimate of a fused epoch."""
         if estimate is None:
             return None
-        message = estimate.to_message(self.nodes, self.instance)
+        message = estimate.to_message(self.nodes, self.instance, self._like)
+        self._like = message
         if len(self.nodes) == 1:
             # One node needs no attitude: its position is the host's whatever it is.
-            return msgspec.structs.replace(message, attitude_stale=False)
+            message.attitude_stale = False
+            return message
         if message.attitude_stale:
             self.attitude_stale += 1
         return message

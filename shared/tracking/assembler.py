@@ -15,6 +15,7 @@ from cofuse.shared.tracking.attitude import (
 )
 from cofuse.shared.tracking.rounds import (
     GroupingSettings,
+    Layout,
     Round,
     RoundCounters,
     SequenceRounds,
@@ -138,7 +139,7 @@ class EpochAssembler:
         self.windows: WindowRounds | None = None
         """The policies in use, made when a batch of their shape first comes."""
         self._rn_lists: dict[tuple[str, ...], tuple[NDArray[np.int64], bool, bool]] = {}
-        """RN list of a batch → (RN indices, -1 unknown; all known; none twice)."""
+        """RN list of a batch → (RN indices, -1 unknown; all known; Layout)."""
         self._held: deque[Round] = deque()
         """Closed rounds waiting for their attitude, oldest first."""
         self._last_carrier: tuple[float, float, float] | None = None
@@ -171,14 +172,14 @@ class EpochAssembler:
         if node is None or batch.formation != self.formation:
             self.counters.unknown_node += 1
             return []
-        rn, rss, times, unique = self._readings(batch)
+        rn, rss, times, layout = self._readings(batch)
         policy = self._policy_for(batch)
         if policy is None:
             self.counters.no_beacon_seq += len(rn)
             return []
         if isinstance(policy, SequenceRounds):
             rounds = policy.add(node, int(batch.beacon_seq), rn, rss, times, int(batch.t_ns),
-                                unique)
+                                layout)
         else:
             if isinstance(times, int):
                 times = np.full(len(rn), times, dtype=np.int64)
@@ -189,9 +190,9 @@ class EpochAssembler:
         return self.release()
 
     def _readings(self, batch: BeaconBatch
-                  ) -> tuple[NDArray[np.int64], Array | list[float], int | NDArray[np.int64], bool]:
+                  ) -> tuple[NDArray[np.int64], Array | list[float], int | NDArray[np.int64], int]:
         """The batch's readings of known RNs within the physical range: (RN index, dBm, t_ns —
-        one time when every reading was taken at the batch's —, whether no RN is there twice).
+        one time when every reading was taken at the batch's —, the Layout of the indices).
 
         A receiver sends the same RN list batch after batch, so its indices are looked up once
         per list; the range is checked in one pass over the list in the common case that every
@@ -204,9 +205,12 @@ class EpochAssembler:
             index = self._rn_index
             rn = np.fromiter((index.get(name, -1) for name in names), dtype=np.int64,
                              count=len(names))
-            known = self._rn_lists[names] = (rn, bool((rn >= 0).all()),
-                                             len(set(names)) == len(names))
-        rn, all_known, unique = known
+            layout = Layout.REPEATS
+            if len(set(names)) == len(names):
+                in_order = len(rn) == len(self.rn_names) and bool((rn == np.arange(len(rn))).all())
+                layout = Layout.ALL_IN_ORDER if in_order else Layout.UNIQUE
+            known = self._rn_lists[names] = (rn, bool((rn >= 0).all()), layout)
+        rn, all_known, layout = known
         rss = batch.rss_dbm
         listed = batch.reading_times()
         times: int | NDArray[np.int64] = batch.t_ns
@@ -216,7 +220,7 @@ class EpochAssembler:
             times = int(listed[0])
         if (all_known and rss and all(map(math.isfinite, rss))
                 and min(rss) >= -120.0 and max(rss) < 0.0):
-            return rn, rss, times, unique
+            return rn, rss, times, layout
         rss = np.asarray(rss, dtype=np.float64)
         valid = (rn >= 0) & (rss >= -120.0) & (rss < 0.0)  # NaN compares False: not valid
         if not valid.all():
@@ -225,7 +229,8 @@ class EpochAssembler:
             rn, rss = rn[valid], rss[valid]
             if not isinstance(times, int):
                 times = times[valid]
-        return rn, rss, times, unique
+            layout = min(layout, Layout.UNIQUE)  # a subset: no longer every RN
+        return rn, rss, times, layout
 
     def _policy_for(self, batch: BeaconBatch) -> SequenceRounds | WindowRounds | None:
         """The policy of the batch's shape (auto), or the one asked for; None when a batch

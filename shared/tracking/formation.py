@@ -67,16 +67,29 @@ class TrackEstimate:
     attitude_age_ns: int
     start: str = ""
 
-    def to_message(self, nodes: Sequence[str], fuser: str = "") -> Estimate:
-        """The wire Estimate the live fuser (instance `fuser`) publishes."""
-        return Estimate(t_ns=self.t_ns, formation=self.formation,
-                        position=self.position.tolist(), velocity=self.velocity.tolist(),
-                        covariance=self.covariance.ravel().tolist(),
-                        covariance_dim=self.covariance.shape[0], node=list(nodes),
-                        node_position=self.node_positions.tolist(), readings_used=self.used,
-                        readings_rejected=self.rejected, attitude_age_ns=self.attitude_age_ns,
-                        attitude_stale=self.attitude_stale, track_start=self.start,
-                        fuser=fuser)
+    def to_message(self, nodes: Sequence[str], fuser: str = "", like: Estimate | None = None
+                   ) -> Estimate:
+        """The wire Estimate the live fuser (instance `fuser`) publishes.
+
+        With `like`, an Estimate this method made earlier for the same formation, nodes and
+        fuser, the message is a copy of it with this estimate's values, not checked again:
+        `like` was checked with the same shapes and names, and every value is valid by
+        construction (FormationTracker.finish never reports a non-finite state, the offsets
+        come from checked attitude, times from checked readings). Checking 30 numbers again
+        costs more than the rest of building the message."""
+        fields = dict(t_ns=self.t_ns, position=self.position.tolist(),
+                      velocity=self.velocity.tolist(),
+                      covariance=self.covariance.ravel().tolist(),
+                      node_position=self.node_positions.tolist(), readings_used=self.used,
+                      readings_rejected=self.rejected, attitude_age_ns=self.attitude_age_ns,
+                      attitude_stale=self.attitude_stale, track_start=self.start)
+        if like is None:
+            return Estimate(formation=self.formation, covariance_dim=self.covariance.shape[0],
+                            node=list(nodes), fuser=fuser, **fields)
+        message = like.__copy__()  # msgspec's copy: no __post_init__
+        for name, value in fields.items():
+            setattr(message, name, value)
+        return message
 
 @dataclass
 class TrackerCounters:

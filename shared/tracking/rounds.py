@@ -36,6 +36,7 @@ tracker and the fuser.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import Literal
 
 import numpy as np
@@ -96,6 +97,17 @@ class RoundCounters:
     """Coordinator rounds closed before every node reported."""
 
 
+class Layout(IntEnum):
+    """What a batch's RN indices are, known once per RN list (shared/tracking/assembler.py)."""
+
+    REPEATS = 0
+    """Some RN is there twice (a scanner reporting twice in one message)."""
+    UNIQUE = 1
+    """No RN twice."""
+    ALL_IN_ORDER = 2
+    """Every RN of the site once, in the site's order: the batch's readings are a row of z."""
+
+
 class _Accumulator:
     """Sums and counts of one round's readings, per link.
 
@@ -116,20 +128,23 @@ class _Accumulator:
         self.t_sum = 0
         self.n = 0
         """Readings taken."""
+        self.in_order = 0
+        """Rows whose batch holds every RN in the site's order."""
         self.nodes: set[int] = set()
 
     def add(self, node: int, rn: NDArray[np.int64], rss: Array | list[float],
-            t_ns: int | NDArray[np.int64], counters: RoundCounters, unique: bool = False
-            ) -> None:
-        """Take one batch's readings of `node`: RN indices `rn`, dBm `rss`, taken at `t_ns`
-        (one time for all, or one each); `unique` says that `rn` has no index twice."""
+            t_ns: int | NDArray[np.int64], counters: RoundCounters,
+            layout: Layout = Layout.REPEATS) -> None:
+        """Take one batch's readings of `node`: RN indices `rn` (their `layout`), dBm `rss`,
+        taken at `t_ns` (one time for all, or one each)."""
         n = len(rn)
-        if self.total is None and unique and node not in self.nodes:
+        if self.total is None and layout and node not in self.nodes:
             self.rows[node] = (rn, rss)
+            self.in_order += layout == Layout.ALL_IN_ORDER
         else:
             self._fold()
             counts = self.count[node]
-            if unique or len(set(rn.tolist())) == n:
+            if layout or len(set(rn.tolist())) == n:
                 started = np.count_nonzero(counts[rn] == 0)
                 self.total[node, rn] += rss
                 counts[rn] += 1
@@ -167,6 +182,7 @@ class _Accumulator:
                 self.total[node, rn] = rss
                 self.count[node, rn] = 1
             self.rows.clear()
+            self.in_order = 0
 
     def mean_time(self) -> int:
         """The mean of the readings' times (the latest batch time when there are none)."""
@@ -174,6 +190,9 @@ class _Accumulator:
 
     def result(self) -> tuple[Array, NDArray[np.int64]]:
         """(mean dBm per link, NaN where not heard; readings per link)."""
+        if self.total is None and self.in_order == self.M:  # every node heard every RN
+            z = np.array([self.rows[node][1] for node in range(self.M)], dtype=np.float64)
+            return z, np.ones((self.M, self.N), dtype=np.int64)
         if self.total is None:
             z = np.full((self.M, self.N), np.nan)
             count = np.zeros((self.M, self.N), dtype=np.int64)
@@ -202,10 +221,10 @@ class SequenceRounds:
         return self._open is not None
 
     def add(self, node: int, seq: int, rn: NDArray[np.int64], rss: Array | list[float],
-            t_ns: int | NDArray[np.int64], batch_t_ns: int, unique: bool = False
+            t_ns: int | NDArray[np.int64], batch_t_ns: int, layout: Layout = Layout.REPEATS
             ) -> list[Round]:
-        """Take one batch of `node` in round `seq` (readings `rn`, `rss` taken at `t_ns`, one
-        time or one each; `unique`: no RN twice); the rounds it closed."""
+        """Take one batch of `node` in round `seq` (readings `rn` of that Layout, `rss` taken
+        at `t_ns`, one time or one each); the rounds it closed."""
         seq %= SEQ_MODULUS
         out: list[Round] = []
         acc = self._open
@@ -227,7 +246,7 @@ class SequenceRounds:
                 self.counters.sequence_restarts += 1
             acc = self._open = _Accumulator(self.M, self.N)
             self._seq = seq
-        acc.add(node, rn, rss, t_ns, self.counters, unique)
+        acc.add(node, rn, rss, t_ns, self.counters, layout)
         if batch_t_ns > acc.t_max:
             acc.t_max = batch_t_ns
         if len(acc.nodes) == self.M:

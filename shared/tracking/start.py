@@ -18,6 +18,7 @@ the estimate). The window spans seconds so that a burst of multipath does not tr
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from functools import lru_cache
 
@@ -132,7 +133,7 @@ class ConsistencyMonitor:
 
     def add(self, t_ns: int, nis: float, dof: int) -> bool:
         """Take one update's NIS; True when the window's innovations are inconsistent."""
-        if self.probability is None or dof <= 0 or not np.isfinite(nis):
+        if self.probability is None or dof <= 0 or not math.isfinite(nis):
             return False
         self._entries.append((int(t_ns), float(nis), int(dof)))
         self._nis += nis
