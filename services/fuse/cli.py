@@ -78,7 +78,20 @@ before it is copied or decoded (counted as `oversized`); the inbox itself is bou
 (shared/inbox.py, 64 MiB)."""
 INBOX_CAPACITY = 10_000  # 10 s of 10 Hz beacons from 50 two-node formations
 POLL_S = 0.02  # the longest the loop sleeps: bounds the idle-flush and shutdown latency
-DRAIN_MAX = 1000
+DRAIN_MAX = 5000
+PASS_S = 0.010
+"""The shortest a pass of the main loop takes: one that found little to do sleeps the rest. So the
+formations whose rounds came in those 10 ms are fused in one stacked update, which costs about
+as much as one formation's alone (`cofuse bench engine`: some 200 µs at K = 1, a few µs per
+formation at K = 100), and empty channels are polled 100 times a second. 10 ms is a fifth of the
+processing latency allowed (50 ms p99); a loaded fuser's passes take longer and never sleep."""
+CHANNEL_CAPACITY = 64
+"""Samples each RSS or attitude subscription's FIFO channel holds until the main loop moves them
+into the inbox as bytes, every pass: Zenoh's receive threads put them there without running
+Python, so they never wait for the GIL, which the fuser's main loop holds most of the time (as
+callbacks they cost the process more CPU than the fusing). 64 are 3 s of a formation's 20
+messages a second, far longer than a pass; a full channel makes Zenoh wait (back-pressure towards
+the router), and rounds the router then drops show as `missing_rounds`."""
 BACKLOG = INBOX_CAPACITY  # messages kept while no model is known (see phase 1)
 MODEL_QUERY_TIMEOUT_S = 2.0
 MODEL_RETRY_S = 1.0  # while no model is known, ask again this often (a calibration service
@@ -89,7 +102,8 @@ RESUME_QUERY_TIMEOUT_S = 1.0  # the last estimates, from the router's cache
 COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "attitude_stale",
             "dropped_late", "late_readings", "future_timestamp", "diverged", "malformed",
             "no_model_yet", "rounds_before_model", "models_late", "formations_owned", "resumed",
-            "handed_over", "latency_p50_ms", "latency_p99_ms", "estimates_per_s", "ahead_of_clock", "behind_clock", "oversized")
+            "handed_over", "latency_p50_ms", "latency_p99_ms", "estimates_per_s", "ahead_of_clock", "behind_clock", "oversized",
+            "missing_rounds")
 
 # Inbox item kinds.
 RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
@@ -202,14 +216,31 @@ def main(config: FuseConfig) -> int:
         # buffers (10 000 Samples are about 200 MB); bounded in items and in bytes.
         inbox: Inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY))
 
+        def keep(kind: str, sample: zenoh.Sample) -> None:
+            payload = sample.payload
+            if len(payload) > MAX_PAYLOAD_BYTES:  # dropped before it is copied
+                counters.drop("oversized", f"a {kind} payload over {MAX_PAYLOAD_BYTES} bytes")
+            else:
+                data = payload.to_bytes()
+                inbox.offer((kind, data), len(data))
+
         def enqueue(kind: str):
-            def receive(sample: zenoh.Sample) -> None:
-                if len(sample.payload) > MAX_PAYLOAD_BYTES:
-                    counters.drop("oversized", f"a {kind} payload over {MAX_PAYLOAD_BYTES} bytes")
-                else:
-                    data = sample.payload.to_bytes()
-                    inbox.offer((kind, data), len(data))
-            return receive
+            # The model's subscription (a message every few minutes): a callback on Zenoh's
+            # thread that only keeps the payload's bytes.
+            return lambda sample: keep(kind, sample)
+
+        def pull() -> None:
+            """Move what the RSS and attitude channels hold into the inbox as payload bytes
+            (at most a channel's capacity each, so that a pass ends). Attitude first: a
+            round is released once its nodes' samples at or after its time are there, so
+            the samples that came with it are taken before it."""
+            for kind in (ATTITUDE, RSS):
+                for subscriber in channels[kind]:
+                    for _ in range(CHANNEL_CAPACITY):
+                        sample = subscriber.try_recv()
+                        if sample is None:
+                            break
+                        keep(kind, sample)
 
         # Ownership: the formations that rendezvous hashing over the ready fusers gives this
         # one (services/fuse/shards.py), followed as fusers come and go.
@@ -222,17 +253,24 @@ def main(config: FuseConfig) -> int:
                 for reply in session.liveliness().get(shard_key, timeout=SHARD_QUERY_TIMEOUT_S)
                 if reply.ok is not None}
         shards.update(live)
-        subscriptions: dict[str, list] = {}
+        subscriptions: dict[str, list[tuple[str, zenoh.Subscriber]]] = {}
+        channels: dict[str, list[zenoh.Subscriber]] = {ATTITUDE: [], RSS: []}
+        """Every owned formation's attitude and RSS subscriptions, by kind."""
         publishers: dict[str, object] = {}
 
         def subscribe(name: str) -> None:
             subscriptions[name] = [
-                session.declare_subscriber(keys.rss(site.site, name), enqueue(RSS)),
-                session.declare_subscriber(keys.attitude(site.site, name), enqueue(ATTITUDE))]
+                (kind, session.declare_subscriber(key, zenoh.handlers.FifoChannel(
+                    CHANNEL_CAPACITY)))
+                for kind, key in ((RSS, keys.rss(site.site, name)),
+                                  (ATTITUDE, keys.attitude(site.site, name)))]
+            for kind, subscriber in subscriptions[name]:
+                channels[kind].append(subscriber)
             publishers[name] = session.declare_publisher(keys.estimate(site.site, name))
 
         def unsubscribe(name: str) -> None:
-            for subscriber in subscriptions.pop(name, []):
+            for kind, subscriber in subscriptions.pop(name, []):
+                channels[kind].remove(subscriber)
                 subscriber.undeclare()
             publishers.pop(name).undeclare()
 
@@ -274,6 +312,7 @@ def main(config: FuseConfig) -> int:
                 ask_for_model()
                 next_query = time.monotonic() + MODEL_RETRY_S
             # One at a time: the batches after the model's arrival are for the filter.
+            pull()
             for item in _drain(inbox, limit=1):
                 if item[0] in (MODEL, MODEL_REPLY):
                     take_model(item[0], item[1])
@@ -318,12 +357,15 @@ def main(config: FuseConfig) -> int:
                         fuser.resume(reply.ok.payload.to_bytes())
 
         def publish(estimates) -> None:
+            published = 0
             for estimate in estimates:
                 publisher = publishers.get(estimate.formation)
                 if publisher is not None:
                     publisher.put(encode(estimate))
-                    counters.add("estimates")
+                    published += 1
                     gauges.published(estimate.t_ns)
+            if published:
+                counters.add("estimates", published)
 
         def take(items: list[tuple[str, object]], now: float) -> None:
             """A burst of inbox items, fused together; a model applies between the readings
@@ -381,17 +423,21 @@ def main(config: FuseConfig) -> int:
         counters.set("waiting_for_model", 0)
         next_gauges = time.monotonic() + config.health_period
         while not runtime.stopping:
+            started = time.monotonic()
             follow_members()
-            items = _drain(inbox)
-            now = time.monotonic()
-            take(items, now)
-            publish(fuser.release_due(now))
-            if now >= next_gauges:
-                next_gauges = now + config.health_period
+            pull()
+            take(inbox.take(DRAIN_MAX), started)
+            publish(fuser.release_due(started))
+            if started >= next_gauges:
+                next_gauges = started + config.health_period
                 gauges.report()
             runtime.tick()
+            idle = PASS_S - (time.monotonic() - started)
+            if idle > 0:
+                runtime.wait(idle)
         # Stopping: what has arrived is fused, and the rounds still open or waiting for their
         # attitude are published, as `cofuse track` ends a recording.
+        pull()
         take(inbox.take(len(inbox)), time.monotonic())
         publish(fuser.flush())
     return 0
