@@ -28,7 +28,9 @@ reason):
 - `silent_epochs`    — a round without a single usable reading.
 
 and what happens: `batches`, `attitude_samples`, `epochs` (rounds assembled), `partial_epochs`
-(rounds fused with a node missing), `estimates`, `attitude_stale` (estimates made without a fresh
+(rounds fused with a node missing), `missing_rounds` (coordinator rounds that never arrived:
+beacon_seq numbers skipped, lost before the fuser, e.g. by Zenoh dropping puts towards a slow
+subscriber), `estimates`, `attitude_stale` (estimates made without a fresh
 attitude, in formations of two or more nodes), `models_late` (a model that arrived after a
 formation had fused a round at or after its `valid_from_ns`: it applies from its arrival, and
 the rounds in between used the previous model, unlike in `cofuse track`).

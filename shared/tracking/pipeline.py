@@ -64,6 +64,7 @@ def formation_counts(assembler: EpochAssembler, tracker: FormationTracker) -> di
     a, r, t = assembler.counters, assembler.round_counters, tracker.counters
     return {"readings": r.readings, "readings_combined": r.combined,
             "partial_epochs": r.partial_rounds, "sequence_restarts": r.sequence_restarts,
+            "missing_rounds": r.missing_rounds,
             "pooled_epochs": t.pooled,
             "track_starts": t.starts, "restarts": t.restarts, "reinitialised": t.reinitialised,
             "unknown_node": a.unknown_node, "unknown_rn": a.unknown_rn,

@@ -51,6 +51,11 @@ GROUPINGS: tuple[str, ...] = ("auto", "sequence", "window")
 SEQ_MODULUS = 1 << 16
 """Beacon sequence numbers are u16 on the coordinator's wire (SPEC §3) and wrap."""
 
+MIN_ROUND_PERIOD_NS = 10_000_000
+"""No coordinator beacons faster than 100 Hz: a sequence gap is counted as rounds that never
+arrived only if that many rounds fit in the time between the two, else it is a counter that
+jumped (a reboot, a forged number)."""
+
 DEFAULT_WINDOW_NS = TrackingSettings().window_ns
 DEFAULT_LATENESS_NS = TrackingSettings().lateness_ns
 """The settings file's defaults (shared/tracking/settings.py, where they are argued), for callers
@@ -95,6 +100,9 @@ class RoundCounters:
     """Coordinator rounds started because the sequence went back while time went on."""
     partial_rounds: int = 0
     """Coordinator rounds closed before every node reported."""
+    missing_rounds: int = 0
+    """Coordinator rounds that never arrived: the sequence numbers skipped between two rounds
+    (see SequenceRounds)."""
 
 
 class Layout(IntEnum):
@@ -244,6 +252,8 @@ class SequenceRounds:
                     self.counters.late += len(rn)
                     return out
                 self.counters.sequence_restarts += 1
+            elif self._closed is not None:
+                self._count_missing(seq, batch_t_ns)
             acc = self._open = _Accumulator(self.M, self.N)
             self._seq = seq
         acc.add(node, rn, rss, t_ns, self.counters, layout)
@@ -252,6 +262,15 @@ class SequenceRounds:
         if len(acc.nodes) == self.M:
             out += self.close()
         return out
+
+    def _count_missing(self, seq: int, t_ns: int) -> None:
+        """Count the rounds between the last closed one and round `seq` (newer) at t_ns as
+        missing, if that many fit in the time between them: rounds lost on the way (a link
+        down, Zenoh dropping puts towards a slow subscriber) are not silent."""
+        closed_seq, closed_t_ns = self._closed
+        skipped = (seq - closed_seq) % SEQ_MODULUS - 1
+        if skipped > 0 and t_ns - closed_t_ns >= skipped * MIN_ROUND_PERIOD_NS:
+            self.counters.missing_rounds += skipped
 
     def close(self) -> list[Round]:
         """Close the open round, however incomplete."""
