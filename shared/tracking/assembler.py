@@ -138,7 +138,7 @@ class EpochAssembler:
         self.rounds: SequenceRounds | None = None
         self.windows: WindowRounds | None = None
         """The policies in use, made when a batch of their shape first comes."""
-        self._rn_lists: dict[tuple[str, ...], tuple[NDArray[np.int64], bool, bool]] = {}
+        self._rn_lists: dict[tuple[str, ...], tuple[NDArray[np.int64], bool, Layout]] = {}
         """RN list of a batch → (RN indices, -1 unknown; all known; Layout)."""
         self._held: deque[Round] = deque()
         """Closed rounds waiting for their attitude, oldest first."""
@@ -207,7 +207,8 @@ class EpochAssembler:
                              count=len(names))
             layout = Layout.REPEATS
             if len(set(names)) == len(names):
-                in_order = len(rn) == len(self.rn_names) and bool((rn == np.arange(len(rn))).all())
+                in_order = (len(rn) == len(self.rn_names)
+                            and bool((rn == np.arange(len(rn))).all()))
                 layout = Layout.ALL_IN_ORDER if in_order else Layout.UNIQUE
             known = self._rn_lists[names] = (rn, bool((rn >= 0).all()), layout)
         rn, all_known, layout = known

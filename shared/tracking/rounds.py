@@ -10,7 +10,9 @@ policy:
   dropped. Sequence numbers are trusted only as far as time agrees with them: a batch whose
   sequence is older than the open round's but whose time is later is a counter that restarted (a
   node rebooted, a forged jump was followed by genuine traffic) and starts a new round at once,
-  counted in `sequence_restarts`; a batch older in both is late.
+  counted in `sequence_restarts`; a batch older in both is late. Sequence numbers skipped
+  between two rounds are rounds that never arrived (`missing_rounds`), when that many rounds fit
+  in the time between them (`MIN_ROUND_PERIOD_NS`): loss before the fuser is not silent.
 - **`WindowRounds`** — receivers on their own clocks (BLE scanners, phones scanning access
   points): readings grouped by fixed windows of message time, `[k·W, (k+1)·W)`, per formation.
   A window closes once a reading at or after its end plus `lateness` has been seen (the
