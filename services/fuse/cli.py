@@ -1,7 +1,8 @@
 """Cooperative EKF of a site's formations: RSS batches and attitude in, fused positions out.
 
 Subscribes to the RSS batches of its formations (cofuse/{site}/rss/{formation}/*), their nodes'
-attitude (cofuse/{site}/attitude/{formation}/*) and the calibration model
+attitude (cofuse/{site}/attitude/{formation}/*) — with cofuse/{site}/rss/*/* and
+cofuse/{site}/attitude/*/* when it runs every formation of the site — and the calibration model
 (cofuse/{site}/calibration/model, queried at start so that a fuser started long after
 `cofuse calibrate` has the current model at once). It groups each formation's readings into
 epochs — coordinator rounds by `beacon_seq`, or fixed windows of message time for receivers that
@@ -86,12 +87,13 @@ as much as one formation's alone (`cofuse bench engine`: some 200 µs at K = 1, 
 formation at K = 100), and empty channels are polled 100 times a second. 10 ms is a fifth of the
 processing latency allowed (50 ms p99); a loaded fuser's passes take longer and never sleep."""
 CHANNEL_CAPACITY = 64
-"""Samples each RSS or attitude subscription's FIFO channel holds until the main loop moves them
-into the inbox as bytes, every pass: Zenoh's receive threads put them there without running
-Python, so they never wait for the GIL, which the fuser's main loop holds most of the time (as
-callbacks they cost the process more CPU than the fusing). 64 are 3 s of a formation's 20
-messages a second, far longer than a pass; a full channel makes Zenoh wait (back-pressure towards
-the router), and rounds the router then drops show as `missing_rounds`."""
+"""Samples per formation that an RSS or attitude subscription's FIFO channel holds (a site-wide
+subscription: that many times the site's formations) until the main loop moves them into the
+inbox as bytes, every pass: Zenoh's receive threads put them there without running Python, so
+they never wait for the GIL, which the fuser's main loop holds most of the time (as callbacks
+they cost the process more CPU than the fusing). 64 are 3 s of a formation's 20 messages a
+second, far longer than a pass; a full channel makes Zenoh wait (back-pressure towards the
+router), and rounds the router then drops show as `missing_rounds`."""
 BACKLOG = INBOX_CAPACITY  # messages kept while no model is known (see phase 1)
 MODEL_QUERY_TIMEOUT_S = 2.0
 MODEL_RETRY_S = 1.0  # while no model is known, ask again this often (a calibration service
@@ -107,6 +109,8 @@ COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "att
 
 # Inbox item kinds.
 RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
+SITE_WIDE = ""
+"""The key of `subscriptions` for the pair of the whole site's (no formation is named "")."""
 
 
 class FuseConfig(msgspec.Struct, frozen=True):
@@ -230,17 +234,20 @@ def main(config: FuseConfig) -> int:
             return lambda sample: keep(kind, sample)
 
         def pull() -> None:
-            """Move what the RSS and attitude channels hold into the inbox as payload bytes
-            (at most a channel's capacity each, so that a pass ends). Attitude first: a
-            round is released once its nodes' samples at or after its time are there, so
-            the samples that came with it are taken before it."""
+            """Move what the RSS and attitude channels hold into the inbox as payload bytes.
+            Attitude first: a round is released once its nodes' samples at or after its time
+            are there, so the samples that came with it are taken before it."""
             for kind in (ATTITUDE, RSS):
-                for subscriber in channels[kind]:
-                    for _ in range(CHANNEL_CAPACITY):
-                        sample = subscriber.try_recv()
-                        if sample is None:
-                            break
-                        keep(kind, sample)
+                for subscriber, capacity in channels[kind]:
+                    drain(kind, subscriber, capacity)
+
+        def drain(kind: str, subscriber: zenoh.Subscriber, capacity: int) -> None:
+            # At most what the channel holds, so that a pass ends however fast samples come.
+            for _ in range(capacity):
+                sample = subscriber.try_recv()
+                if sample is None:
+                    break
+                keep(kind, sample)
 
         # Ownership: the formations that rendezvous hashing over the ready fusers gives this
         # one (services/fuse/shards.py), followed as fusers come and go.
@@ -253,30 +260,44 @@ def main(config: FuseConfig) -> int:
                 for reply in session.liveliness().get(shard_key, timeout=SHARD_QUERY_TIMEOUT_S)
                 if reply.ok is not None}
         shards.update(live)
-        subscriptions: dict[str, list[tuple[str, zenoh.Subscriber]]] = {}
-        channels: dict[str, list[zenoh.Subscriber]] = {ATTITUDE: [], RSS: []}
-        """Every owned formation's attitude and RSS subscriptions, by kind."""
+        subscriptions: dict[str, list[tuple[str, zenoh.Subscriber, int]]] = {}
+        """(kind, subscriber, capacity) of the RSS and attitude subscriptions, by formation, or
+        under SITE_WIDE the pair of the whole site's."""
+        channels: dict[str, list[tuple[zenoh.Subscriber, int]]] = {ATTITUDE: [], RSS: []}
+        """The same subscriptions, by kind."""
         publishers: dict[str, object] = {}
+        every = frozenset(f.name for f in site.formations)
 
-        def subscribe(name: str) -> None:
-            subscriptions[name] = [
-                (kind, session.declare_subscriber(key, zenoh.handlers.FifoChannel(
-                    CHANNEL_CAPACITY)))
-                for kind, key in ((RSS, keys.rss(site.site, name)),
-                                  (ATTITUDE, keys.attitude(site.site, name)))]
-            for kind, subscriber in subscriptions[name]:
-                channels[kind].append(subscriber)
+        def follow(owned: set[str]) -> None:
+            """Subscribe to the RSS and attitude of the `owned` formations: with one pair of
+            site-wide subscriptions when they are all the site's, else a pair per formation.
+            Zenoh's receive threads pay per subscription for every sample (at 150 formations,
+            0.5 of a core with a pair each, 0.1 with one pair for all)."""
+            wanted = {SITE_WIDE} if owned == every else owned
+            for name in set(subscriptions) - wanted:
+                for kind, subscriber, capacity in subscriptions.pop(name):
+                    if name == SITE_WIDE:  # what came for the formations kept
+                        drain(kind, subscriber, capacity)
+                    channels[kind].remove((subscriber, capacity))
+                    subscriber.undeclare()
+            for name in wanted - set(subscriptions):
+                formation = keys.ANY if name == SITE_WIDE else name
+                capacity = CHANNEL_CAPACITY * (len(every) if name == SITE_WIDE else 1)
+                subscriptions[name] = [
+                    (kind, session.declare_subscriber(
+                        key, zenoh.handlers.FifoChannel(capacity)), capacity)
+                    for kind, key in ((RSS, keys.rss(site.site, formation)),
+                                      (ATTITUDE, keys.attitude(site.site, formation)))]
+                for kind, subscriber, _ in subscriptions[name]:
+                    channels[kind].append((subscriber, capacity))
+
+        def publish_for(name: str) -> None:
             publishers[name] = session.declare_publisher(keys.estimate(site.site, name))
-
-        def unsubscribe(name: str) -> None:
-            for kind, subscriber in subscriptions.pop(name, []):
-                channels[kind].remove(subscriber)
-                subscriber.undeclare()
-            publishers.pop(name).undeclare()
 
         for name in config.formations:
             if name in shards.owned:
-                subscribe(name)
+                publish_for(name)
+        follow(set(shards.owned))
         model_key = keys.calibration_model(site.site)
         if current.model is None:
             session.declare_subscriber(model_key, enqueue(MODEL))
@@ -399,11 +420,12 @@ def main(config: FuseConfig) -> int:
                 return
             gained, lost = shards.update(live)
             for name in lost:
-                unsubscribe(name)
+                publishers.pop(name).undeclare()
                 fuser.drop(name)
             for name in gained:
-                subscribe(name)
+                publish_for(name)
                 fuser.own(site.formation_by_name[name])
+            follow(set(shards.owned))
             resume(set(gained))
             if gained or lost:
                 log.info("fusers %s: took %d formation(s), handed %d over; fusing %d",
