@@ -40,6 +40,7 @@ examples:
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import queue
 import time
@@ -365,6 +366,11 @@ def main(config: FuseConfig) -> int:
                       instance=config.instance,
                       clock=time.time_ns if config.clock_check else None)
         gauges = LoadGauges(counters)
+        # The modules, the site and the formations' state live as long as the process: out of
+        # the collector's sight, its full collections (30 ms at 200 formations, in the middle of
+        # a pass) become rare and short.
+        gc.collect()
+        gc.freeze()
 
         def resume(names: set[str]) -> None:
             """Continue each formation in `names` from its last published estimate (the
