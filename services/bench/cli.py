@@ -112,9 +112,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="beacon rounds per second of every formation (default %(default)s)")
     fuser.add_argument("--imu-rate", type=float, default=10.0, metavar="HZ",
                        help="attitude samples per second of every MN (default %(default)s)")
-    fuser.add_argument("--burst-ms", type=float, default=20.0, metavar="MS",
+    fuser.add_argument("--burst-ms", type=float, default=10.0, metavar="MS",
                        help="message time per Fuser.take call, as the live loop drains its "
-                            "inbox (default %(default)s)")
+                            "inbox at most every 10 ms (default %(default)s)")
     fuser.add_argument("--json", type=Path, metavar="PATH", help="write the rows to this file")
 
     pipeline = benchmarks.add_parser("pipeline", help="the live pipeline as processes under K formations",

@@ -46,7 +46,8 @@ class FuserBenchConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     warmup_s: float = 2.0
     rate_hz: float = 10.0
     imu_rate_hz: float = 10.0
-    burst_ms: float = 20.0
+    burst_ms: float = 10.0
+    """The live fuser's passes are at least 10 ms apart (services/fuse/cli.py, PASS_S)."""
     json_path: str | None = None
 
     def __post_init__(self) -> None:
