@@ -33,7 +33,7 @@ from cofuse.shared.messages import AttitudeSample, RssBatch, encode
 from cofuse.shared.pathloss import LogDistance
 from cofuse.shared.recording import load_model
 from cofuse.shared.service import Counters
-from cofuse.shared.site import Site, load_site
+from cofuse.shared.site import Site
 from cofuse.shared.tracking.settings import TrackingSettings
 
 START_NS = 1_700_000_000_000_000_000
@@ -137,8 +137,7 @@ def measure(config: FuserBenchConfig, K: int, work_dir: Path) -> FuserRow:
     from cofuse.services.fuse.cli import COUNTERS
     from cofuse.services.fuse.fusion import Fuser
 
-    site_file, model_file, _, _ = write_inputs(K, work_dir / f"K{K}")
-    site = load_site(site_file)
+    _, model_file, site = write_inputs(K, work_dir / f"K{K}")
     model = load_model(model_file)
     schedule = Schedule(START_NS, K, config.rate_hz, config.imu_rate_hz, nodes_per_formation=2)
     path_loss = LogDistance(A=model.A, n=model.n, sigma=model.sigma, d0=model.d0)
