@@ -165,19 +165,25 @@ def test_up_meets_the_acceptance_figures_and_records_the_run(up, tmp_path, scena
     assert shape in entities["/world/cart1/covariance"]["columns"]
 
 
-def test_the_live_fuser_runs_a_site_with_heights_and_an_outline(up, tmp_path):
-    """Issue 8: one site schema. configs/site-heights.toml gives every node a height (the
-    simulator and the fuser both use slant ranges) and the corridor's floor outline, which keeps
-    every estimate on the floor. 0.5 m is the paper-2d bound; the slant ranges carry less
-    horizontal information (the nodes are 1-2 m below the anchors): 0.51-0.54 m were seen, so
-    the bound here is 0.8 m."""
+def test_up_secure_runs_a_site_with_heights_and_an_outline_locked_down_and_still_tracks(
+        up, tmp_path):
+    """Issues 8 and 9 in one run. One site schema: configs/site-heights.toml gives every node a
+    height (the simulator and the fuser both use slant ranges) and the corridor's floor outline,
+    which keeps every estimate on the floor. 0.5 m is the paper-2d bound; the slant ranges carry
+    less horizontal information (the nodes are 1-2 m below the anchors): 0.51-0.54 m were seen,
+    so the bound here is 0.8 m. Locked down: every process joins a TLS-only router with its
+    role's login and rights (the recorder and the viewer included), and both formations are
+    tracked within that bound all the same."""
     site_file = REPO / "configs" / "site-heights.toml"
     duration = DURATION_S["paper-2d"]
-    run = up("--scenario", "paper-2d", "--formations", "2", "--duration", str(duration),
-             "--site-config", str(site_file), "--record", str(tmp_path / "rec"))
-    tracked_both_formations(run, duration, 0.8)
+    recording, rec = tmp_path / "out.rrd", tmp_path / "rec"
+    run = up("--secure", "--scenario", "paper-2d", "--formations", "2", "--duration",
+             str(duration), "--site-config", str(site_file), "--rerun-save", str(recording),
+             "--record", str(rec))
+    summary = tracked_both_formations(run, duration, 0.8)
+
     outline = FloorOutline(load_site(site_file).outline_vertices)
-    with (tmp_path / "rec" / "estimates.csv").open(newline="") as f:
+    with (rec / "estimates.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) >= 2 * 9 * (duration - 5)
     points = np.array([[float(row["x"]), float(row["y"])] for row in rows])
@@ -185,15 +191,6 @@ def test_the_live_fuser_runs_a_site_with_heights_and_an_outline(up, tmp_path):
     off_floor = [p for p in points if np.linalg.norm(outline.project(p)[0] - p) > 1e-6]
     assert off_floor == []
 
-
-def test_up_secure_runs_the_whole_demo_locked_down_and_still_tracks(up, tmp_path):
-    """Issue 9: every process joins a TLS-only router with its role's login and rights (the
-    recorder and the viewer included), and both formations are tracked as well as without."""
-    duration = 20
-    recording, rec = tmp_path / "out.rrd", tmp_path / "rec"
-    run = up("--secure", "--scenario", "paper-2d", "--formations", "2", "--duration",
-             str(duration), "--rerun-save", str(recording), "--record", str(rec))
-    summary = tracked_both_formations(run, duration, 0.5)
     secure = Path(summary["secure"])
     router = json5.loads((secure / "zenoh" / "router.json5").read_text())
     assert router["transport"]["link"]["protocols"] == ["tls"]
