@@ -3,14 +3,16 @@
 A reading is (time, receiver, transmitter, RSS). Receivers report in two shapes, and each has its
 policy:
 
-- **`SequenceRounds`** — a coordinator round: the batches that carry one `beacon_seq` (one per
-  mobile node per beacon, SPEC §3). A round closes when every node of the formation reported,
-  when a batch of another round arrives, or when it is closed from outside (the live fuser's idle
-  timeout, the end of a stream). Several readings of one link in a round are combined, never
-  dropped. Sequence numbers are trusted only as far as time agrees with them: a batch whose
-  sequence is older than the open round's but whose time is later is a counter that restarted (a
-  node rebooted, a forged jump was followed by genuine traffic) and starts a new round at once,
-  counted in `sequence_restarts`; a batch older in both is late.
+- **`SequenceRounds`** — a coordinator round: the batches of one beacon (one per mobile node,
+  each carrying its node's own `beacon_seq`, SPEC §3). A round closes when every node of the
+  formation reported, when a batch of another round arrives, or when it is closed from outside
+  (the live fuser's idle timeout, the end of a stream). Several readings of one link in a round
+  are combined, never dropped. Sequence numbers are trusted only as far as time agrees with
+  them: each node's counter is mapped to the formation's rounds through an offset that time
+  re-anchors (a node that rebooted alone, nodes powered up at different times), a batch whose
+  sequence is older than the open round's but whose time is later is a counter that restarted
+  and starts a new round at once, an open round stamped ahead of the batches that follow it is
+  dropped (see the class), all counted in `sequence_restarts`; a batch older in both is late.
 - **`WindowRounds`** — receivers on their own clocks (BLE scanners, phones scanning access
   points): readings grouped by fixed windows of message time, `[k·W, (k+1)·W)`, per formation.
   A window closes once a reading at or after its end plus `lateness` has been seen (the
@@ -57,6 +59,13 @@ DEFAULT_LATENESS_NS = TrackingSettings().lateness_ns
 that group without one."""
 
 
+ROUND_SPREAD_NS = 40_000_000
+"""How far apart the batches of one beacon round may be stamped: a coordinator relays every
+node's report of a beacon within milliseconds, and NTP keeps two gateways within a few; 40 ms is
+under half the period of the coordinator's 10 Hz beacons, so a batch of the next round is never
+taken for one of this round by its time."""
+
+
 def seq_newer(a: int, b: int) -> bool:
     """True when sequence number `a` comes after `b` (serial-number arithmetic modulo 2^16)."""
     return 0 < (a - b) % SEQ_MODULUS < SEQ_MODULUS // 2
@@ -92,7 +101,9 @@ class RoundCounters:
     late: int = 0
     """Readings of a round already closed (dropped)."""
     sequence_restarts: int = 0
-    """Coordinator rounds started because the sequence went back while time went on."""
+    """Coordinator rounds started because the sequence went back while time went on, nodes'
+    counters re-anchored to the round their batch's time put them in, and open rounds dropped as
+    ahead of the stream (SequenceRounds)."""
     partial_rounds: int = 0
     """Coordinator rounds closed before every node reported."""
 
@@ -206,15 +217,36 @@ class _Accumulator:
 
 
 class SequenceRounds:
-    """Coordinator rounds by `beacon_seq` (see the module docstring)."""
+    """Coordinator rounds by `beacon_seq` (see the module docstring), each node's counter mapped
+    to the formation's round numbers through an offset of its own.
+
+    `beacon_seq` is per mobile node (SPEC §3): the nodes of a formation count in step only while
+    none of them has rebooted since they were powered up together. So a node's seq plus its
+    offset is the formation's round number, and time re-anchors the offset: a batch of a node
+    that the open round lacks, within ROUND_SPREAD_NS of that round's first batch, belongs to it
+    whatever its counter says (a node's first batch, a counter that jumped, wrapped or restarted
+    while the others did not: counted in `sequence_restarts` unless it is the node's first), and
+    a batch further from it does not join it whatever its counter says (it starts a round of its
+    own). Sequence numbers order what time does not group: a newer one starts the next round; an
+    older one at a later time is a counter that restarted and starts a new round too; an older
+    one at an earlier time is late, unless it lies, in sequence and time, between the last
+    closed round and the open one: then the open round is what contradicts the stream (a batch
+    stamped ahead of it, forged or from a clock fault), and it is dropped, its readings counted
+    late, so that one such batch cannot hold back the genuine rounds after it until real time
+    reaches its own. All of it is a function of message time and order, the same live and
+    offline."""
 
     def __init__(self, M: int, N: int) -> None:
         self.M, self.N = M, N
         self.counters = RoundCounters()
         self._open: _Accumulator | None = None
         self._seq: int | None = None
+        self._open_t = 0
+        """The batch time of the open round's first batch."""
+        self._offset: dict[int, int] = {}
+        """Node → what its seq is added to for the formation's round number (mod 2^16)."""
         self._closed: tuple[int, int] | None = None
-        """(beacon_seq, t_ns) of the last round closed."""
+        """(round number, t_ns) of the last round closed."""
 
     @property
     def is_open(self) -> bool:
@@ -223,29 +255,47 @@ class SequenceRounds:
     def add(self, node: int, seq: int, rn: NDArray[np.int64], rss: Array | list[float],
             t_ns: int | NDArray[np.int64], batch_t_ns: int, layout: Layout = Layout.REPEATS
             ) -> list[Round]:
-        """Take one batch of `node` in round `seq` (readings `rn` of that Layout, `rss` taken
-        at `t_ns`, one time or one each); the rounds it closed."""
+        """Take one batch of `node` with its counter at `seq` (readings `rn` of that Layout,
+        `rss` taken at `t_ns`, one time or one each); the rounds it closed."""
         seq %= SEQ_MODULUS
+        offset = self._offset.get(node)
+        r = seq if offset is None else (seq + offset) % SEQ_MODULUS
         out: list[Round] = []
         acc = self._open
-        if acc is not None and seq != self._seq:
-            if seq_newer(seq, self._seq):
-                out += self.close()
-            elif batch_t_ns > acc.t_max:
-                self.counters.sequence_restarts += 1
-                out += self.close()
-            else:
-                self.counters.late += len(rn)
-                return out
-            acc = None
+        if acc is not None:
+            near = abs(batch_t_ns - self._open_t) <= ROUND_SPREAD_NS
+            if near and node not in acc.nodes and r != self._seq:
+                # Time says the open round, the node's counter another: re-anchor the counter.
+                self.counters.sequence_restarts += offset is not None
+                r = self._seq
+            if not (near and r == self._seq):
+                closed = self._closed
+                if (batch_t_ns < self._open_t and r != self._seq and not seq_newer(r, self._seq)
+                        and (closed is None or (seq_newer(r, closed[0])
+                                                and batch_t_ns > closed[1]))):
+                    # Between the last closed round and the open one: the open one is ahead.
+                    self.counters.late += acc.n
+                    self.counters.sequence_restarts += 1
+                    self._open = self._seq = None
+                elif seq_newer(r, self._seq):
+                    out += self.close()
+                elif batch_t_ns > acc.t_max:
+                    self.counters.sequence_restarts += 1
+                    out += self.close()
+                else:
+                    self.counters.late += len(rn)
+                    return out
+                acc = self._open
         if acc is None:
-            if self._closed is not None and not seq_newer(seq, self._closed[0]):
+            if self._closed is not None and not seq_newer(r, self._closed[0]):
                 if batch_t_ns <= self._closed[1]:
                     self.counters.late += len(rn)
                     return out
                 self.counters.sequence_restarts += 1
             acc = self._open = _Accumulator(self.M, self.N)
-            self._seq = seq
+            self._seq = r
+            self._open_t = batch_t_ns
+        self._offset[node] = (r - seq) % SEQ_MODULUS
         acc.add(node, rn, rss, t_ns, self.counters, layout)
         if batch_t_ns > acc.t_max:
             acc.t_max = batch_t_ns

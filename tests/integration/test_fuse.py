@@ -28,7 +28,7 @@ from cofuse.shared.recording import format_model
 from cofuse.shared.scenarios import load_scenario
 from cofuse.shared.service import now_ns
 from cofuse.shared.simulate import Simulation, simulate
-from cofuse.shared.site import load_site
+from cofuse.shared.site import Formation, load_site
 
 from .conftest import (
     SITE_FILE,
@@ -59,19 +59,22 @@ def write_model(path: Path, model=PAPER_LOG) -> Path:
 
 @dataclass
 class SimulatedFeed:
-    """cart1 walking paper-2d in the demo site, as the RSS batches and attitude samples that
-    `cofuse ingest` and `cofuse attitude` would publish, stamped from `t0_ns`."""
+    """A formation of the demo site (cart1 unless said) walking paper-2d, as the RSS batches and
+    attitude samples that `cofuse ingest` and `cofuse attitude` would publish, stamped from
+    `t0_ns`."""
 
     simulation: Simulation
     t0_ns: int
+    formation: Formation = FORMATION
 
     @classmethod
-    def walk(cls, seconds: float, seed: int = 7) -> SimulatedFeed:
-        scenario = site_scenario(load_scenario("paper-2d"), SITE, FORMATION)
+    def walk(cls, seconds: float, seed: int = 7, formation: Formation = FORMATION
+             ) -> SimulatedFeed:
+        scenario = site_scenario(load_scenario("paper-2d"), SITE, formation)
         simulation = simulate(scenario, truth=PAPER_LOG, period=PERIOD_S, runs=1,
-                              rng=np.random.default_rng(seed), nodes=len(FORMATION.nodes),
+                              rng=np.random.default_rng(seed), nodes=len(formation.nodes),
                               duration=seconds)
-        return cls(simulation, now_ns())
+        return cls(simulation, now_ns(), formation)
 
     @property
     def rounds(self) -> int:
@@ -82,17 +85,17 @@ class SimulatedFeed:
 
     def messages(self, k: int) -> list[tuple[str, bytes]]:
         """(key, payload) of round k: each node's attitude, then each node's RSS batch."""
-        t_ns, N = self.t_ns(k), len(RN_NAMES)
+        t_ns, N, formation = self.t_ns(k), len(RN_NAMES), self.formation
         roll, pitch, yaw = self.simulation.attitude[k].tolist()
-        out = [(keys.attitude(SITE.site, FORMATION.name, node),
-                encode(AttitudeSample(t_ns=t_ns, formation=FORMATION.name, node=node, roll=roll,
+        out = [(keys.attitude(SITE.site, formation.name, node),
+                encode(AttitudeSample(t_ns=t_ns, formation=formation.name, node=node, roll=roll,
                                       pitch=pitch, yaw=yaw)))
-               for node in FORMATION.nodes]
-        for i, node in enumerate(FORMATION.nodes):
+               for node in formation.nodes]
+        for i, node in enumerate(formation.nodes):
             rss = self.simulation.rss[0, k, i * N:(i + 1) * N]
             heard = np.isfinite(rss)
-            out.append((keys.rss(SITE.site, FORMATION.name, "gw0"),
-                        encode(RssBatch(t_ns=t_ns, gateway="gw0", formation=FORMATION.name,
+            out.append((keys.rss(SITE.site, formation.name, "gw0"),
+                        encode(RssBatch(t_ns=t_ns, gateway="gw0", formation=formation.name,
                                         node=node, beacon_seq=k,
                                         rn=[n for n, h in zip(RN_NAMES, heard) if h],
                                         rss_dbm=rss[heard].tolist()))))

@@ -66,34 +66,81 @@ def test_a_round_is_emitted_when_every_node_reported():
     assert assembler.flush() == []
 
 
+MS = 1_000_000
+"""Coordinator rounds 100 ms apart, as at 10 Hz: the grouping compares batch times with
+ROUND_SPREAD_NS."""
+
+
 def test_a_newer_round_emits_the_open_one_incomplete_and_late_batches_are_dropped():
     assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
-    assembler.add(batch("a", 65535, 100, {"r0": -50.0}))
-    (partial,) = assembler.add(batch("a", 0, 200, {"r0": -51.0}))   # seq wrapped: newer
+    assembler.add(batch("a", 65535, 100 * MS, {"r0": -50.0}))
+    (partial,) = assembler.add(batch("a", 0, 200 * MS, {"r0": -51.0}))   # seq wrapped: newer
     assert partial.beacon_seq == 65535 and np.isnan(partial.z[1]).all()
-    assert assembler.add(batch("b", 65535, 190, {"r0": -52.0})) == []  # its round is gone
-    assert assembler.add(batch("a", 0, 220, {"r0": -49.0, "r1": -53.0})) == []  # a again
+    # b's batch of the first round, stamped with it: its round is gone.
+    assert assembler.add(batch("b", 65535, 110 * MS, {"r0": -52.0})) == []
+    assert assembler.add(batch("a", 0, 220 * MS, {"r0": -49.0, "r1": -53.0})) == []  # a again
     (last,) = assembler.flush()
     # a's two readings of r0 in round 0 are averaged, not dropped.
     assert last.beacon_seq == 0 and last.z[0, 0] == -50.0 and last.z[0, 1] == -53.0
-    assert last.count[0, 0] == 2 and last.t_ns == (200 + 220 + 220) // 3
+    assert last.count[0, 0] == 2 and last.t_ns == (200 + 220 + 220) * MS // 3
     r = assembler.round_counters
     assert (r.late, r.combined, r.partial_rounds, r.readings) == (1, 1, 2, 4)
-    assert assembler.add(batch("b", 0, 210, {"r0": -50.0})) == []    # emitted round: late
+    assert assembler.add(batch("b", 0, 210 * MS, {"r0": -50.0})) == []    # emitted round: late
     assert assembler.round_counters.late == 2
 
 
 def test_a_sequence_that_restarts_or_jumps_starts_a_new_round_at_once():
     assembler = EpochAssembler("f", ["a"], RN_NAMES)
-    assert len(assembler.add(batch("a", 5100, 100, {"r0": -50.0}))) == 1
+    assert len(assembler.add(batch("a", 5100, 100 * MS, {"r0": -50.0}))) == 1
     # The node rebooted: its counter restarts at 0 while time goes on.
-    (restarted,) = assembler.add(batch("a", 0, 200, {"r0": -51.0}))
-    assert restarted.beacon_seq == 0 and restarted.t_ns == 200
+    (restarted,) = assembler.add(batch("a", 0, 200 * MS, {"r0": -51.0}))
+    assert restarted.beacon_seq == 0 and restarted.t_ns == 200 * MS
     # A forged jump far ahead, then genuine traffic again: every genuine round still fuses.
-    assert len(assembler.add(batch("a", 30000, 250, {"r0": -90.0}))) == 1
-    (genuine,) = assembler.add(batch("a", 1, 300, {"r0": -52.0}))
+    assert len(assembler.add(batch("a", 30000, 250 * MS, {"r0": -90.0}))) == 1
+    (genuine,) = assembler.add(batch("a", 1, 300 * MS, {"r0": -52.0}))
     assert genuine.beacon_seq == 1 and genuine.z[0, 0] == -52.0
     assert assembler.round_counters.sequence_restarts == 2 and assembler.round_counters.late == 0
+
+
+def rounds_of(assembler: EpochAssembler, counters: dict[str, int], k: range) -> list:
+    """Rounds k of a two-node formation whose nodes count from `counters` (seq = counter + k),
+    every 100 ms, the nodes' batches 1 ms apart in alternating order."""
+    out = []
+    for i in k:
+        nodes = ["a", "b"] if i % 2 == 0 else ["b", "a"]
+        for j, node in enumerate(nodes):
+            out += assembler.add(batch(node, (counters[node] + i) % 65536, (100 * i + j) * MS,
+                                       {"r0": -50.0 - i, "r1": -60.0 - i}))
+    return out
+
+
+def test_nodes_whose_counters_never_matched_are_grouped_by_time_from_the_first_round():
+    # Powered up at different times: a counts from 100, b from 5000.
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    out = rounds_of(assembler, {"a": 100, "b": 5000}, range(6))
+    assert [e.t_ns for e in out] == [(100 * i * 2 + 1) * MS // 2 for i in range(6)]
+    assert all(e.count.sum() == 4 for e in out)          # both nodes in every round
+    r = assembler.round_counters
+    assert (r.late, r.partial_rounds, r.sequence_restarts) == (0, 0, 0)
+
+
+def test_one_node_rebooting_alone_keeps_both_nodes_in_every_round():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    out = rounds_of(assembler, {"a": 5000, "b": 5000}, range(5))
+    # b reboots before round 5: its counter starts again at 0, a's goes on.
+    out += rounds_of(assembler, {"a": 5000, "b": -5}, range(5, 12))
+    assert len(out) == 12 and all(e.count.sum() == 4 for e in out)
+    r = assembler.round_counters
+    assert (r.late, r.partial_rounds) == (0, 0) and r.sequence_restarts >= 1  # counted
+
+
+def test_a_node_counter_that_jumps_alone_costs_at_most_its_round():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    out = rounds_of(assembler, {"a": 7, "b": 7}, range(4))
+    out += rounds_of(assembler, {"a": 7 + 30000, "b": 7}, range(4, 5))   # a's counter jumps
+    out += rounds_of(assembler, {"a": 7, "b": 7}, range(5, 10))          # and comes back
+    assert [e.t_ns for e in out] == [(100 * i * 2 + 1) * MS // 2 for i in range(10)]
+    assert all(e.count.sum() == 4 for e in out)
 
 
 def test_readings_without_a_round_are_grouped_in_windows_of_message_time():

@@ -1,0 +1,183 @@
+"""Issue 9's defect 2 against real processes: `cofuse fuse` on a real router, fed a simulated
+formation's valid 10 Hz traffic by this test, with its nodes' counters restarting in the middle. Each test asserts the claim of the issue's
+acceptance — no single message stops a formation's estimates for longer than one round timeout — in message time: the gap between two
+consecutive estimates' round times (`t_ns`) on a formation's key is at most the fuser's
+`epoch_timeout`, so at most one round of ten per second may be missing, and the last round of
+the feed is estimated. Orderings are asserted per key only (Zenoh orders per key), and no bound is
+on wall-clock time: every wait polls with a deadline.
+
+2. One batch with `beacon_seq` + 30000, and the formation's counter restarting from 5100 to 0
+   (its nodes rebooted): each starts a new round at once (shared/tracking/rounds.SequenceRounds,
+   `sequence_restarts`), and the formation goes on (it used to freeze for the rest of the run,
+   and for 510 s after a reboot).
+   One node of the formation rebooting alone (its counter 5100 -> 0, the other's going on):
+   each node's counter is mapped to the formation's rounds through its own offset, re-anchored
+   by time, so both nodes' readings stay in every round (they used to be fused with one node
+   for the rest of the run).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import msgspec
+import pytest
+from cofuse.shared import keys
+from cofuse.shared.messages import Estimate, RssBatch, decode, encode
+from cofuse.shared.tracking.settings import TrackingSettings
+
+from .conftest import Collector, wait_alive, wait_health
+from .test_fuse import (
+    FORMATION,
+    PERIOD_S,
+    SITE,
+    PacedPublisher,
+    SimulatedFeed,
+    start_fuser,
+    write_model,
+)
+
+pytestmark = pytest.mark.integration
+
+EPOCH_TIMEOUT_NS = round(TrackingSettings().epoch_timeout * 1e9)
+"""The fuser's round timeout (its default --epoch-timeout), the longest gap allowed."""
+FEED_S = 8.0
+HOSTILE_ROUND = 30
+"""Rounds before the hostile message: the track has started and settled by then."""
+DEADLINE_S = 60.0
+
+
+Messages = list[tuple[str, bytes]]
+
+
+def rss_of(messages: Messages) -> list[tuple[str, RssBatch]]:
+    return [(key, decode(RssBatch, payload)) for key, payload in messages if "/rss/" in key]
+
+
+def with_seq(messages: Messages, seq: int) -> Messages:
+    """The round's messages with every RSS batch carrying `seq` (a node's u16 counter)."""
+    out = []
+    for key, payload in messages:
+        if "/rss/" in key:
+            payload = encode(msgspec.structs.replace(decode(RssBatch, payload), beacon_seq=seq))
+        out.append((key, payload))
+    return out
+
+
+def feed_at_10_hz(session, feeds: list[SimulatedFeed],
+                  extra: Callable[[int], Messages] = lambda k: [],
+                  seq: Callable[[int], int] = lambda k: k) -> None:
+    """Publish every round of `feeds` at 10 Hz, each round's batches with beacon_seq `seq(k)`,
+    then `extra(k)` (the hostile messages)."""
+    publisher = PacedPublisher(session)
+    for k in range(min(feed.rounds for feed in feeds)):
+        messages = [m for feed in feeds for m in with_seq(feed.messages(k), seq(k))]
+        for key, payload in messages + extra(k):
+            publisher.put(key, payload)
+        publisher.pace(PERIOD_S)
+
+
+def ready(session, fuser) -> None:
+    """The fuser has resumed nothing, joined its shard and loaded the filter (its first Health
+    comes after its subscriptions)."""
+    assert wait_alive(session, keys.shard(SITE.site, "fuse", "main"), DEADLINE_S), \
+        fuser.output()
+    assert wait_health(session, SITE.site, "fuse", "main", lambda c: True, DEADLINE_S), \
+        fuser.output()
+
+
+def fusing_cart1(launch, router, session, tmp_path) -> tuple[object, Collector, SimulatedFeed]:
+    """A ready fuser of cart1 with a pinned model, a collector of its estimates, and the feed
+    for it."""
+    fuser = start_fuser(launch, router, write_model(tmp_path / "model.json"))
+    estimates = Collector(session, keys.estimate(SITE.site, FORMATION.name), Estimate)
+    ready(session, fuser)
+    return fuser, estimates, SimulatedFeed.walk(FEED_S)
+
+
+def assert_estimates_continue(collector: Collector, feed: SimulatedFeed, fuser) -> list[Estimate]:
+    """Every estimate of the formation arrived in round order, the last round's among them,
+    and no two consecutive ones are further apart in message time than one round timeout."""
+    last_ns = feed.t_ns(feed.rounds - 1)
+    got = collector.wait_for(lambda m: any(e.t_ns == last_ns for e in m), DEADLINE_S)
+    estimates = collector.snapshot()
+    times = [e.t_ns for e in estimates]
+    assert got, (f"{feed.formation.name}: no estimate of the last round; {len(times)} of "
+                 f"{feed.rounds}, the last at round "
+                 f"{(times[-1] - feed.t0_ns) / (PERIOD_S * 1e9) if times else None}\n"
+                 f"{fuser.output()[-3000:]}")
+    assert times == sorted(times), f"{feed.formation.name}: estimates out of round order on " \
+                                   "their key"
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    longest = max(gaps)
+    print(f"\n{feed.formation.name}: {len(times)} estimates of {feed.rounds} rounds, longest gap "
+          f"{longest / 1e9:.2f} s of message time")
+    assert times[0] <= feed.t_ns(HOSTILE_ROUND - 1), "the track had not started before"
+    assert longest <= EPOCH_TIMEOUT_NS, (
+        f"{feed.formation.name}: a gap of {longest / 1e9:.2f} s of message time, after round "
+        f"{(times[gaps.index(longest)] - feed.t0_ns) / (PERIOD_S * 1e9):.0f}")
+    assert all(feed.t0_ns <= t <= last_ns for t in times)
+    return estimates
+
+
+REBOOT_ROUND = 50
+BEFORE_REBOOT = 5100
+
+
+def counter_of_rebooting_nodes(k: int) -> int:
+    """The nodes' beacon counter: 5100 at the round before REBOOT_ROUND, then 0, 1, ..."""
+    return BEFORE_REBOOT - (REBOOT_ROUND - 1) + k if k < REBOOT_ROUND else k - REBOOT_ROUND
+
+
+def test_a_sequence_jump_and_a_node_reboot_start_new_rounds_at_once(launch, router, session,
+                                                                    tmp_path):
+    fuser, estimates, feed = fusing_cart1(launch, router, session, tmp_path)
+
+    def jump(k: int) -> Messages:
+        if k != HOSTILE_ROUND:
+            return []
+        key, batch = rss_of(feed.messages(k))[0]  # the host's batch again, seq + 30000
+        seq = (counter_of_rebooting_nodes(k) + 30000) % 65536
+        return [(key, encode(msgspec.structs.replace(batch, beacon_seq=seq)))]
+
+    feed_at_10_hz(session, [feed], jump, seq=counter_of_rebooting_nodes)
+    assert_estimates_continue(estimates, feed, fuser)
+    # Rounds started because the counter went back while time went on: after the jump, and at
+    # the reboot.
+    health = wait_health(session, SITE.site, "fuse", "main",
+                         lambda c: c.get("sequence_restarts", 0) >= 2, timeout=DEADLINE_S)
+    assert health is not None, fuser.output()
+
+
+def test_one_node_rebooting_in_its_formation_keeps_its_readings_in_the_rounds(
+        launch, router, session, tmp_path):
+    fuser, estimates, feed = fusing_cart1(launch, router, session, tmp_path)
+    host, rebooted = FORMATION.nodes
+    host_key = keys.rss(SITE.site, FORMATION.name, "gw0")
+
+    def round_with_one_node_rebooted(k: int) -> Messages:
+        """The round again, its second node's counter restarted at REBOOT_ROUND, the host's not
+        (the feed itself is sent with no RSS: see below)."""
+        out = []
+        for key, batch in rss_of(feed.messages(k)):
+            seq = (BEFORE_REBOOT - (REBOOT_ROUND - 1) + k if batch.node == host
+                   else counter_of_rebooting_nodes(k))
+            out.append((key, encode(msgspec.structs.replace(batch, beacon_seq=seq))))
+        return out
+
+    publisher = PacedPublisher(session)
+    for k in range(feed.rounds):
+        for key, payload in feed.messages(k):
+            if "/rss/" not in key:
+                publisher.put(key, payload)
+        for key, payload in round_with_one_node_rebooted(k):
+            assert key == host_key
+            publisher.put(key, payload)
+        publisher.pace(PERIOD_S)
+    got = assert_estimates_continue(estimates, feed, fuser)
+    # Both nodes' readings in every round after the reboot, as before it.
+    after = [e for e in got if e.t_ns >= feed.t_ns(REBOOT_ROUND)]
+    before = [e for e in got if feed.t_ns(HOSTILE_ROUND) <= e.t_ns < feed.t_ns(REBOOT_ROUND)]
+    mean = lambda es: sum(e.readings_used + e.readings_rejected for e in es) / len(es)  # noqa: E731
+    print(f"readings per estimate: {mean(before):.1f} before the reboot, {mean(after):.1f} after")
+    assert mean(after) >= 0.8 * mean(before)
