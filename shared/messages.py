@@ -292,7 +292,9 @@ class Estimate(_Message, kw_only=True):
     set on the first estimate of a track and says why it (re)started: "first", "silence" (no
     readings for longer than the restart gap), "diverged" (a numerically failed update),
     "inconsistent" (innovations beyond the χ² bound for seconds: the track re-initialised from a
-    fresh fix), "resumed" (continued from an earlier estimate); "" on every other estimate.
+    fresh fix), "resumed" (continued from an earlier estimate), "rolled_back" (the previous
+    estimate was undone: it was of a round stamped ahead of the stream, and this one continues the
+    track from before it); "" on every other estimate.
     `fuser` is the instance that published it: while a formation moves between fusers (one joins
     or leaves) two may briefly publish it, and a consumer tells them apart by this field.
     """
@@ -309,7 +311,8 @@ class Estimate(_Message, kw_only=True):
     readings_rejected: int
     attitude_age_ns: int = -1
     attitude_stale: bool = False
-    track_start: Literal["", "first", "silence", "diverged", "inconsistent", "resumed"] = ""
+    track_start: Literal["", "first", "silence", "diverged", "inconsistent", "resumed",
+                         "rolled_back"] = ""
     fuser: str = ""
 
     def __post_init__(self) -> None:

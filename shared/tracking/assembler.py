@@ -3,6 +3,7 @@ and the wait for each epoch's attitude, all in message time."""
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -69,6 +70,10 @@ class Epoch:
         """Distinct reference nodes heard by any node of the formation."""
         return int(np.count_nonzero(np.isfinite(self.z).any(axis=0)))
 
+def _round_time(r: Round) -> int:
+    return r.t_ns
+
+
 class BeaconBatch(Protocol):
     """What the assembler reads from an RSS batch; messages.RssBatch has these fields."""
 
@@ -111,8 +116,9 @@ class EpochAssembler:
     be fresh if it was delayed that much behind the other IMUs' samples. And it stops waiting on
     `release_all()` / `flush()` (the live fuser's bounded wall-clock wait when no IMU reports at
     all, and the end of a stream). These two are the only paths on which a live fuser can differ
-    from an offline run: a sample still in flight then is missed. Rounds are released in the
-    order they closed.
+    from an offline run: a sample still in flight then is missed. Rounds are released in time
+    order (the order they closed, but for a round stamped ahead of the rounds closed after it,
+    which would otherwise hold them back until real time reached its time).
 
     Attitude rule, at release: each node gets the sample nearest to the epoch time among the two
     bracketing it, within the buffer's maximum age. The carrier attitude (row 0, which the
@@ -186,7 +192,7 @@ class EpochAssembler:
             rounds = policy.add(node, rn, np.asarray(rss, dtype=np.float64), times)
         if not rounds:
             return []
-        self._held.extend(rounds)
+        self._hold(rounds)
         return self.release()
 
     def _readings(self, batch: BeaconBatch
@@ -285,9 +291,16 @@ class EpochAssembler:
         return [r for p in (self.rounds, self.windows) if p is not None for r in p.close()]
 
     def _hold(self, rounds: list[Round]) -> None:
-        # Both policies run only when batches of both shapes come (a forged one, or two kinds
-        # of receiver); their rounds are held in time order.
-        self._held.extend(sorted(rounds, key=lambda r: r.t_ns))
+        # Held in time order: rounds close in time order, except when both policies run
+        # (batches of both shapes: a forged one, or two kinds of receiver) or a round stamped
+        # ahead of the stream closed before the genuine ones after it (SequenceRounds). Those
+        # then wait for their attitude behind the genuine rounds, not in front of them.
+        held = self._held
+        for r in rounds:
+            if not held or held[-1].t_ns <= r.t_ns:
+                held.append(r)
+            else:
+                bisect.insort(held, r, key=_round_time)
 
     def _settled(self, t_ns: int, clock_ns: int | None) -> bool:
         buffer = self.attitude

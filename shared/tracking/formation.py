@@ -109,6 +109,9 @@ class TrackerCounters:
     """Tracks re-initialised because their innovations stayed inconsistent."""
     future_timestamp: int = 0
     """Epochs more than `max_forward_step_ns` after the last update, not fused (see `step`)."""
+    rolled_back: int = 0
+    """Updates undone because the next epoch was older than them but not older than the update
+    before (see FormationTracker: a round stamped ahead of the stream)."""
     diverged: int = 0
     """Updates whose state or covariance came out non-finite: not reported, track restarted."""
     projected: int = 0
@@ -146,12 +149,27 @@ class FormationTracker:
     BatchedEngine (K = 1): formations report at their own times and with their own per-node
     offsets, which one shared measurement model cannot hold.
 
-    Two guards keep one bad input from ending a track. An epoch more than `max_forward_step_ns`
-    after the last update is not fused but held as a candidate time base: if the next epoch is
-    within that bound of it, the clock really moved (a long outage) and that epoch is fused,
-    restarting the track; otherwise the candidate was an outlier. Either way the candidate is
-    counted in `future_timestamp`. An update whose state or covariance is not finite is counted
-    in `diverged`, not reported, and the next epochs start a fresh track.
+    Three guards keep one bad input from ending a track. An epoch more than
+    `max_forward_step_ns` after the last update is not fused but held as a candidate time base:
+    if the next epoch is within that bound of it, the clock really moved (a long outage) and that
+    epoch is fused, restarting the track; otherwise the candidate was an outlier. Either way the
+    candidate is counted in `future_timestamp`. An update whose state or covariance is not finite
+    is counted in `diverged`, not reported, and the next epochs start a fresh track.
+
+    And one epoch stamped ahead of the stream within that bound (a forged or mis-stamped round,
+    up to the fuser's clock tolerance live, any time offline) would move the track's time there,
+    and every genuine epoch after it would be older, dropped until real time caught up. So the
+    track keeps what it was before its last update (time, state and covariance: the stacked
+    arrays `step_many` already built, a copy of two small arrays in `step`); an epoch older than
+    the last update but not older than the one before says that the last update contradicts the
+    stream: it is undone (`rolled_back`), and the epoch is fused in its place, its estimate
+    flagged "rolled_back" since consumers saw the undone one. Only one update can be undone, so
+    one message costs at most the genuine epoch it displaced; a genuine epoch arriving late
+    undoes a genuine update instead (one estimate replaced by an older one, not a stop). The
+    undo also takes back a restart that the forged epoch caused (a silence longer than
+    `restart_after_ns` before it, offline), a model switch in between does not matter (the
+    state is the engine's, the model the schedule's), and it is a function of the epochs alone:
+    the same live and offline.
     """
 
     def __init__(self, settings: FilterSettings, rn_positions: ArrayLike, body_offsets: ArrayLike,
@@ -189,6 +207,11 @@ class FormationTracker:
         """Why the next track starts (while `engine` is None)."""
         self._resumed = False
         """The next estimate continues a resumed track (flagged "resumed")."""
+        self._before: tuple[int | None, Array | None, Array | None] | None = None
+        """(time, x (S,), P (S, S)) of the track before its last update (x None: there was no
+        track), to undo that update; None once undone. Arrays nothing writes to again."""
+        self._undone = False
+        """The next estimate follows an undone update (flagged "rolled_back")."""
 
     @property
     def M(self) -> int:
@@ -253,6 +276,7 @@ class FormationTracker:
         plan = self.prepare(epoch)
         if not isinstance(plan, UpdatePlan):
             return plan
+        self._before = (self.last_t_ns, self.engine.x[0].copy(), self.engine.P[0].copy())
         self.advance(epoch.t_ns)
         with np.errstate(all="ignore"):  # a diverging update is caught in finish()
             report = self.engine.update(plan.z, self.offsets_world[None])
@@ -266,8 +290,11 @@ class FormationTracker:
         returns for it. `offsets_world`: the epoch's world offsets when the caller computed
         them (`step_many`, for many formations at once)."""
         if self.last_t_ns is not None and epoch.t_ns < self.last_t_ns:
-            self.counters.dropped_old += 1
-            return None
+            before = self._before
+            if before is None or (before[0] is not None and epoch.t_ns < before[0]):
+                self.counters.dropped_old += 1
+                return None
+            self._undo(before)
         candidate, self._candidate_t_ns = self._candidate_t_ns, None
         if (self.last_t_ns is not None
                 and epoch.t_ns - self.last_t_ns > self.max_forward_step_ns
@@ -284,12 +311,35 @@ class FormationTracker:
             offsets_world = geometry.world_offsets_many(self.body_offsets[None],
                                                         epoch.carrier_attitude[None])[0]
         self.offsets_world = offsets_world
+        before: tuple[int | None, Array | None, Array | None] = (self.last_t_ns, None, None)
         if self.engine is not None and epoch.t_ns - self.last_t_ns > self.restart_after_ns:
             self.counters.restarts += 1
+            before = (self.last_t_ns, self.engine.x[0], self.engine.P[0])  # its engine goes
             self._stop_track("silence")
         if self.engine is None:
-            return self._start(epoch)
+            estimate = self._start(epoch)
+            if self.engine is not None:
+                self._before = before
+            return estimate
         return UpdatePlan(z)
+
+    def _undo(self, before: tuple[int | None, Array | None, Array | None]) -> None:
+        """Put the track back as it was before its last update (see the class)."""
+        t_ns, x, P = before
+        self._before = None
+        self.counters.rolled_back += 1
+        self.last_t_ns = t_ns
+        self.pool.clear()
+        self.consistency.reset()
+        self._undone = True
+        if x is None:
+            self.engine = None
+            self._start_reason = "rolled_back"
+        elif self.engine is None:
+            self.engine = BatchedEngine(self.settings, self.measurement, x[None], P[None])
+        else:
+            self.engine.x[0] = x
+            self.engine.P[0] = P
 
     def finish(self, epoch: Epoch, used: int, rejected: int, nis: float,
                finite: bool | None = None) -> TrackEstimate | None:
@@ -307,7 +357,8 @@ class FormationTracker:
             return self._start(epoch)
         self.keep_on_floor()
         self.counters.epochs += 1
-        start, self._resumed = ("resumed" if self._resumed else ""), False
+        start = "rolled_back" if self._undone else "resumed" if self._resumed else ""
+        self._resumed = self._undone = False
         return self.estimate(epoch, used, rejected, nis, start=start)
 
     def _stop_track(self, reason: str) -> None:
@@ -334,6 +385,7 @@ class FormationTracker:
         self.pool.clear()
         self.counters.starts += 1
         self.counters.epochs += 1
+        self._undone = False
         reason, self._start_reason = self._start_reason, ""
         return self.estimate(epoch, readings, 0, float("nan"), start=reason)
 
@@ -419,6 +471,7 @@ def step_many(work: Sequence[tuple[FormationTracker, Epoch]]) -> list[TrackEstim
                   & np.isfinite(engine.P).all(axis=(1, 2))).tolist()
         used, rejected, nis = report.used.tolist(), report.rejected.tolist(), report.nis.tolist()
         for i, (k, tracker, epoch) in enumerate(zip(members, trackers, epochs)):
+            tracker._before = (tracker.last_t_ns, x[i], P[i])  # x, P: copied into the engine
             tracker.engine.x[0] = engine.x[i]
             tracker.engine.P[0] = engine.P[i]
             tracker.last_t_ns = epoch.t_ns

@@ -53,6 +53,7 @@ DROPS: dict[str, str] = {
     "dropped_late": "epochs older than the track's last update",
     "future_timestamp": "epochs far ahead of the track's time that the next epoch did not confirm",
     "diverged": "updates whose state came out non-finite (the track restarts)",
+    "rolled_back": "updates undone: the next epoch was older (the undone one was stamped ahead)",
     "silent_epochs": "epochs without a single usable reading",
 }
 """Why an input of a formation was not fused, by counter name (shared by `cofuse fuse` and
@@ -70,4 +71,5 @@ def formation_counts(assembler: EpochAssembler, tracker: FormationTracker) -> di
             "bad_reading": a.bad_reading, "no_beacon_seq": a.no_beacon_seq,
             "late_readings": r.late, "dropped_late": t.dropped_old,
             "future_timestamp": t.future_timestamp, "diverged": t.diverged,
+            "rolled_back": t.rolled_back,
             "silent_epochs": t.silent}

@@ -229,11 +229,14 @@ class SequenceRounds:
     a batch further from it does not join it whatever its counter says (it starts a round of its
     own). Sequence numbers order what time does not group: a newer one starts the next round; an
     older one at a later time is a counter that restarted and starts a new round too; an older
-    one at an earlier time is late, unless it lies, in sequence and time, between the last
-    closed round and the open one: then the open round is what contradicts the stream (a batch
-    stamped ahead of it, forged or from a clock fault), and it is dropped, its readings counted
+    one at an earlier time is late, unless it comes after the last closed round in sequence and
+    time and is stamped before the open one: then the open round is what contradicts the stream
+    (a batch stamped ahead, forged or from a clock fault), and it is dropped, its readings counted
     late, so that one such batch cannot hold back the genuine rounds after it until real time
-    reaches its own. All of it is a function of message time and order, the same live and
+    reaches its own. The same holds for a round already closed (by the idle timeout, before the
+    next batch came) that is stamped ahead of a batch coming after the round before it: the
+    batch starts a new round, and the tracker undoes the update the round ahead made, if any
+    (shared/tracking/formation.FormationTracker). All of it is a function of message time and order, the same live and
     offline."""
 
     def __init__(self, M: int, N: int) -> None:
@@ -245,8 +248,10 @@ class SequenceRounds:
         """The batch time of the open round's first batch."""
         self._offset: dict[int, int] = {}
         """Node → what its seq is added to for the formation's round number (mod 2^16)."""
-        self._closed: tuple[int, int] | None = None
-        """(round number, t_ns) of the last round closed."""
+        self._closed: tuple[int, int, int] | None = None
+        """(round number, first batch time, latest batch time) of the last round closed."""
+        self._previous: tuple[int, int, int] | None = None
+        """The same of the round closed before it."""
 
     @property
     def is_open(self) -> bool:
@@ -270,10 +275,9 @@ class SequenceRounds:
                 r = self._seq
             if not (near and r == self._seq):
                 closed = self._closed
-                if (batch_t_ns < self._open_t and r != self._seq and not seq_newer(r, self._seq)
-                        and (closed is None or (seq_newer(r, closed[0])
-                                                and batch_t_ns > closed[1]))):
-                    # Between the last closed round and the open one: the open one is ahead.
+                if batch_t_ns < self._open_t and _after(r, batch_t_ns, closed):
+                    # After the last closed round, stamped before the open one: whatever the
+                    # sequence says, the open round is ahead of the stream.
                     self.counters.late += acc.n
                     self.counters.sequence_restarts += 1
                     self._open = self._seq = None
@@ -287,10 +291,17 @@ class SequenceRounds:
                     return out
                 acc = self._open
         if acc is None:
-            if self._closed is not None and not seq_newer(r, self._closed[0]):
-                if batch_t_ns <= self._closed[1]:
+            closed = self._closed
+            if closed is not None and not seq_newer(r, closed[0]):
+                # (With no round before the closed one, nothing tells which of the two is
+                # ahead: the batch is late.)
+                previous = self._previous
+                if batch_t_ns <= closed[2] and not (batch_t_ns < closed[1] - ROUND_SPREAD_NS
+                                                    and previous is not None
+                                                    and _after(r, batch_t_ns, previous)):
                     self.counters.late += len(rn)
                     return out
+                # A counter that restarted, or a closed round ahead of the stream (as above).
                 self.counters.sequence_restarts += 1
             acc = self._open = _Accumulator(self.M, self.N)
             self._seq = r
@@ -310,9 +321,16 @@ class SequenceRounds:
             return []
         complete = len(acc.nodes) == self.M
         self.counters.partial_rounds += not complete
-        self._closed = (self._seq, acc.t_max)
+        self._previous = self._closed
+        self._closed = (self._seq, self._open_t, acc.t_max)
         self._open = self._seq = None
         return [Round(acc.mean_time(), self._closed[0], *acc.result(), complete)]
+
+
+def _after(r: int, t_ns: int, closed: tuple[int, int, int] | None) -> bool:
+    """Whether round number `r` at batch time `t_ns` comes after the `closed` round in both
+    sequence and time (True when there is none)."""
+    return closed is None or (seq_newer(r, closed[0]) and t_ns > closed[2])
 
 
 @dataclass

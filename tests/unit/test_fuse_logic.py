@@ -237,13 +237,15 @@ def test_batches_of_a_round_already_fused_are_dropped_and_counted():
     assert counters["late_readings"] == readings > 0 and counters["dropped_late"] == 0
 
 
-def test_a_newer_round_stamped_before_the_last_update_is_dropped():
+def test_a_newer_round_stamped_before_the_last_two_updates_is_dropped():
     fuser, counters = make_fuser()
+    round_of(fuser, 4, [4.0, 3.0])
     round_of(fuser, 5, [4.0, 3.0])
-    earlier = T0 + 4 * PERIOD  # the gateway's clock stepped back
+    earlier = T0 + 3 * PERIOD  # the gateway's clock stepped back
     for node in CART.nodes:
         assert fuser.rss(beacon(node, 6, np.array([4.0, 3.0]), t_ns=earlier), 0.0) == []
-    assert counters["dropped_late"] == 1 and counters["epochs"] == 2
+    assert counters["dropped_late"] == 1 and counters["epochs"] == 3
+    assert counters["rolled_back"] == 0
 
 
 def test_a_diverged_track_is_counted_not_published_and_restarts():

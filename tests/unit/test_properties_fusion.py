@@ -14,18 +14,18 @@ beacon_seq (scanners), which the fuser groups into windows. What is claimed:
   more than MAX_BEHIND_NS behind: far future, far past, zero), anywhere in the traffic: the
   estimates are exactly those of the genuine traffic alone, one for every round.
 - **One well-formed message of the formation's own nodes, with a plausible time,** cannot stop
-  its estimates for long: any beacon_seq (a jump, a wrap, a restart, none), any readings, any
-  time within the tolerance, or a genuine message delivered twice; or an attitude sample of any
-  angles and plausible time. Every genuine round except those between shortly before its arrival
-  and shortly after the later of its arrival and its own time is fused, at the round's time,
-  within the latency bound (a batch without a beacon_seq is grouped in a window of its own
-  policy, shared/tracking/assembler.py: it does not change how the rounds are grouped).
-
-  The issue's bound, "no single message can stop estimates for longer than one round timeout",
-  holds for such a message stamped at most about a round timeout ahead of the genuine traffic;
-  stamped further ahead (up to READING_MAX_AHEAD_NS, 2 s), it moves the formation's track to its
-  time and the genuine rounds before that time are dropped as late: the stop lasts as long as
-  the forged time is ahead. Authenticating publishers (issue 9, security) is what excludes it.
+  its estimates for longer than a round: any beacon_seq (a jump, a wrap, a restart, none), any
+  readings, any time within the tolerance (up to READING_MAX_AHEAD_NS ahead), or a genuine
+  message delivered twice; or an attitude sample of any angles and plausible time. Every
+  genuine round is fused, at the round's time, within the latency bound, except the round or
+  window it arrived in and the one after, and the one at its own time (a batch without a
+  beacon_seq is grouped in a window of its own policy, shared/tracking/assembler.py: it does not
+  change how the rounds are grouped). A message stamped ahead of the stream no longer holds the
+  genuine rounds back until real time reaches its time: the open round it made is dropped by
+  the next genuine batch (shared/tracking/rounds.SequenceRounds), and an update it made is
+  undone by the next genuine round (FormationTracker, `rolled_back`). Which message is genuine
+  is not for the fuser to know: authenticating publishers (issue 9, security) is what keeps a
+  forgery out altogether.
 
 1000 examples per property (the `ci` hypothesis profile, tests/unit/conftest.py).
 """
@@ -368,7 +368,7 @@ def forged_time(message: object) -> int:
 
 
 @given(data=st.data())
-def test_one_forged_message_stops_estimates_only_until_its_own_time(data):
+def test_one_forged_message_stops_estimates_for_at_most_a_round(data):
     schedule = data.draw(SCHEDULE_NAMES)
     position, kind, message, offset = data.draw(forged(schedule))
     genuine = SCHEDULES[schedule]
@@ -377,14 +377,13 @@ def test_one_forged_message_stops_estimates_only_until_its_own_time(data):
         message = stamped(message, arrival_ns, offset)
     estimates = run(insert(genuine, [(position, kind, message)]))
     fused = {e.t_ns: now for now, e in estimates}
-    # What may be lost: the round or window open when it came, up to its own time, and the
-    # round or window after that.
+    # What may be lost: the round or window open when it came and the one after it, and the
+    # round or window at its own time; not the rounds in between when it is stamped ahead.
     span = SPAN[schedule]
-    until = max(arrival_ns, forged_time(message)) + span
-    later = [e.t_ns for _, e in genuine_estimates(schedule) if e.t_ns > until]
-    earlier = [e.t_ns for _, e in genuine_estimates(schedule) if e.t_ns < arrival_ns - span]
-    assert all(t in fused for t in earlier + later), sorted(set(earlier + later) - set(fused))
-    assert all(fused[t] - wall(t) <= LATENCY_S for t in earlier + later)
+    kept = [e.t_ns for _, e in genuine_estimates(schedule)
+            if abs(e.t_ns - arrival_ns) > span and abs(e.t_ns - forged_time(message)) > span]
+    assert all(t in fused for t in kept), sorted(set(kept) - set(fused))
+    assert all(fused[t] - wall(t) <= LATENCY_S for t in kept)
 
 
 # Offline (`cofuse track`): the assembler reads a recording's messages in time order, with no

@@ -362,11 +362,73 @@ def test_old_and_silent_epochs_are_counted_and_change_nothing():
     tracker = FormationTracker(settings(), RN, offsets, MODEL)
     z = readings(np.array([4.0, 3.0]), offsets)
     tracker.step(epoch(1_000, z))
+    tracker.step(epoch(1_500, z))
     x = tracker.engine.x.copy()
-    assert tracker.step(epoch(999, z)) is None
+    assert tracker.step(epoch(999, z)) is None          # older than the last two updates
     assert tracker.step(epoch(2_000, np.full((1, 4), np.nan))) is None
     np.testing.assert_array_equal(tracker.engine.x, x)
     assert (tracker.counters.dropped_old, tracker.counters.silent) == (1, 1)
+    assert tracker.counters.rolled_back == 0
+
+
+S_NS = 1_000_000_000
+
+
+def host_at(t_ns: int) -> np.ndarray:
+    return np.array([2.0 + 0.5 * t_ns / S_NS, 3.0])
+
+
+def walking(tracker: FormationTracker, times, through=FormationTracker.step) -> list:
+    offsets = np.zeros((1, 2))
+    return [through(tracker, epoch(t, readings(host_at(t), offsets))) for t in times]
+
+
+def test_one_epoch_stamped_ahead_is_undone_by_the_next_and_the_rest_fuse():
+    offsets = np.zeros((1, 2))
+    clean = FormationTracker(settings(), RN, offsets, MODEL)
+    genuine = [k * S_NS // 10 for k in range(20)]
+    expected = walking(clean, genuine)
+    for ahead in (S_NS, 30 * S_NS):  # a second ahead; 30 s ahead (a restart, offline)
+        tracker = FormationTracker(settings(), RN, offsets, MODEL)
+        got = walking(tracker, genuine[:10])
+        # Forged: 10 m away, stamped `ahead` of the stream.
+        forged = tracker.step(epoch(genuine[9] + ahead, readings(np.array([12.0, 5.0]),
+                                                                 offsets)))
+        assert forged is not None
+        got += walking(tracker, genuine[10:])
+        assert [e.t_ns for e in got] == genuine, ahead
+        assert got[10].start == "rolled_back" and all(e.start == "" for e in got[11:])
+        # The undone update left nothing behind: the track is the clean one, bit for bit.
+        for a, b in zip(got, expected):
+            np.testing.assert_array_equal(a.position, b.position)
+            np.testing.assert_array_equal(a.covariance, b.covariance)
+        c = tracker.counters
+        assert (c.rolled_back, c.dropped_old) == (1, 0)
+        assert c.restarts == (1 if ahead > tracker.restart_after_ns else 0)
+
+
+def test_step_many_undoes_an_epoch_stamped_ahead_as_step_does():
+    offsets = np.zeros((1, 2))
+    times = [k * S_NS // 10 for k in range(6)]
+    times = times[:3] + [times[2] + 2 * S_NS] + times[3:]
+    alone = FormationTracker(settings(), RN, offsets, MODEL)
+    stacked = FormationTracker(settings(), RN, offsets, MODEL)
+    a = walking(alone, times)
+    b = walking(stacked, times, lambda t, e: step_many([(t, e)])[0])
+    assert [e.start for e in b] == ["first", "", "", "", "rolled_back", "", ""]
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.position, y.position)
+        np.testing.assert_array_equal(x.covariance, y.covariance)
+    assert stacked.counters.rolled_back == 1
+
+
+def test_only_the_last_update_is_undone():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    walking(tracker, [0, S_NS // 10, 2 * S_NS // 10])
+    walking(tracker, [2 * S_NS, 3 * S_NS])   # two rounds ahead: the first can no longer be undone
+    assert walking(tracker, [3 * S_NS // 10]) == [None]
+    assert (tracker.counters.rolled_back, tracker.counters.dropped_old) == (0, 1)
 
 
 def test_variable_time_steps_come_from_the_epochs():
