@@ -95,12 +95,14 @@ def fusing_cart1(launch, router, session, tmp_path) -> tuple[object, Collector, 
     return fuser, estimates, SimulatedFeed.walk(FEED_S)
 
 
-def assert_estimates_continue(collector: Collector, feed: SimulatedFeed, fuser) -> list[Estimate]:
+def assert_estimates_continue(collector: Collector, feed: SimulatedFeed, fuser,
+                              forged_ns: int | None = None) -> list[Estimate]:
     """Every estimate of the formation arrived in round order, the last round's among them,
-    and no two consecutive ones are further apart in message time than one round timeout."""
+    and no two consecutive ones are further apart in message time than one round timeout;
+    `forged_ns`: the time of a forged round, whose estimate, if one was published, is left out."""
     last_ns = feed.t_ns(feed.rounds - 1)
     got = collector.wait_for(lambda m: any(e.t_ns == last_ns for e in m), DEADLINE_S)
-    estimates = collector.snapshot()
+    estimates = [e for e in collector.snapshot() if e.t_ns != forged_ns]
     times = [e.t_ns for e in estimates]
     assert got, (f"{feed.formation.name}: no estimate of the last round; {len(times)} of "
                  f"{feed.rounds}, the last at round "
@@ -118,6 +120,30 @@ def assert_estimates_continue(collector: Collector, feed: SimulatedFeed, fuser) 
         f"{(times[gaps.index(longest)] - feed.t0_ns) / (PERIOD_S * 1e9):.0f}")
     assert all(feed.t0_ns <= t <= last_ns for t in times)
     return estimates
+
+
+AHEAD_NS = 1_550_000_000
+"""Within the fuser's clock tolerance (READING_MAX_AHEAD_NS, 2 s), and between two rounds' times."""
+
+
+def test_one_reading_stamped_a_second_and_a_half_ahead_stops_nothing(launch, router, session,
+                                                                     tmp_path):
+    # It used to move the formation's track to its time: every genuine round for 1.5 s was
+    # dropped as older than the track (`dropped_late`).
+    fuser, estimates, feed = fusing_cart1(launch, router, session, tmp_path)
+    key, batch = rss_of(feed.messages(HOSTILE_ROUND + 1))[1]  # the next round's second batch
+    forged_ns = batch.t_ns + AHEAD_NS
+    forged = encode(msgspec.structs.replace(batch, t_ns=forged_ns))
+    feed_at_10_hz(session, [feed], lambda k: [(key, forged)] if k == HOSTILE_ROUND else [])
+    got = assert_estimates_continue(estimates, feed, fuser, forged_ns)
+    # Only the round the forgery came in may miss readings: every other has all of its own.
+    sent = {feed.t_ns(k): sum(len(b.rn) for _, b in rss_of(feed.messages(k)))
+            for k in range(feed.rounds)}
+    assert sum(e.readings_used + e.readings_rejected != sent[e.t_ns] for e in got) <= 1
+    health = wait_health(session, SITE.site, "fuse", "main",
+                         lambda c: c.get("late_readings", 0) >= len(batch.rn), timeout=DEADLINE_S)
+    assert health is not None, fuser.output()
+    assert health.counters.get("dropped_late", 0) == 0
 
 
 REBOOT_ROUND = 50

@@ -143,6 +143,52 @@ def test_a_node_counter_that_jumps_alone_costs_at_most_its_round():
     assert all(e.count.sum() == 4 for e in out)
 
 
+def test_an_open_round_stamped_ahead_is_dropped_by_the_next_genuine_batch():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    out = rounds_of(assembler, {"a": 7, "b": 7}, range(3))
+    # After round 2, one batch of b with a later round's seq, stamped 1.5 s ahead.
+    out += assembler.add(batch("b", 7 + 5, 1_700 * MS, {"r0": -90.0}))
+    out += rounds_of(assembler, {"a": 7, "b": 7}, range(3, 8))
+    out += assembler.flush()
+    assert [e.t_ns for e in out] == [(100 * i * 2 + 1) * MS // 2 for i in range(8)]
+    assert all(e.count.sum() == 4 for e in out)
+    r = assembler.round_counters
+    assert r.late == 1 and r.sequence_restarts >= 1
+
+
+def test_a_closed_round_stamped_ahead_does_not_make_the_next_rounds_late():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    out = rounds_of(assembler, {"a": 7, "b": 7}, range(3))
+    assembler.add(batch("b", 7 + 3, 1_700 * MS, {"r0": -90.0}))  # the next round's seq, ahead
+    (ahead,) = assembler.close()                  # the live fuser's idle timeout closed it
+    assert ahead.t_ns == 1_700 * MS
+    out += rounds_of(assembler, {"a": 7, "b": 7}, range(3, 8))
+    assert [e.t_ns for e in out] == [(100 * i * 2 + 1) * MS // 2 for i in range(8)]
+    assert all(e.count.sum() == 4 for e in out)
+
+
+def test_rounds_wait_for_their_attitude_in_time_order():
+    # A round stamped ahead waits for attitude at its own time; the genuine rounds closed after
+    # it are released as their own attitude comes, not held behind it.
+    buffer = AttitudeBuffer(max_age_ns=500 * MS)
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES, buffer)
+
+    def attitude_until(k: int) -> list:
+        for node in ("a", "b"):
+            buffer.add(node, 100 * k * MS, 0.0, 0.0, 0.0)
+        return assembler.release(100 * k * MS)
+
+    out = []
+    for k in range(3):
+        out += rounds_of(assembler, {"a": 7, "b": 7}, range(k, k + 1)) + attitude_until(k + 1)
+    assembler.add(batch("b", 7 + 3, 1_700 * MS, {"r0": -90.0}))
+    assembler.close()
+    for k in range(3, 8):
+        out += rounds_of(assembler, {"a": 7, "b": 7}, range(k, k + 1)) + attitude_until(k + 1)
+    assert [e.t_ns for e in out] == [(100 * i * 2 + 1) * MS // 2 for i in range(8)]
+    assert assembler.held == 1 and assembler.oldest_held_ns == 1_700 * MS
+
+
 def test_readings_without_a_round_are_grouped_in_windows_of_message_time():
     assembler = EpochAssembler("f", ["a"], RN_NAMES, grouping=GroupingSettings(
         "auto", window_ns=1000, lateness_ns=200))
