@@ -13,6 +13,9 @@ policy:
   sequence is older than the open round's but whose time is later is a counter that restarted
   and starts a new round at once, an open round stamped ahead of the batches that follow it is
   dropped (see the class), all counted in `sequence_restarts`; a batch older in both is late.
+  Sequence numbers skipped between two rounds are rounds that never arrived (`missing_rounds`),
+  when that many rounds fit in the time between them (`MIN_ROUND_PERIOD_NS`): loss before the
+  fuser is not silent.
 - **`WindowRounds`** — receivers on their own clocks (BLE scanners, phones scanning access
   points): readings grouped by fixed windows of message time, `[k·W, (k+1)·W)`, per formation.
   A window closes once a reading at or after its end plus `lateness` has been seen (the
@@ -52,6 +55,11 @@ GROUPINGS: tuple[str, ...] = ("auto", "sequence", "window")
 
 SEQ_MODULUS = 1 << 16
 """Beacon sequence numbers are u16 on the coordinator's wire (SPEC §3) and wrap."""
+
+MIN_ROUND_PERIOD_NS = 10_000_000
+"""No coordinator beacons faster than 100 Hz: a sequence gap is counted as rounds that never
+arrived only if that many rounds fit in the time between the two, else it is a counter that
+jumped (a reboot, a forged number)."""
 
 DEFAULT_WINDOW_NS = TrackingSettings().window_ns
 DEFAULT_LATENESS_NS = TrackingSettings().lateness_ns
@@ -106,6 +114,9 @@ class RoundCounters:
     ahead of the stream (SequenceRounds)."""
     partial_rounds: int = 0
     """Coordinator rounds closed before every node reported."""
+    missing_rounds: int = 0
+    """Coordinator rounds that never arrived: the sequence numbers skipped between two rounds
+    (see SequenceRounds)."""
 
 
 class Layout(IntEnum):
@@ -303,6 +314,8 @@ class SequenceRounds:
                     return out
                 # A counter that restarted, or a closed round ahead of the stream (as above).
                 self.counters.sequence_restarts += 1
+            elif self._closed is not None:
+                self._count_missing(r, batch_t_ns)
             acc = self._open = _Accumulator(self.M, self.N)
             self._seq = r
             self._open_t = batch_t_ns
@@ -313,6 +326,15 @@ class SequenceRounds:
         if len(acc.nodes) == self.M:
             out += self.close()
         return out
+
+    def _count_missing(self, seq: int, t_ns: int) -> None:
+        """Count the rounds between the last closed one and round `seq` (newer) at t_ns as
+        missing, if that many fit in the time between them: rounds lost on the way (a link
+        down, Zenoh dropping puts towards a slow subscriber) are not silent."""
+        closed_seq, _, closed_t_ns = self._closed
+        skipped = (seq - closed_seq) % SEQ_MODULUS - 1
+        if skipped > 0 and t_ns - closed_t_ns >= skipped * MIN_ROUND_PERIOD_NS:
+            self.counters.missing_rounds += skipped
 
     def close(self) -> list[Round]:
         """Close the open round, however incomplete."""
