@@ -257,6 +257,7 @@ class FormationTracker:
                                     P[None].copy())
         self.last_t_ns = int(t_ns)
         self._resumed = True
+        self._before = None  # nothing of this fuser's to go back to
         self.consistency.reset()
         return True
 

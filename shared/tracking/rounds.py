@@ -236,9 +236,9 @@ class SequenceRounds:
     offset is the formation's round number, and time re-anchors the offset: a batch of a node
     that the open round lacks, within ROUND_SPREAD_NS of that round's first batch, belongs to it
     whatever its counter says (a node's first batch, a counter that jumped, wrapped or restarted
-    while the others did not: counted in `sequence_restarts` unless it is the node's first), and
-    a batch further from it does not join it whatever its counter says (it starts a round of its
-    own). Sequence numbers order what time does not group: a newer one starts the next round; an
+    while the others did not: counted in `sequence_restarts` unless it is the node's first). A
+    batch whose round number is the open round's joins it at any time (a gateway that stamped it
+    late under load). Sequence numbers order the rest: a newer one starts the next round; an
     older one at a later time is a counter that restarted and starts a new round too; an older
     one at an earlier time is late, unless it comes after the last closed round in sequence and
     time and is stamped before the open one: then the open round is what contradicts the stream
@@ -279,14 +279,15 @@ class SequenceRounds:
         out: list[Round] = []
         acc = self._open
         if acc is not None:
-            near = abs(batch_t_ns - self._open_t) <= ROUND_SPREAD_NS
-            if near and node not in acc.nodes and r != self._seq:
+            if (r != self._seq and node not in acc.nodes
+                    and abs(batch_t_ns - self._open_t) <= ROUND_SPREAD_NS):
                 # Time says the open round, the node's counter another: re-anchor the counter.
                 self.counters.sequence_restarts += offset is not None
                 r = self._seq
-            if not (near and r == self._seq):
+            if r != self._seq:
                 closed = self._closed
-                if batch_t_ns < self._open_t and _after(r, batch_t_ns, closed):
+                if (batch_t_ns < self._open_t - ROUND_SPREAD_NS
+                        and _after(r, batch_t_ns, closed)):
                     # After the last closed round, stamped before the open one: whatever the
                     # sequence says, the open round is ahead of the stream.
                     self.counters.late += acc.n

@@ -143,6 +143,13 @@ def test_a_node_counter_that_jumps_alone_costs_at_most_its_round():
     assert all(e.count.sum() == 4 for e in out)
 
 
+def test_a_batch_of_the_open_round_joins_it_however_late_its_gateway_stamped_it():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    assert assembler.add(batch("a", 7, 100 * MS, {"r0": -50.0})) == []
+    (out,) = assembler.add(batch("b", 7, 170 * MS, {"r1": -55.0}))  # 70 ms later: a busy host
+    assert out.count.sum() == 2 and assembler.round_counters.sequence_restarts == 0
+
+
 def test_an_open_round_stamped_ahead_is_dropped_by_the_next_genuine_batch():
     assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
     out = rounds_of(assembler, {"a": 7, "b": 7}, range(3))
