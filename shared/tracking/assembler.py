@@ -192,7 +192,11 @@ class EpochAssembler:
             rounds = policy.add(node, rn, np.asarray(rss, dtype=np.float64), times)
         if not rounds:
             return []
-        self._hold(rounds)
+        held = self._held
+        if len(rounds) == 1 and (not held or held[-1].t_ns <= rounds[0].t_ns):
+            held.append(rounds[0])  # the usual case, in time order
+        else:
+            self._hold(rounds)
         return self.release()
 
     def _readings(self, batch: BeaconBatch

@@ -91,6 +91,12 @@ class TrackEstimate:
             setattr(message, name, value)
         return message
 
+Before = tuple[int | None, Array | None, Array | None, int]
+"""A track as it was before an update: (time, stacked states (K, S), covariances (K, S, S),
+this track's row) — states None: there was no track. Arrays nothing writes to again: a copy, the
+stack `step_many` built (the engine copies it), or the engine a restart dropped."""
+
+
 @dataclass
 class TrackerCounters:
     epochs: int = 0
@@ -207,9 +213,8 @@ class FormationTracker:
         """Why the next track starts (while `engine` is None)."""
         self._resumed = False
         """The next estimate continues a resumed track (flagged "resumed")."""
-        self._before: tuple[int | None, Array | None, Array | None] | None = None
-        """(time, x (S,), P (S, S)) of the track before its last update (x None: there was no
-        track), to undo that update; None once undone. Arrays nothing writes to again."""
+        self._before: Before | None = None
+        """The track before its last update, to undo that update; None once undone."""
         self._undone = False
         """The next estimate follows an undone update (flagged "rolled_back")."""
 
@@ -277,7 +282,7 @@ class FormationTracker:
         plan = self.prepare(epoch)
         if not isinstance(plan, UpdatePlan):
             return plan
-        self._before = (self.last_t_ns, self.engine.x[0].copy(), self.engine.P[0].copy())
+        self._before = (self.last_t_ns, self.engine.x.copy(), self.engine.P.copy(), 0)
         self.advance(epoch.t_ns)
         with np.errstate(all="ignore"):  # a diverging update is caught in finish()
             report = self.engine.update(plan.z, self.offsets_world[None])
@@ -312,10 +317,10 @@ class FormationTracker:
             offsets_world = geometry.world_offsets_many(self.body_offsets[None],
                                                         epoch.carrier_attitude[None])[0]
         self.offsets_world = offsets_world
-        before: tuple[int | None, Array | None, Array | None] = (self.last_t_ns, None, None)
+        before: Before = (self.last_t_ns, None, None, 0)
         if self.engine is not None and epoch.t_ns - self.last_t_ns > self.restart_after_ns:
             self.counters.restarts += 1
-            before = (self.last_t_ns, self.engine.x[0], self.engine.P[0])  # its engine goes
+            before = (self.last_t_ns, self.engine.x, self.engine.P, 0)  # its engine goes
             self._stop_track("silence")
         if self.engine is None:
             estimate = self._start(epoch)
@@ -324,23 +329,24 @@ class FormationTracker:
             return estimate
         return UpdatePlan(z)
 
-    def _undo(self, before: tuple[int | None, Array | None, Array | None]) -> None:
+    def _undo(self, before: Before) -> None:
         """Put the track back as it was before its last update (see the class)."""
-        t_ns, x, P = before
+        t_ns, xs, Ps, i = before
         self._before = None
         self.counters.rolled_back += 1
         self.last_t_ns = t_ns
         self.pool.clear()
         self.consistency.reset()
         self._undone = True
-        if x is None:
+        if xs is None:
             self.engine = None
             self._start_reason = "rolled_back"
         elif self.engine is None:
-            self.engine = BatchedEngine(self.settings, self.measurement, x[None], P[None])
+            self.engine = BatchedEngine(self.settings, self.measurement, xs[i:i + 1],
+                                        Ps[i:i + 1])
         else:
-            self.engine.x[0] = x
-            self.engine.P[0] = P
+            self.engine.x[0] = xs[i]
+            self.engine.P[0] = Ps[i]
 
     def finish(self, epoch: Epoch, used: int, rejected: int, nis: float,
                finite: bool | None = None) -> TrackEstimate | None:
@@ -472,7 +478,7 @@ def step_many(work: Sequence[tuple[FormationTracker, Epoch]]) -> list[TrackEstim
                   & np.isfinite(engine.P).all(axis=(1, 2))).tolist()
         used, rejected, nis = report.used.tolist(), report.rejected.tolist(), report.nis.tolist()
         for i, (k, tracker, epoch) in enumerate(zip(members, trackers, epochs)):
-            tracker._before = (tracker.last_t_ns, x[i], P[i])  # x, P: copied into the engine
+            tracker._before = (tracker.last_t_ns, x, P, i)  # x, P: copied into the engine
             tracker.engine.x[0] = engine.x[i]
             tracker.engine.P[0] = engine.P[i]
             tracker.last_t_ns = epoch.t_ns

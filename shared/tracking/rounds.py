@@ -237,18 +237,21 @@ class SequenceRounds:
     that the open round lacks, within ROUND_SPREAD_NS of that round's first batch, belongs to it
     whatever its counter says (a node's first batch, a counter that jumped, wrapped or restarted
     while the others did not: counted in `sequence_restarts` unless it is the node's first). A
-    batch whose round number is the open round's joins it at any time (a gateway that stamped it
-    late under load). Sequence numbers order the rest: a newer one starts the next round; an
-    older one at a later time is a counter that restarted and starts a new round too; an older
-    one at an earlier time is late, unless it comes after the last closed round in sequence and
-    time and is stamped before the open one: then the open round is what contradicts the stream
-    (a batch stamped ahead, forged or from a clock fault), and it is dropped, its readings counted
-    late, so that one such batch cannot hold back the genuine rounds after it until real time
-    reaches its own. The same holds for a round already closed (by the idle timeout, before the
-    next batch came) that is stamped ahead of a batch coming after the round before it: the
-    batch starts a new round, and the tracker undoes the update the round ahead made, if any
-    (shared/tracking/formation.FormationTracker). All of it is a function of message time and order, the same live and
-    offline."""
+    batch with the open round's number joins it however late it is stamped (a gateway stamping
+    under load). Sequence numbers order the rest: a newer one starts the next round; an older
+    one at a later time is a counter that restarted and starts a new round too; an older one at
+    an earlier time is late.
+
+    Except that a batch stamped more than ROUND_SPREAD_NS before the open round's first batch
+    and after the last closed round (newer in sequence and in time), whatever its number, says
+    that the open round is ahead of the stream (its first batch was stamped ahead: a forgery or
+    a clock fault): the open round is dropped, its readings counted late, and the batch starts a
+    new one; one such batch cannot hold back the genuine rounds after it until real time reaches
+    its own. The same holds for a round already closed (by the idle timeout, before the next
+    batch came) that is stamped ahead of a batch coming after the round before it: the batch
+    starts a new round, and the tracker undoes the update the round ahead made, if any
+    (shared/tracking/formation.FormationTracker). All of it is a function of message time and
+    order, the same live and offline."""
 
     def __init__(self, M: int, N: int) -> None:
         self.M, self.N = M, N
@@ -275,25 +278,28 @@ class SequenceRounds:
         `rss` taken at `t_ns`, one time or one each); the rounds it closed."""
         seq %= SEQ_MODULUS
         offset = self._offset.get(node)
-        r = seq if offset is None else (seq + offset) % SEQ_MODULUS
+        r = (seq + offset) % SEQ_MODULUS if offset else seq
         out: list[Round] = []
         acc = self._open
-        if acc is not None:
-            if (r != self._seq and node not in acc.nodes
+        if acc is not None and (r != self._seq or batch_t_ns < self._open_t - ROUND_SPREAD_NS):
+            if (batch_t_ns < self._open_t - ROUND_SPREAD_NS
+                    and _after(r, batch_t_ns, self._closed)):
+                # After the last closed round, stamped before the open one: whatever the
+                # sequence says, the open round is ahead of the stream.
+                self.counters.late += acc.n
+                self.counters.sequence_restarts += 1
+                self._open = self._seq = None
+                acc = None
+            elif r == self._seq:
+                pass  # stamped early, but not before the last closed round: of this round
+            elif (node not in acc.nodes
                     and abs(batch_t_ns - self._open_t) <= ROUND_SPREAD_NS):
                 # Time says the open round, the node's counter another: re-anchor the counter.
                 self.counters.sequence_restarts += offset is not None
                 r = self._seq
-            if r != self._seq:
-                closed = self._closed
-                if (batch_t_ns < self._open_t - ROUND_SPREAD_NS
-                        and _after(r, batch_t_ns, closed)):
-                    # After the last closed round, stamped before the open one: whatever the
-                    # sequence says, the open round is ahead of the stream.
-                    self.counters.late += acc.n
-                    self.counters.sequence_restarts += 1
-                    self._open = self._seq = None
-                elif seq_newer(r, self._seq):
+                offset = self._offset[node] = (r - seq) % SEQ_MODULUS
+            else:
+                if seq_newer(r, self._seq):
                     out += self.close()
                 elif batch_t_ns > acc.t_max:
                     self.counters.sequence_restarts += 1
@@ -301,7 +307,7 @@ class SequenceRounds:
                 else:
                     self.counters.late += len(rn)
                     return out
-                acc = self._open
+                acc = None
         if acc is None:
             closed = self._closed
             if closed is not None and not seq_newer(r, closed[0]):
@@ -320,7 +326,8 @@ class SequenceRounds:
             acc = self._open = _Accumulator(self.M, self.N)
             self._seq = r
             self._open_t = batch_t_ns
-        self._offset[node] = (r - seq) % SEQ_MODULUS
+        if offset is None:
+            self._offset[node] = 0
         acc.add(node, rn, rss, t_ns, self.counters, layout)
         if batch_t_ns > acc.t_max:
             acc.t_max = batch_t_ns

@@ -136,10 +136,12 @@ def test_one_reading_stamped_a_second_and_a_half_ahead_stops_nothing(launch, rou
     forged = encode(msgspec.structs.replace(batch, t_ns=forged_ns))
     feed_at_10_hz(session, [feed], lambda k: [(key, forged)] if k == HOSTILE_ROUND else [])
     got = assert_estimates_continue(estimates, feed, fuser, forged_ns)
-    # Only the round the forgery came in may miss readings: every other has all of its own.
+    # Only the round the forgery came in may differ (readings missing, or its own mixed in):
+    # every other estimate is of a round's time with all of that round's readings.
     sent = {feed.t_ns(k): sum(len(b.rn) for _, b in rss_of(feed.messages(k)))
             for k in range(feed.rounds)}
-    assert sum(e.readings_used + e.readings_rejected != sent[e.t_ns] for e in got) <= 1
+    touched = [e for e in got if e.readings_used + e.readings_rejected != sent.get(e.t_ns)]
+    assert len(touched) <= 1, touched
     health = wait_health(session, SITE.site, "fuse", "main",
                          lambda c: c.get("late_readings", 0) >= len(batch.rn), timeout=DEADLINE_S)
     assert health is not None, fuser.output()
