@@ -236,11 +236,11 @@ class SequenceRounds:
     offset is the formation's round number, and time re-anchors the offset: a batch of a node
     that the open round lacks, within ROUND_SPREAD_NS of that round's first batch, belongs to it
     whatever its counter says (a node's first batch, a counter that jumped, wrapped or restarted
-    while the others did not: counted in `sequence_restarts` unless it is the node's first). A
-    batch with the open round's number joins it however late it is stamped (a gateway stamping
-    under load). Sequence numbers order the rest: a newer one starts the next round; an older
-    one at a later time is a counter that restarted and starts a new round too; an older one at
-    an earlier time is late.
+    while the others did not: counted in `sequence_restarts` unless it is the node's first); a
+    batch further from it is not of it whatever its counter says, so a counter mapped wrong
+    (by a forged batch, say) is mapped right again by the next round. Sequence numbers order
+    the rest: a newer one starts the next round; an older or equal one at a later time is a
+    counter that restarted and starts a new round too; an older one at an earlier time is late.
 
     Except that a batch stamped more than ROUND_SPREAD_NS before the open round's first batch
     and after the last closed round (newer in sequence and in time), whatever its number, says
@@ -281,33 +281,31 @@ class SequenceRounds:
         r = (seq + offset) % SEQ_MODULUS if offset else seq
         out: list[Round] = []
         acc = self._open
-        if acc is not None and (r != self._seq or batch_t_ns < self._open_t - ROUND_SPREAD_NS):
-            if (batch_t_ns < self._open_t - ROUND_SPREAD_NS
-                    and _after(r, batch_t_ns, self._closed)):
-                # After the last closed round, stamped before the open one: whatever the
-                # sequence says, the open round is ahead of the stream.
-                self.counters.late += acc.n
-                self.counters.sequence_restarts += 1
-                self._open = self._seq = None
-                acc = None
-            elif r == self._seq:
-                pass  # stamped early, but not before the last closed round: of this round
-            elif (node not in acc.nodes
-                    and abs(batch_t_ns - self._open_t) <= ROUND_SPREAD_NS):
-                # Time says the open round, the node's counter another: re-anchor the counter.
-                self.counters.sequence_restarts += offset is not None
-                r = self._seq
-                offset = self._offset[node] = (r - seq) % SEQ_MODULUS
-            else:
-                if seq_newer(r, self._seq):
-                    out += self.close()
-                elif batch_t_ns > acc.t_max:
+        if acc is not None:
+            near = abs(batch_t_ns - self._open_t) <= ROUND_SPREAD_NS
+            if not near or r != self._seq:
+                if (batch_t_ns < self._open_t - ROUND_SPREAD_NS
+                        and _after(r, batch_t_ns, self._closed)):
+                    # After the last closed round, stamped before the open one: whatever the
+                    # sequence says, the open round is ahead of the stream.
+                    self.counters.late += acc.n
                     self.counters.sequence_restarts += 1
-                    out += self.close()
+                    self._open = self._seq = None
+                    acc = None
+                elif near and node not in acc.nodes:
+                    # Time says the open round, the node's counter another: re-anchor it.
+                    self.counters.sequence_restarts += offset is not None
+                    r = self._seq
+                    offset = self._offset[node] = (r - seq) % SEQ_MODULUS
                 else:
-                    self.counters.late += len(rn)
-                    return out
-                acc = None
+                    if seq_newer(r, self._seq):
+                        out += self.close()
+                    elif batch_t_ns > acc.t_max:  # a restart: counted below
+                        out += self.close()
+                    else:
+                        self.counters.late += len(rn)
+                        return out
+                    acc = None
         if acc is None:
             closed = self._closed
             if closed is not None and not seq_newer(r, closed[0]):

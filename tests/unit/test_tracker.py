@@ -143,11 +143,16 @@ def test_a_node_counter_that_jumps_alone_costs_at_most_its_round():
     assert all(e.count.sum() == 4 for e in out)
 
 
-def test_a_batch_of_the_open_round_joins_it_however_late_its_gateway_stamped_it():
+def test_a_batch_stamped_further_from_its_round_than_the_spread_starts_one_of_its_own():
     assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
     assert assembler.add(batch("a", 7, 100 * MS, {"r0": -50.0})) == []
-    (out,) = assembler.add(batch("b", 7, 170 * MS, {"r1": -55.0}))  # 70 ms later: a busy host
-    assert out.count.sum() == 2 and assembler.round_counters.sequence_restarts == 0
+    # 70 ms later, more than ROUND_SPREAD_NS: two partial rounds, not one round at a mean time
+    # between two beacons (a counter mapped one round off is mapped right again this way).
+    (first,) = assembler.add(batch("b", 7, 170 * MS, {"r1": -55.0}))
+    (second,) = assembler.flush()
+    assert (first.t_ns, second.t_ns) == (100 * MS, 170 * MS)
+    r = assembler.round_counters
+    assert r.partial_rounds == 2 and r.sequence_restarts == 1 and r.late == 0
 
 
 def test_an_open_round_stamped_ahead_is_dropped_by_the_next_genuine_batch():
