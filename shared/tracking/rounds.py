@@ -282,8 +282,8 @@ class SequenceRounds:
         out: list[Round] = []
         acc = self._open
         if acc is not None:
-            near = abs(batch_t_ns - self._open_t) <= ROUND_SPREAD_NS
-            if not near or r != self._seq:
+            near = -ROUND_SPREAD_NS <= batch_t_ns - self._open_t <= ROUND_SPREAD_NS
+            if r != self._seq or not near:
                 if (batch_t_ns < self._open_t - ROUND_SPREAD_NS
                         and _after(r, batch_t_ns, self._closed)):
                     # After the last closed round, stamped before the open one: whatever the
