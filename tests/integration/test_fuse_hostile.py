@@ -9,11 +9,16 @@ on wall-clock time: every wait polls with a deadline.
 
 1. One RssBatch with the next `beacon_seq` and `t_ns` ten years ahead, and one AttitudeSample ten
    years ahead: both dropped as `ahead_of_clock` (services/fuse/fusion.Fuser._plausible) and the
-   formation goes on (it used to give no estimate for the rest of the run).
+   formation goes on (it used to give no estimate for the rest of the run). One batch stamped
+   1.5 s ahead, within the clock tolerance: the round it opens is dropped or its update undone
+   (`rolled_back`), and the genuine rounds go on (they used to be dropped for 1.5 s).
 2. One batch with `beacon_seq` + 30000, and the formation's counter restarting from 5100 to 0
    (its nodes rebooted): each starts a new round at once (shared/tracking/rounds.SequenceRounds,
    `sequence_restarts`), and the formation goes on (it used to freeze for the rest of the run,
-   and for 510 s after a reboot).
+   and for 510 s after a reboot). One node of the formation rebooting alone (its counter
+   5100 -> 0, the other's going on): each node's counter is mapped to the formation's rounds
+   through its own offset, re-anchored by time, so both nodes' readings stay in every round
+   (they used to be fused with one node for the rest of the run).
 7. Twenty well-formed 14 MB RssBatch payloads on one formation's RSS key: dropped as
    `oversized` before they are copied or decoded (services/fuse/cli.py), the fuser's resident
    memory stays within 50 MB of what it was before them (it went from 116 to 350 MB), and both
@@ -104,12 +109,14 @@ def fusing_cart1(launch, router, session, tmp_path) -> tuple[object, Collector, 
     return fuser, estimates, SimulatedFeed.walk(FEED_S)
 
 
-def assert_estimates_continue(collector: Collector, feed: SimulatedFeed, fuser) -> list[Estimate]:
+def assert_estimates_continue(collector: Collector, feed: SimulatedFeed, fuser,
+                              forged_ns: int | None = None) -> list[Estimate]:
     """Every estimate of the formation arrived in round order, the last round's among them,
-    and no two consecutive ones are further apart in message time than one round timeout."""
+    and no two consecutive ones are further apart in message time than one round timeout;
+    `forged_ns`: the time of a forged round, whose estimate, if one was published, is left out."""
     last_ns = feed.t_ns(feed.rounds - 1)
     got = collector.wait_for(lambda m: any(e.t_ns == last_ns for e in m), DEADLINE_S)
-    estimates = collector.snapshot()
+    estimates = [e for e in collector.snapshot() if e.t_ns != forged_ns]
     times = [e.t_ns for e in estimates]
     assert got, (f"{feed.formation.name}: no estimate of the last round; {len(times)} of "
                  f"{feed.rounds}, the last at round "
@@ -155,6 +162,32 @@ def test_one_reading_and_one_attitude_ten_years_ahead_stop_nothing(launch, route
     assert health.counters["ahead_of_clock"] == 2
 
 
+AHEAD_NS = 1_550_000_000
+"""Within the fuser's clock tolerance (READING_MAX_AHEAD_NS, 2 s), and between two rounds' times."""
+
+
+def test_one_reading_stamped_a_second_and_a_half_ahead_stops_nothing(launch, router, session,
+                                                                     tmp_path):
+    # It used to move the formation's track to its time: every genuine round for 1.5 s was
+    # dropped as older than the track (`dropped_late`).
+    fuser, estimates, feed = fusing_cart1(launch, router, session, tmp_path)
+    key, batch = rss_of(feed.messages(HOSTILE_ROUND + 1))[1]  # the next round's second batch
+    forged_ns = batch.t_ns + AHEAD_NS
+    forged = encode(msgspec.structs.replace(batch, t_ns=forged_ns))
+    feed_at_10_hz(session, [feed], lambda k: [(key, forged)] if k == HOSTILE_ROUND else [])
+    got = assert_estimates_continue(estimates, feed, fuser, forged_ns)
+    # Only the round the forgery came in may differ (readings missing, or its own mixed in):
+    # every other estimate is of a round's time with all of that round's readings.
+    sent = {feed.t_ns(k): sum(len(b.rn) for _, b in rss_of(feed.messages(k)))
+            for k in range(feed.rounds)}
+    touched = [e for e in got if e.readings_used + e.readings_rejected != sent.get(e.t_ns)]
+    assert len(touched) <= 1, touched
+    health = wait_health(session, SITE.site, "fuse", "main",
+                         lambda c: c.get("late_readings", 0) >= len(batch.rn), timeout=DEADLINE_S)
+    assert health is not None, fuser.output()
+    assert health.counters.get("dropped_late", 0) == 0
+
+
 REBOOT_ROUND = 50
 BEFORE_REBOOT = 5100
 
@@ -184,11 +217,6 @@ def test_a_sequence_jump_and_a_node_reboot_start_new_rounds_at_once(launch, rout
     assert health is not None, fuser.output()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "open defect (issue 9, defect 2): shared/tracking/rounds.SequenceRounds.add matches a "
-    "formation's batches by equal beacon_seq, so once one node's counter restarts and the "
-    "other's does not, the rebooted node's batch of each round (same time, older seq) is "
-    "counted late and dropped for the rest of the run: every round is fused with one node"))
 def test_one_node_rebooting_in_its_formation_keeps_its_readings_in_the_rounds(
         launch, router, session, tmp_path):
     fuser, estimates, feed = fusing_cart1(launch, router, session, tmp_path)

@@ -66,34 +66,139 @@ def test_a_round_is_emitted_when_every_node_reported():
     assert assembler.flush() == []
 
 
+MS = 1_000_000
+"""Coordinator rounds 100 ms apart, as at 10 Hz: the grouping compares batch times with
+ROUND_SPREAD_NS."""
+
+
 def test_a_newer_round_emits_the_open_one_incomplete_and_late_batches_are_dropped():
     assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
-    assembler.add(batch("a", 65535, 100, {"r0": -50.0}))
-    (partial,) = assembler.add(batch("a", 0, 200, {"r0": -51.0}))   # seq wrapped: newer
+    assembler.add(batch("a", 65535, 100 * MS, {"r0": -50.0}))
+    (partial,) = assembler.add(batch("a", 0, 200 * MS, {"r0": -51.0}))   # seq wrapped: newer
     assert partial.beacon_seq == 65535 and np.isnan(partial.z[1]).all()
-    assert assembler.add(batch("b", 65535, 190, {"r0": -52.0})) == []  # its round is gone
-    assert assembler.add(batch("a", 0, 220, {"r0": -49.0, "r1": -53.0})) == []  # a again
+    # b's batch of the first round, stamped with it: its round is gone.
+    assert assembler.add(batch("b", 65535, 110 * MS, {"r0": -52.0})) == []
+    assert assembler.add(batch("a", 0, 220 * MS, {"r0": -49.0, "r1": -53.0})) == []  # a again
     (last,) = assembler.flush()
     # a's two readings of r0 in round 0 are averaged, not dropped.
     assert last.beacon_seq == 0 and last.z[0, 0] == -50.0 and last.z[0, 1] == -53.0
-    assert last.count[0, 0] == 2 and last.t_ns == (200 + 220 + 220) // 3
+    assert last.count[0, 0] == 2 and last.t_ns == (200 + 220 + 220) * MS // 3
     r = assembler.round_counters
     assert (r.late, r.combined, r.partial_rounds, r.readings) == (1, 1, 2, 4)
-    assert assembler.add(batch("b", 0, 210, {"r0": -50.0})) == []    # emitted round: late
+    assert assembler.add(batch("b", 0, 210 * MS, {"r0": -50.0})) == []    # emitted round: late
     assert assembler.round_counters.late == 2
 
 
 def test_a_sequence_that_restarts_or_jumps_starts_a_new_round_at_once():
     assembler = EpochAssembler("f", ["a"], RN_NAMES)
-    assert len(assembler.add(batch("a", 5100, 100, {"r0": -50.0}))) == 1
+    assert len(assembler.add(batch("a", 5100, 100 * MS, {"r0": -50.0}))) == 1
     # The node rebooted: its counter restarts at 0 while time goes on.
-    (restarted,) = assembler.add(batch("a", 0, 200, {"r0": -51.0}))
-    assert restarted.beacon_seq == 0 and restarted.t_ns == 200
+    (restarted,) = assembler.add(batch("a", 0, 200 * MS, {"r0": -51.0}))
+    assert restarted.beacon_seq == 0 and restarted.t_ns == 200 * MS
     # A forged jump far ahead, then genuine traffic again: every genuine round still fuses.
-    assert len(assembler.add(batch("a", 30000, 250, {"r0": -90.0}))) == 1
-    (genuine,) = assembler.add(batch("a", 1, 300, {"r0": -52.0}))
+    assert len(assembler.add(batch("a", 30000, 250 * MS, {"r0": -90.0}))) == 1
+    (genuine,) = assembler.add(batch("a", 1, 300 * MS, {"r0": -52.0}))
     assert genuine.beacon_seq == 1 and genuine.z[0, 0] == -52.0
     assert assembler.round_counters.sequence_restarts == 2 and assembler.round_counters.late == 0
+
+
+def rounds_of(assembler: EpochAssembler, counters: dict[str, int], k: range) -> list:
+    """Rounds k of a two-node formation whose nodes count from `counters` (seq = counter + k),
+    every 100 ms, the nodes' batches 1 ms apart in alternating order."""
+    out = []
+    for i in k:
+        nodes = ["a", "b"] if i % 2 == 0 else ["b", "a"]
+        for j, node in enumerate(nodes):
+            out += assembler.add(batch(node, (counters[node] + i) % 65536, (100 * i + j) * MS,
+                                       {"r0": -50.0 - i, "r1": -60.0 - i}))
+    return out
+
+
+def test_nodes_whose_counters_never_matched_are_grouped_by_time_from_the_first_round():
+    # Powered up at different times: a counts from 100, b from 5000.
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    out = rounds_of(assembler, {"a": 100, "b": 5000}, range(6))
+    assert [e.t_ns for e in out] == [(100 * i * 2 + 1) * MS // 2 for i in range(6)]
+    assert all(e.count.sum() == 4 for e in out)          # both nodes in every round
+    r = assembler.round_counters
+    assert (r.late, r.partial_rounds, r.sequence_restarts) == (0, 0, 0)
+
+
+def test_one_node_rebooting_alone_keeps_both_nodes_in_every_round():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    out = rounds_of(assembler, {"a": 5000, "b": 5000}, range(5))
+    # b reboots before round 5: its counter starts again at 0, a's goes on.
+    out += rounds_of(assembler, {"a": 5000, "b": -5}, range(5, 12))
+    assert len(out) == 12 and all(e.count.sum() == 4 for e in out)
+    r = assembler.round_counters
+    assert (r.late, r.partial_rounds) == (0, 0) and r.sequence_restarts >= 1  # counted
+
+
+def test_a_node_counter_that_jumps_alone_costs_at_most_its_round():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    out = rounds_of(assembler, {"a": 7, "b": 7}, range(4))
+    out += rounds_of(assembler, {"a": 7 + 30000, "b": 7}, range(4, 5))   # a's counter jumps
+    out += rounds_of(assembler, {"a": 7, "b": 7}, range(5, 10))          # and comes back
+    assert [e.t_ns for e in out] == [(100 * i * 2 + 1) * MS // 2 for i in range(10)]
+    assert all(e.count.sum() == 4 for e in out)
+
+
+def test_a_batch_stamped_further_from_its_round_than_the_spread_starts_one_of_its_own():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    assert assembler.add(batch("a", 7, 100 * MS, {"r0": -50.0})) == []
+    # 70 ms later, more than ROUND_SPREAD_NS: two partial rounds, not one round at a mean time
+    # between two beacons (a counter mapped one round off is mapped right again this way).
+    (first,) = assembler.add(batch("b", 7, 170 * MS, {"r1": -55.0}))
+    (second,) = assembler.flush()
+    assert (first.t_ns, second.t_ns) == (100 * MS, 170 * MS)
+    r = assembler.round_counters
+    assert r.partial_rounds == 2 and r.sequence_restarts == 1 and r.late == 0
+
+
+def test_an_open_round_stamped_ahead_is_dropped_by_the_next_genuine_batch():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    out = rounds_of(assembler, {"a": 7, "b": 7}, range(3))
+    # After round 2, one batch of b with a later round's seq, stamped 1.5 s ahead.
+    out += assembler.add(batch("b", 7 + 5, 1_700 * MS, {"r0": -90.0}))
+    out += rounds_of(assembler, {"a": 7, "b": 7}, range(3, 8))
+    out += assembler.flush()
+    assert [e.t_ns for e in out] == [(100 * i * 2 + 1) * MS // 2 for i in range(8)]
+    assert all(e.count.sum() == 4 for e in out)
+    r = assembler.round_counters
+    assert r.late == 1 and r.sequence_restarts >= 1
+
+
+def test_a_closed_round_stamped_ahead_does_not_make_the_next_rounds_late():
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES)
+    out = rounds_of(assembler, {"a": 7, "b": 7}, range(3))
+    assembler.add(batch("b", 7 + 3, 1_700 * MS, {"r0": -90.0}))  # the next round's seq, ahead
+    (ahead,) = assembler.close()                  # the live fuser's idle timeout closed it
+    assert ahead.t_ns == 1_700 * MS
+    out += rounds_of(assembler, {"a": 7, "b": 7}, range(3, 8))
+    assert [e.t_ns for e in out] == [(100 * i * 2 + 1) * MS // 2 for i in range(8)]
+    assert all(e.count.sum() == 4 for e in out)
+
+
+def test_rounds_wait_for_their_attitude_in_time_order():
+    # A round stamped ahead waits for attitude at its own time; the genuine rounds closed after
+    # it are released as their own attitude comes, not held behind it.
+    buffer = AttitudeBuffer(max_age_ns=500 * MS)
+    assembler = EpochAssembler("f", ["a", "b"], RN_NAMES, buffer)
+
+    def attitude_until(k: int) -> list:
+        for node in ("a", "b"):
+            buffer.add(node, 100 * k * MS, 0.0, 0.0, 0.0)
+        return assembler.release(100 * k * MS)
+
+    out = []
+    for k in range(3):
+        out += rounds_of(assembler, {"a": 7, "b": 7}, range(k, k + 1)) + attitude_until(k + 1)
+    assembler.add(batch("b", 7 + 3, 1_700 * MS, {"r0": -90.0}))
+    assembler.close()
+    for k in range(3, 8):
+        out += rounds_of(assembler, {"a": 7, "b": 7}, range(k, k + 1)) + attitude_until(k + 1)
+    assert [e.t_ns for e in out] == [(100 * i * 2 + 1) * MS // 2 for i in range(8)]
+    assert assembler.held == 1 and assembler.oldest_held_ns == 1_700 * MS
 
 
 def test_readings_without_a_round_are_grouped_in_windows_of_message_time():
@@ -315,11 +420,73 @@ def test_old_and_silent_epochs_are_counted_and_change_nothing():
     tracker = FormationTracker(settings(), RN, offsets, MODEL)
     z = readings(np.array([4.0, 3.0]), offsets)
     tracker.step(epoch(1_000, z))
+    tracker.step(epoch(1_500, z))
     x = tracker.engine.x.copy()
-    assert tracker.step(epoch(999, z)) is None
+    assert tracker.step(epoch(999, z)) is None          # older than the last two updates
     assert tracker.step(epoch(2_000, np.full((1, 4), np.nan))) is None
     np.testing.assert_array_equal(tracker.engine.x, x)
     assert (tracker.counters.dropped_old, tracker.counters.silent) == (1, 1)
+    assert tracker.counters.rolled_back == 0
+
+
+S_NS = 1_000_000_000
+
+
+def host_at(t_ns: int) -> np.ndarray:
+    return np.array([2.0 + 0.5 * t_ns / S_NS, 3.0])
+
+
+def walking(tracker: FormationTracker, times, through=FormationTracker.step) -> list:
+    offsets = np.zeros((1, 2))
+    return [through(tracker, epoch(t, readings(host_at(t), offsets))) for t in times]
+
+
+def test_one_epoch_stamped_ahead_is_undone_by_the_next_and_the_rest_fuse():
+    offsets = np.zeros((1, 2))
+    clean = FormationTracker(settings(), RN, offsets, MODEL)
+    genuine = [k * S_NS // 10 for k in range(20)]
+    expected = walking(clean, genuine)
+    for ahead in (S_NS, 30 * S_NS):  # a second ahead; 30 s ahead (a restart, offline)
+        tracker = FormationTracker(settings(), RN, offsets, MODEL)
+        got = walking(tracker, genuine[:10])
+        # Forged: 10 m away, stamped `ahead` of the stream.
+        forged = tracker.step(epoch(genuine[9] + ahead, readings(np.array([12.0, 5.0]),
+                                                                 offsets)))
+        assert forged is not None
+        got += walking(tracker, genuine[10:])
+        assert [e.t_ns for e in got] == genuine, ahead
+        assert got[10].start == "rolled_back" and all(e.start == "" for e in got[11:])
+        # The undone update left nothing behind: the track is the clean one, bit for bit.
+        for a, b in zip(got, expected):
+            np.testing.assert_array_equal(a.position, b.position)
+            np.testing.assert_array_equal(a.covariance, b.covariance)
+        c = tracker.counters
+        assert (c.rolled_back, c.dropped_old) == (1, 0)
+        assert c.restarts == (1 if ahead > tracker.restart_after_ns else 0)
+
+
+def test_step_many_undoes_an_epoch_stamped_ahead_as_step_does():
+    offsets = np.zeros((1, 2))
+    times = [k * S_NS // 10 for k in range(6)]
+    times = times[:3] + [times[2] + 2 * S_NS] + times[3:]
+    alone = FormationTracker(settings(), RN, offsets, MODEL)
+    stacked = FormationTracker(settings(), RN, offsets, MODEL)
+    a = walking(alone, times)
+    b = walking(stacked, times, lambda t, e: step_many([(t, e)])[0])
+    assert [e.start for e in b] == ["first", "", "", "", "rolled_back", "", ""]
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.position, y.position)
+        np.testing.assert_array_equal(x.covariance, y.covariance)
+    assert stacked.counters.rolled_back == 1
+
+
+def test_only_the_last_update_is_undone():
+    offsets = np.zeros((1, 2))
+    tracker = FormationTracker(settings(), RN, offsets, MODEL)
+    walking(tracker, [0, S_NS // 10, 2 * S_NS // 10])
+    walking(tracker, [2 * S_NS, 3 * S_NS])   # two rounds ahead: the first can no longer be undone
+    assert walking(tracker, [3 * S_NS // 10]) == [None]
+    assert (tracker.counters.rolled_back, tracker.counters.dropped_old) == (0, 1)
 
 
 def test_variable_time_steps_come_from_the_epochs():
