@@ -17,14 +17,18 @@ reason):
 
 - `malformed`        — a payload that is not a valid message (it never reaches the filter);
 - `unknown_formation`— a batch or attitude of a formation this fuser does not run;
-- `dropped_late`     — a batch of a beacon round already closed, or a round older than the
-                       formation's last update (a filter only moves forward in time);
+- `late_readings`    — readings of a round already closed, or of a round stamped ahead of the
+                       batches after it (dropped so that it holds back nothing);
+- `dropped_late`     — a round older than the formation's last two updates (a filter only
+                       moves forward in time; one older than the last alone undoes it:
+                       `rolled_back`, see FormationTracker);
 - `future_timestamp` — a round more than a minute after the formation's last update and not
                        confirmed by the next round (a clock outlier, see FormationTracker);
 - `diverged`         — an update whose state came out non-finite: not published, the
                        formation's track restarts from its next round;
 - `rounds_before_model` — a round earlier than the first model's `valid_from_ns`;
-- `duplicate_batch`, `unknown_node`, `unknown_rn`, `bad_reading` — see EpochAssembler;
+- `unknown_node`, `unknown_rn`, `bad_reading` — see EpochAssembler (a link heard twice in a
+  round is averaged, `readings_combined`, not dropped);
 - `silent_epochs`    — a round without a single usable reading.
 
 and what happens: `batches`, `attitude_samples`, `epochs` (rounds assembled), `partial_epochs`
