@@ -1,6 +1,6 @@
 """Sharded fusers: several `cofuse fuse` instances share a site's formations by rendezvous hashing
 over their liveliness tokens, and a formation that moves continues from its last estimate (kept
-by the router). Real router, real fuser processes, a 30-formation load published by the test:
+by the router). Real router, real fuser processes, a 100-formation load published by the test (issue 10's acceptance):
 enough to share, light enough that one fuser keeps up on a loaded 2-core machine (how many
 formations a fuser can take is a benchmark's question, not this test's)."""
 
@@ -32,7 +32,7 @@ from .conftest import (
 pytestmark = pytest.mark.integration
 
 SITE = "shards"
-FORMATIONS = [f"f{k:03d}" for k in range(30)]
+FORMATIONS = [f"f{k:03d}" for k in range(100)]
 RNS = np.array([[0.0, 0.0], [12.0, 0.0], [12.0, 9.0], [0.0, 9.0], [6.0, 4.5]])
 MODEL = LogDistance(A=-45.0, n=2.0, sigma=2.0)
 PERIOD_NS = 100_000_000
