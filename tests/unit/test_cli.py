@@ -61,6 +61,9 @@ def test_tools_keep_the_default_interrupt(monkeypatch):
         seen["handler"] = signal.getsignal(signal.SIGINT)
         raise _Imported(module_name)
 
+    # Python's own Ctrl-C handler, whatever this process started with (a job started in the
+    # background of a shell begins with SIGINT ignored); the autouse fixture puts it back.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     monkeypatch.setattr(cli.importlib, "import_module", import_module)
     with pytest.raises(_Imported):
         cli.main(["montecarlo", "--help"])
