@@ -36,6 +36,13 @@ CONNECT_ATTEMPT_MS = 500
 # Reconnect quickly after a router restart (NOTES: data flows again after about 0.3 s instead of
 # about 4 s with Zenoh's default backoff).
 CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
+MAX_MESSAGE_BYTES = 1 << 20
+"""The largest message a cofuse process's Zenoh transport reassembles (its
+`transport/link/rx/max_message_size`; Zenoh's own default is 1 GiB): a larger one is dropped by
+Zenoh while it arrives, before any buffer of that size exists, so a flood of huge payloads cannot
+grow a process's memory. cofuse's largest messages are a few tens of KiB (a round of 1 000 RNs is
+about 20 KiB); the services' own payload limits (64 KiB and below, counted as `oversized`) sit
+under it. Zenoh does not report these drops to cofuse: they appear in no counter."""
 MODES = ("client", "peer", "router")
 # Link protocols that never leave the machine; every other one must name a loopback host.
 LOCAL_PROTOCOLS = frozenset({"unixsock-stream", "unixpipe", "serial"})
@@ -55,6 +62,7 @@ def safe_defaults(mode: Mode) -> dict:
                     "timeout_ms": CONNECT_ATTEMPT_MS, "retry": dict(CONNECT_RETRY)},
         "listen": {"endpoints": listen},
         "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"rx": {"max_message_size": MAX_MESSAGE_BYTES}}},
     }
 
 

@@ -19,8 +19,10 @@ on wall-clock time: every wait polls with a deadline.
    5100 -> 0, the other's going on): each node's counter is mapped to the formation's rounds
    through its own offset, re-anchored by time, so both nodes' readings stay in every round
    (they used to be fused with one node for the rest of the run).
-7. Twenty well-formed 14 MB RssBatch payloads on one formation's RSS key: dropped as
-   `oversized` before they are copied or decoded (services/fuse/cli.py), the fuser's resident
+7. Twenty well-formed 14 MB RssBatch payloads on one formation's RSS key, and twenty of 200 KiB:
+   the 14 MB ones dropped by Zenoh's transport while they arrive (its rx `max_message_size`,
+   1 MiB in cofuse's safe defaults), the 200 KiB ones dropped as `oversized` by the fuser before
+   they are copied or decoded (services/fuse/cli.py), the fuser's resident
    memory stays within 50 MB of what it was before them (it went from 116 to 350 MB), and both
    formations keep their estimates. The router's cache of the last estimates, which a resuming
    fuser reads, keeps no oversized payload either.
@@ -256,12 +258,16 @@ HUGE_COUNT = 20
 MEMORY_SLACK = 50 * 1024 * 1024
 
 
-def huge_batch(template: RssBatch) -> bytes:
-    """A well-formed RssBatch of about 14 MB: a million readings of one RN."""
-    readings = HUGE_BYTES // 14  # "rn01" (5 bytes) and a float64 (9 bytes) per reading
+LARGE_BYTES = 200 * 1024
+"""Over the fuser's payload limit (64 KiB), under the transport's (MAX_MESSAGE_BYTES, 1 MiB)."""
+
+
+def huge_batch(template: RssBatch, size: int = HUGE_BYTES) -> bytes:
+    """A well-formed RssBatch of about `size` bytes (14 MB: a million readings of one RN)."""
+    readings = size // 14  # "rn01" (5 bytes) and a float64 (9 bytes) per reading
     payload = encode(msgspec.structs.replace(template, rn=[template.rn[0]] * readings,
                                              rss_dbm=[template.rss_dbm[0]] * readings))
-    assert len(payload) >= HUGE_BYTES - 1024
+    assert len(payload) >= size - 1024
     decode(RssBatch, payload)  # well-formed: it would decode
     return payload
 
@@ -299,7 +305,7 @@ def test_twenty_14_mb_batches_are_dropped_before_decoding_in_bounded_memory(
     ready(session, fuser)
     feeds = [SimulatedFeed.walk(FEED_S), SimulatedFeed.walk(FEED_S, seed=8, formation=cart2)]
     [(rss_key, template)] = rss_of(feeds[0].messages(0))[:1]
-    huge = huge_batch(template)
+    huge, large = huge_batch(template), huge_batch(template, LARGE_BYTES)
     sent = {"huge": 0}
     memory: dict[str, object] = {}
 
@@ -309,7 +315,7 @@ def test_twenty_14_mb_batches_are_dropped_before_decoding_in_bounded_memory(
             memory["peak"] = PeakMemory(fuser.pid)
         if HOSTILE_ROUND <= k < HOSTILE_ROUND + HUGE_COUNT and k % 2 == 0:
             sent["huge"] += 2
-            return [(rss_key, huge), (rss_key, huge)]
+            return [(rss_key, huge), (rss_key, large), (rss_key, huge), (rss_key, large)]
         return []
 
     feed_at_10_hz(session, feeds, flood)
@@ -326,7 +332,11 @@ def test_twenty_14_mb_batches_are_dropped_before_decoding_in_bounded_memory(
     assert sent["huge"] == HUGE_COUNT
     assert health is not None, fuser.output()
     c = health.counters
-    assert c["oversized"] == HUGE_COUNT
+    # Every 200 KiB one reaches the fuser and is counted; a 14 MB one is dropped either by the
+    # Zenoh transport on the way (its rx max_message_size, 1 MiB in cofuse's defaults,
+    # shared/zenoh_config.MAX_MESSAGE_BYTES), which counts nothing, or, when it got through
+    # whole, by the fuser, counted (11 of 20 did in one run).
+    assert HUGE_COUNT <= c["oversized"] <= 2 * HUGE_COUNT
     # Dropped before decoding: not one of them counted as a batch, malformed or dropped later.
     assert c.get("malformed", 0) == 0 and c.get("oversized_input", 0) == 0
     assert c["batches"] == sum(2 * feed.rounds for feed in feeds)
