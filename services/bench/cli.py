@@ -106,17 +106,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     fuser = benchmarks.add_parser("fuser", help="the fuser's CPU time per formation-update, without transport",
                                   description=FUSER_HELP,
                                   formatter_class=argparse.RawDescriptionHelpFormatter)
-    fuser.add_argument("--formations", type=_ks, required=True, metavar="K[,K...]",
-                       help="numbers of formations to measure, e.g. 100,500")
+    _add_load_arguments(fuser, "100,500", imu_rate=10.0)
     fuser.add_argument("--duration", type=float, default=5.0, metavar="S",
                        help="seconds of message time measured, after the warm-up (default %(default)s)")
     fuser.add_argument("--warmup", type=float, default=2.0, metavar="S",
                        help="seconds of message time fed first, left out of the figure: the "
                             "tracks start in it (default %(default)s)")
-    fuser.add_argument("--rate", type=float, default=10.0, metavar="HZ",
-                       help="beacon rounds per second of every formation (default %(default)s)")
-    fuser.add_argument("--imu-rate", type=float, default=10.0, metavar="HZ",
-                       help="attitude samples per second of every MN (default %(default)s)")
     fuser.add_argument("--burst-ms", type=float, default=10.0, metavar="MS",
                        help="message time per Fuser.take call, as the live loop drains its "
                             "inbox at most every 10 ms (default %(default)s)")
@@ -125,12 +120,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pipeline = benchmarks.add_parser("pipeline", help="the live pipeline as processes under K formations",
                                      description=PIPELINE_HELP,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    pipeline.add_argument("--formations", type=_ks, required=True, metavar="K[,K...]",
-                          help="numbers of formations to measure, e.g. 50,100,200")
-    pipeline.add_argument("--rate", type=float, default=10.0, metavar="HZ",
-                          help="beacon rounds per second of every formation (default %(default)s)")
-    pipeline.add_argument("--imu-rate", type=float, default=20.0, metavar="HZ",
-                          help="attitude samples per second of every MN (default %(default)s)")
+    _add_load_arguments(pipeline, "50,100,200", imu_rate=20.0)
     pipeline.add_argument("--duration", type=float, default=30.0, metavar="S",
                           help="seconds measured, after the warm-up (default %(default)s)")
     pipeline.add_argument("--warmup", type=float, default=3.0, metavar="S",
@@ -276,3 +266,13 @@ def _run_pipeline(args: argparse.Namespace) -> int:
     if config.json_path is not None:
         _write_json(Path(config.json_path), rows)
     return 0
+
+
+def _add_load_arguments(parser: argparse.ArgumentParser, example: str, *, imu_rate: float) -> None:
+    """The load both the fuser and the pipeline benchmarks are measured under."""
+    parser.add_argument("--formations", type=_ks, required=True, metavar="K[,K...]",
+                        help=f"numbers of formations to measure, e.g. {example}")
+    parser.add_argument("--rate", type=float, default=10.0, metavar="HZ",
+                        help="beacon rounds per second of every formation (default %(default)s)")
+    parser.add_argument("--imu-rate", type=float, default=imu_rate, metavar="HZ",
+                        help="attitude samples per second of every MN (default %(default)s)")
