@@ -315,12 +315,14 @@ def test_oversized_payloads_are_dropped_before_decoding(launch, router, session,
     assert wait_alive(session, keys.alive(SITE.site, "calibrate", "main")), calibration.output()
     process = psutil.Process(calibration.pid)
     rss_before = process.memory_info().rss
-    # Issue 9: 20 well-formed 14 MB batches took calibrate from 116 to 280 MB.
-    readings = 600_000
+    # Issue 9: 20 well-formed 14 MB batches took calibrate from 116 to 280 MB. Zenoh's transport
+    # now drops a message over 1 MiB on the way (shared/zenoh_config.MAX_MESSAGE_BYTES, counted
+    # nowhere); these are under it and over calibrate's own limit, which counts them.
+    readings = 40_000
     huge = encode(RssBatch(t_ns=time.time_ns(), gateway="gw0", formation="cart1", node="mn1a",
                            beacon_seq=1, rn=[], rss_dbm=[], peer=["mn1b"] * readings,
                            peer_rss_dbm=[-40.0] * readings))
-    assert len(huge) > 4_000_000
+    assert 16 * 1024 < len(huge) < 1 << 20
     publisher = lossless_publisher(session, keys.rss(SITE.site, "cart1", "gw0"))
     peak = rss_before
     for _ in range(20):

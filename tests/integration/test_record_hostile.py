@@ -1,5 +1,5 @@
 """`cofuse record` as a real process on a real router, given issue 9's forged model — a
-PathLossModelMsg "fitted" 100 years ahead between two genuine ones — and a 14 MB payload: the
+PathLossModelMsg "fitted" 100 years ahead between two genuine ones — and a 600 KiB payload: the
 forgery is dropped as `implausible_model` by this host's clock (shared/clock.py), so the genuine
 refit after it is still recorded, and the payload is dropped as `oversized` before it is decoded.
 """
@@ -45,7 +45,9 @@ def test_the_recorder_drops_a_model_fitted_a_century_ahead_and_an_oversized_payl
     first = model(-40.0, now_ns())
     publisher.put(model_key, encode(first))
     publisher.put(model_key, encode(model(-20.0, now_ns() + CENTURY_NS)))  # the forgery
-    publisher.put(keys.rss(SITE.site, "cart1", "gw0"), b"\x00" * (14 * 2**20))
+    # Over record's 64 KiB limit and under the transport's 1 MiB (a 14 MB one is dropped by
+    # Zenoh on the way: shared/zenoh_config.MAX_MESSAGE_BYTES).
+    publisher.put(keys.rss(SITE.site, "cart1", "gw0"), b"\x00" * (600 * 2**10))
     refit = model(-41.0, now_ns())
     publisher.put(model_key, encode(refit))
     health = wait_health(session, SITE.site, "record", "main",
