@@ -12,7 +12,9 @@ Importing lazily keeps `cofuse --help` and light tools fast (Rerun and Zenoh tak
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
+import signal
 import sys
 
 # name -> (module, one-line summary shown by `cofuse --help`)
@@ -75,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         from cofuse.shared.service import install_stop_handlers
 
         install_stop_handlers()
+        # A service that hangs can be asked where: `kill -USR1 PID` writes every thread's
+        # stack to its stderr (cofuse up does this before it kills one that would not stop).
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     module = importlib.import_module(module_name)
     parser = argparse.ArgumentParser(prog=f"cofuse {name}", description=module.__doc__ or summary,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -43,7 +43,8 @@ file (--rerun-save) are not restarted, since a second start would begin their ou
 their death ends the run, and what they wrote is kept.
 
 At the end, or on Ctrl-C/SIGTERM, it stops the processes in order (simulators first, the router
-last: SIGTERM, then SIGKILL after --stop-timeout), prints a summary per formation (estimate rate,
+last: SIGTERM, then SIGKILL after --stop-timeout, once the process has written every thread's
+stack to its log, so a hang says where it was), prints a summary per formation (estimate rate,
 mean error) and the restarts per process, and writes it as JSON with --summary-json. It exits 1
 naming the process if one keeps dying, fails to start or does not stop cleanly; 2 for a bad
 option or site file.

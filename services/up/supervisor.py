@@ -183,12 +183,28 @@ class Supervisor:
             try:
                 child.exit_code = child.process.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log.warning("%s (pid %d) did not stop within %.0f s of SIGTERM; killing it",
+                log.warning("%s (pid %d) did not stop within %.0f s of SIGTERM; killing it "
+                            "(its threads' stacks are in its log)",
                             child.name, child.process.pid, timeout_s)
+                dump_stacks(child.process)
                 os.kill(child.process.pid, signal.SIGKILL)
                 child.process.wait()
                 child.exit_code = child.process.returncode
             child.stop_seconds = time.monotonic() - started
+
+
+STACK_DUMP_SIGNAL = signal.SIGUSR1
+"""Every service writes the stacks of all its threads to stderr (its log) on this signal
+(services/cli.py), so a process that has to be killed leaves the reason it hung behind."""
+
+
+def dump_stacks(process: subprocess.Popen, wait_s: float = 1.0) -> None:
+    """Ask `process` for its stacks and give it `wait_s` to write them."""
+    try:
+        process.send_signal(STACK_DUMP_SIGNAL)
+        process.wait(wait_s)
+    except subprocess.TimeoutExpired:
+        pass
 
 
 def free_port() -> int:

@@ -8,7 +8,7 @@ import time
 
 import pytest
 from cofuse.services.up.plan import ProcessSpec
-from cofuse.services.up.supervisor import RestartPolicy, Supervisor
+from cofuse.services.up.supervisor import RestartPolicy, Supervisor, dump_stacks
 
 from .conftest import REPO, SITE_FILE, free_port, poll
 
@@ -49,3 +49,22 @@ def test_a_child_that_keeps_dying_is_restarted_with_backoff_then_given_up_on(tmp
     assert "--watch must be a positive number" in wrong.log_path.read_text()
     supervisor.stop(1.0)  # nothing left running, nothing started again
     assert supervisor.tend() == [dying, wrong] and dying.restarts == 2
+
+
+def test_a_child_asked_for_its_stacks_writes_them_to_its_log_and_keeps_running(tmp_path):
+    # What `cofuse up` does to a child that would not stop, before it kills it: the log then
+    # says where it hung. `cofuse status` without a router waits in open_session.
+    supervisor = Supervisor(tmp_path / "logs", cwd=REPO)
+    child = supervisor.start(ProcessSpec("status/waiting", (
+        "status", "--connect", f"tcp/127.0.0.1:{free_port()}", "--site-config", str(SITE_FILE),
+        "--watch", "1"), stage=0))
+    try:
+        assert poll(lambda: "no Zenoh router answers" in child.log_path.read_text(), 60), \
+            child.log_path.read_text()
+        dump_stacks(child.process, wait_s=0.2)
+        assert poll(lambda: "in open_session" in child.log_path.read_text(), 30), \
+            child.log_path.read_text()
+        assert child.process.poll() is None  # a stack dump is not a stop
+    finally:
+        supervisor.stop(10.0)
+    assert child.exit_code == 0  # it still stops cleanly on SIGTERM
