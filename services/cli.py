@@ -74,13 +74,22 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     module_name, summary = COMMANDS[name]
     if name in SERVICES:
-        from cofuse.shared.service import install_stop_handlers
+        from cofuse.shared import service
 
-        install_stop_handlers()
+        service.install_stop_handlers()
         # A service that hangs can be asked where: `kill -USR1 PID` writes every thread's
         # stack to its stderr (cofuse up does this before it kills one that would not stop).
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
-    module = importlib.import_module(module_name)
+        if sys.__stderr__ is not None:  # the process's own stderr, whatever replaced sys.stderr
+            faulthandler.register(signal.SIGUSR1, file=sys.__stderr__, all_threads=True)
+        try:
+            # Importing a service takes seconds on a loaded machine (scipy, Rerun) and leaves
+            # nothing to finish: a stop during it exits 0 at once.
+            with service.stop_raises():
+                module = importlib.import_module(module_name)
+        except service.StopRequested:
+            return 0
+    else:
+        module = importlib.import_module(module_name)
     parser = argparse.ArgumentParser(prog=f"cofuse {name}", description=module.__doc__ or summary,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     module.add_arguments(parser)

@@ -30,6 +30,7 @@ with an open session and a callback subscriber never exits).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import logging
@@ -37,7 +38,7 @@ import queue
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from types import FrameType
 from typing import TypeVar
 
@@ -112,17 +113,52 @@ _STOP_REQUESTED = threading.Event()
 """Process-wide: one service runs per process, and a signal stops all of it."""
 
 
+_RAISE_ON_STOP = False
+"""Set inside `stop_raises()`."""
+
+
+class StopRequested(BaseException):
+    """A stop signal that came inside `stop_raises()`. A BaseException, like KeyboardInterrupt,
+    so that no `except Exception` on the way swallows it."""
+
+
 def _request_stop(signum: int, _frame: FrameType | None) -> None:
     log.info("received %s, stopping", signal.Signals(signum).name)
     _STOP_REQUESTED.set()
+    if _RAISE_ON_STOP:
+        raise StopRequested(signal.Signals(signum).name)
+
+
+@contextlib.contextmanager
+def stop_raises() -> Iterator[None]:
+    """Inside this block a stop signal (or one already received) raises StopRequested at once,
+    instead of only setting the flag that the main loop checks between steps. For start-up work
+    that has nothing to finish and no step to check between: the fuser's import of the numerical
+    stack took over 10 s under a CPU hog, longer than `cofuse up` waits for a process to stop.
+
+    Any exception that leaves the block once a stop was requested comes out as StopRequested
+    (chained): a C extension turns an exception raised while it initialises into an ImportError
+    ("numpy._core.multiarray failed to import"), and that too is the stop."""
+    global _RAISE_ON_STOP
+    if _STOP_REQUESTED.is_set():
+        raise StopRequested("stop requested before")
+    _RAISE_ON_STOP = True
+    try:
+        yield
+    except BaseException as exc:
+        if _STOP_REQUESTED.is_set() and not isinstance(exc, StopRequested):
+            raise StopRequested("stop requested during") from exc
+        raise
+    finally:
+        _RAISE_ON_STOP = False
 
 
 def install_stop_handlers() -> threading.Event:
     """Make SIGTERM and SIGINT (Ctrl-C) set the process's stop event instead of killing it.
 
     `cofuse` calls this before it imports a service, which can take a second or more (scipy,
-    Rerun), so a service stopped while it is still starting exits 0 like one stopped later.
-    Install from the main thread."""
+    Rerun), and imports it inside `stop_raises()`, so a service stopped while it is still
+    starting exits 0 at once. Install from the main thread."""
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, _request_stop)
     return _STOP_REQUESTED

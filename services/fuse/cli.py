@@ -60,9 +60,11 @@ from cofuse.shared.recording import RecordingError, load_model
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,
+    StopRequested,
     ZenohSettings,
     add_service_arguments,
     run_service,
+    stop_raises,
     zenoh_settings,
 )
 from cofuse.shared.site import Site, load_site
@@ -353,9 +355,15 @@ def main(config: FuseConfig) -> int:
         if current.pinned:
             log.info("using the model given by --model: %s", _describe(current.model))
 
-        from cofuse.services.fuse.fusion import (
-            Fuser,  # the numerical stack, see phase 1
-        )
+        try:
+            with stop_raises():  # nothing is fused yet: a stop need not wait for the import
+                from cofuse.services.fuse.fusion import (
+                    Fuser,  # the numerical stack, see phase 1
+                )
+        except StopRequested:
+            log.info("stopped while loading the filter: the %d messages kept for it are not "
+                     "fused", len(backlog))
+            return 0
 
         fuser = Fuser(site, [site.formation_by_name[n] for n in config.formations
                              if n in shards.owned],

@@ -10,3 +10,73 @@ def test_counters_count_every_drop_and_log_the_first(caplog):
     counters.add("frames", 2)
     assert counters.snapshot() == {"frames": 2, "bad_fcs": 3}
     assert sum("bad_fcs" in r.message for r in caplog.records) == 1
+
+
+def _run(code: str) -> str:
+    """Run `code` in a fresh interpreter (the stop handlers and flag are process-wide)."""
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    return result.stdout.strip()
+
+
+def test_a_stop_signal_inside_stop_raises_interrupts_the_work_at_once():
+    # Inside the block, SIGTERM ends a 60 s wait by raising; the flag is set as well.
+    assert _run("""
+import os, signal, time
+from cofuse.shared import service
+stop = service.install_stop_handlers()
+try:
+    with service.stop_raises():
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(60)
+    print("not interrupted")
+except service.StopRequested as exc:
+    print("interrupted", exc, stop.is_set())
+""") == "interrupted SIGTERM True"
+
+
+def test_outside_stop_raises_a_stop_signal_only_sets_the_flag_and_a_later_block_raises():
+    assert _run("""
+import os, signal
+from cofuse.shared import service
+stop = service.install_stop_handlers()
+os.kill(os.getpid(), signal.SIGINT)
+print("flag", stop.wait(60))
+try:
+    with service.stop_raises():
+        print("entered")
+except service.StopRequested:
+    print("raised on entry")
+""") == "flag True\nraised on entry"
+
+
+def test_an_exception_that_a_stop_turned_into_another_comes_out_as_the_stop():
+    # As a C extension's import does: the StopRequested raised in it becomes an ImportError.
+    assert _run("""
+import os, signal
+from cofuse.shared import service
+service.install_stop_handlers()
+try:
+    with service.stop_raises():
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(10**8): pass
+        except service.StopRequested:
+            raise ImportError("numpy._core.multiarray failed to import")
+except service.StopRequested as exc:
+    print("stopped", type(exc.__cause__).__name__)
+""") == "stopped ImportError"
+    # Without a stop request an exception is left as it is.
+    assert _run("""
+from cofuse.shared import service
+service.install_stop_handlers()
+try:
+    with service.stop_raises():
+        raise ImportError("a real one")
+except ImportError as exc:
+    print("import error", exc)
+""") == "import error a real one"
