@@ -284,6 +284,7 @@ class ServiceRuntime:
         self._started_ns = now_ns()
         self._next_health = 0.0
         self._gauges: list[Callable[[], dict[str, float]]] = []
+        self._channel_subscribers: list[zenoh.Subscriber] = []
 
     def __enter__(self) -> ServiceRuntime:
         self.session = open_session(self._settings, self.shutdown.event)
@@ -299,6 +300,8 @@ class ServiceRuntime:
     def __exit__(self, *_exc) -> None:
         if self.session is None:
             return
+        while self._channel_subscribers:
+            self._channel_subscribers.pop().undeclare()
         try:
             self.publish_health()
             if self._token is not None:
@@ -314,6 +317,22 @@ class ServiceRuntime:
     def wait(self, seconds: float) -> bool:
         """Sleep up to `seconds`, waking at once on shutdown; True if stopping."""
         return self.shutdown.event.wait(seconds)
+
+    def channel_subscriber(self, key: str, capacity: int) -> zenoh.Subscriber:
+        """A subscriber whose samples wait in a FIFO channel of `capacity` until the main loop
+        takes them (`try_recv`), with no Python on Zenoh's threads. A full channel makes Zenoh's
+        receive task wait for room, and a session closed while it waits blocks until the close
+        times out (10 s, "close operation timed out", seen when a fuser was stopped during its
+        start-up on a loaded machine): so these are undeclared before the session closes."""
+        assert self.session is not None
+        subscriber = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self._channel_subscribers.append(subscriber)
+        return subscriber
+
+    def undeclare(self, subscriber: zenoh.Subscriber) -> None:
+        """Undeclare a `channel_subscriber` before the session closes."""
+        self._channel_subscribers.remove(subscriber)
+        subscriber.undeclare()
 
     def watch(self, inbox: Inbox) -> Inbox:
         """Publish `inbox`'s levels (depth, bytes, oldest age...) in every Health; `inbox`."""

@@ -279,13 +279,12 @@ def main(config: FuseConfig) -> int:
                     if name == SITE_WIDE:  # what came for the formations kept
                         drain(kind, subscriber, capacity)
                     channels[kind].remove((subscriber, capacity))
-                    subscriber.undeclare()
+                    runtime.undeclare(subscriber)
             for name in wanted - set(subscriptions):
                 formation = keys.ANY if name == SITE_WIDE else name
                 capacity = CHANNEL_CAPACITY * (len(every) if name == SITE_WIDE else 1)
                 subscriptions[name] = [
-                    (kind, session.declare_subscriber(
-                        key, zenoh.handlers.FifoChannel(capacity)), capacity)
+                    (kind, runtime.channel_subscriber(key, capacity), capacity)
                     for kind, key in ((RSS, keys.rss(site.site, formation)),
                                       (ATTITUDE, keys.attitude(site.site, formation)))]
                 for kind, subscriber, _ in subscriptions[name]:

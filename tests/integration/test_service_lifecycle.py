@@ -1,9 +1,12 @@
 """Every hardware-side service as a real process: a malformed site file exits 2 naming the key;
-SIGTERM exits 0 within 2 s; the simulators drive ingest and attitude end to end."""
+SIGTERM exits 0 within 2 s; a session whose FIFO channel is full closes at once; the simulators
+drive ingest and attitude end to end."""
 
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import signal
 import time
 from pathlib import Path
@@ -167,3 +170,39 @@ def test_simulators_drive_ingest_and_attitude_end_to_end(router, session, launch
     same_time = min((t for t in truth.snapshot() if t.formation == "cart2"),
                     key=lambda t: abs(t.t_ns - sample.t_ns))
     assert abs(math.remainder(sample.yaw - same_time.yaw, 2 * math.pi)) < math.radians(1)
+
+
+CLOSE_WITH_A_FULL_CHANNEL = """
+import sys, threading, zenoh
+from cofuse.shared.service import Counters, ServiceRuntime, ZenohSettings
+settings = ZenohSettings(connect=(sys.argv[1],))
+key = "cofuse/lab/rss/cart1/mn1a"
+seen, flooding = [], True
+with zenoh.open(settings.to_config()) as flooder:
+    def flood():
+        publisher = flooder.declare_publisher(key)
+        while flooding:
+            publisher.put(b"x" * 64)
+    with ServiceRuntime(settings, "lab", "test", "main", Counters()) as runtime:
+        runtime.channel_subscriber(key, 4)  # never drained
+        counter = runtime.session.declare_subscriber(key, lambda sample: seen.append(1))
+        thread = threading.Thread(target=flood)
+        thread.start()
+        while len(seen) < 4:  # the session got at least as many samples as the channel holds
+            threading.Event().wait(0.01)
+    print("closed")
+    flooding = False
+    thread.join()
+"""
+
+
+def test_a_service_with_a_full_channel_closes_its_session_without_waiting(router, tmp_path):
+    # Zenoh's receive task waits for room in a full FIFO channel, and a session closed under it
+    # used to wait for that task until the close timed out (10 s) and raised: the fuser stopped
+    # during its start-up on a loaded machine then exited 1 or was killed. ServiceRuntime
+    # undeclares its channel subscribers first.
+    script = tmp_path / "close.py"
+    script.write_text(CLOSE_WITH_A_FULL_CHANNEL)
+    result = subprocess.run([sys.executable, str(script), router.endpoint], capture_output=True,
+                            text=True, timeout=120)
+    assert (result.returncode, result.stdout.strip()) == (0, "closed"), result.stderr
