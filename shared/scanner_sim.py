@@ -27,7 +27,8 @@ from typing import Literal
 import numpy as np
 from cofuse.shared.messages import PathLossModelMsg
 from cofuse.shared.pathloss import LogDistance
-from cofuse.shared.recording import RecordingWriter, format_model
+from cofuse.shared.recording.model_file import format_model
+from cofuse.shared.recording.writer import RecordingWriter
 from cofuse.shared.site import Formation, MobileNode, ReferenceNode, Site
 
 Shape = Literal["async", "sequence", "rounds"]

@@ -19,7 +19,7 @@ Decoding is strict: an unknown key, a wrong type, a missing field or an inconsis
 position with the wrong number of coordinates, an address used twice, a node in two formations,
 heights on some nodes only...) is an error whose message names the key in msgspec's path
 notation, e.g. `$.reference_nodes[2].position`. `load_site` raises it as a ConfigError naming
-the file (exit 2 in every command); the recording loader (`shared/recording.parse_site`) as a
+the file (exit 2 in every command); the recording loader (`shared/recording/site_file.parse_site`) as a
 RecordingError with the file's line.
 
 Written by msgspec's TOML encoder (`format_site`, `write_site`): floats are printed in their

@@ -31,7 +31,7 @@ from cofuse.services.bench.pipeline import write_inputs
 from cofuse.services.bench.schedule import Schedule
 from cofuse.shared.messages import AttitudeSample, RssBatch, encode
 from cofuse.shared.pathloss import LogDistance
-from cofuse.shared.recording import load_model
+from cofuse.shared.recording.model_file import load_model
 from cofuse.shared.service import Counters
 from cofuse.shared.site import Site
 from cofuse.shared.tracking.settings import TrackingSettings

@@ -31,7 +31,8 @@ from cofuse.shared import geometry, keys
 from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import AttitudeSample, RssBatch, encode
 from cofuse.shared.pathloss import LogDistance
-from cofuse.shared.recording import RecordingError, load_model
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.model_file import load_model
 from cofuse.shared.service import Counters, ServiceRuntime, ZenohSettings, zenoh_settings
 from cofuse.shared.site import Site, load_site
 

@@ -50,7 +50,7 @@ from cofuse.shared import keys
 from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import Health, MessageError, decode
 from cofuse.shared.pathloss import PAPER_LOG
-from cofuse.shared.recording import ModelFile, format_model
+from cofuse.shared.recording.model_file import ModelFile, format_model
 from cofuse.shared.scenarios import load_scenario
 from cofuse.shared.service import Counters, ZenohSettings, open_session
 from cofuse.shared.site import Site, write_site

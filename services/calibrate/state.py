@@ -3,7 +3,7 @@
 Two files, so that the model stays the file every other tool reads:
 
 - `--state FILE` — the model, in the same JSON format `cofuse calibrate-offline` writes and
-  `cofuse fuse --model` / `cofuse track --model` read (shared/recording.py's model.json);
+  `cofuse fuse --model` / `cofuse track --model` read (shared/recording/model_file.py);
 - `FILE` with the suffix `.samples.json` (`calibration-demo-2d.samples.json` beside
   `calibration-demo-2d.json`) — the readings held, link by link (SavedSamples), so a restarted
   service fits on them plus new ones instead of replacing a model of thousands of readings with
@@ -35,7 +35,8 @@ from cofuse.services.calibrate.samples import SavedSamples
 from cofuse.shared.clock import check_times
 from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import PathLossModelMsg
-from cofuse.shared.recording import RecordingError, format_model, parse_model
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.model_file import format_model, parse_model
 
 log = logging.getLogger("cofuse.calibrate")
 

@@ -29,13 +29,9 @@ from pathlib import Path
 import numpy as np
 from cofuse.services.calibrate_offline.samples import Samples, collect
 from cofuse.shared import pathloss
-from cofuse.shared.recording import (
-    LinkModel,
-    ModelFile,
-    RecordingError,
-    format_model,
-    load_recording,
-)
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.model_file import LinkModel, ModelFile, format_model
+from cofuse.shared.recording.reader import load_recording
 
 EXIT_INPUT = 2
 PAPER_RANGE_M = 8.1

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from cofuse.shared import geometry
-from cofuse.shared.recording import Recording
+from cofuse.shared.recording.reader import Recording
 from cofuse.shared.tracking.attitude import DEFAULT_ATTITUDE_MAX_AGE_NS, AttitudeBuffer
 
 

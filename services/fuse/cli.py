@@ -56,7 +56,8 @@ from cofuse.shared.clock import add_clock_check_argument
 from cofuse.shared.config import ConfigError
 from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import PathLossModelMsg, encode
-from cofuse.shared.recording import RecordingError, load_model
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.model_file import load_model
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from cofuse.services.importers.kolakowski import GEOMETRIES, import_kolakowski
 from cofuse.services.importers.yu import import_yu
-from cofuse.shared.recording import RecordingError
+from cofuse.shared.recording.files import RecordingError
 
 EXIT_INPUT = 2
 

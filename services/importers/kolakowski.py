@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Literal
 
 from cofuse.services.importers.source_csv import column, decimal, read_table
-from cofuse.shared.recording import RecordingWriter
+from cofuse.shared.recording.writer import RecordingWriter
 from cofuse.shared.site import Formation, MobileNode, ReferenceNode, Site
 
 TAG_HEIGHT_M = 1.3

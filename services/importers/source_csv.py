@@ -10,7 +10,7 @@ import csv
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
 
-from cofuse.shared.recording import RecordingError
+from cofuse.shared.recording.files import RecordingError
 
 
 def read_table(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:

@@ -35,7 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cofuse.services.importers.source_csv import column, decimal, read_table
-from cofuse.shared.recording import RecordingError, RecordingWriter
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.writer import RecordingWriter
 from cofuse.shared.site import Formation, MobileNode, ReferenceNode, Site
 
 SOURCE = ("haiyaoyu, RTT-Indoor-localization-data-set, GitHub (commit 2b19c6c). "

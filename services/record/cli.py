@@ -59,7 +59,8 @@ from cofuse.shared import keys
 from cofuse.shared.clock import add_clock_check_argument
 from cofuse.shared.config import ConfigError
 from cofuse.shared.inbox import Inbox
-from cofuse.shared.recording import RSS_FILE, SITE_FILE, RecordingWriter
+from cofuse.shared.recording.files import RSS_FILE, SITE_FILE
+from cofuse.shared.recording.writer import RecordingWriter
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,

@@ -1,5 +1,5 @@
 """What `cofuse record` does with each message it receives, without any transport: decode it,
-check it against the site, and write it into the recording through shared/recording.py's writer.
+check it against the site, and write it into the recording through shared/recording/writer.py.
 
 | message            | written to                                                          |
 |--------------------|---------------------------------------------------------------------|
@@ -49,7 +49,8 @@ from cofuse.shared.messages import (
     RssBatch,
     decode,
 )
-from cofuse.shared.recording import RSS_MAX_DBM, RSS_MIN_DBM, RecordingWriter
+from cofuse.shared.recording.files import RSS_MAX_DBM, RSS_MIN_DBM
+from cofuse.shared.recording.writer import RecordingWriter
 from cofuse.shared.service import Counters
 from cofuse.shared.site import Site
 

@@ -55,7 +55,8 @@ from cofuse.shared import keys
 from cofuse.shared.config import ConfigError, report_config_error
 from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import PathLossModelMsg, encode
-from cofuse.shared.recording import RecordingError, load_recording
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.reader import load_recording
 from cofuse.shared.service import (
     Counters,
     ServiceRuntime,

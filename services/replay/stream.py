@@ -4,7 +4,7 @@ transport-free half of `cofuse replay`.
 | recording                      | message (key)                                              |
 |--------------------------------|------------------------------------------------------------|
 | rss.csv, MN <-> RN rows        | RssBatch per node per beacon (cofuse/{site}/rss/{formation}/{gateway}), |
-|                                | grouped as shared/recording.rss_batches does for `cofuse track` |
+|                                | grouped as shared/recording/to_messages.rss_batches does for `cofuse track` |
 | rss.csv, RN <-> RN rows        | CalibrationSamples per report (cofuse/{site}/calibration/samples/{gateway}) |
 | attitude.csv                   | AttitudeSample (cofuse/{site}/attitude/{formation}/{node}) |
 | truth.csv                      | GroundTruth per formation (cofuse/{site}/truth/{formation}) |
@@ -37,13 +37,9 @@ from cofuse.shared.messages import (
     GroundTruth,
     PathLossModelMsg,
 )
-from cofuse.shared.recording import (
-    NO_SEQ,
-    Recording,
-    Track,
-    inter_formation_links,
-    rss_batches,
-)
+from cofuse.shared.recording.files import NO_SEQ
+from cofuse.shared.recording.reader import Recording, Track
+from cofuse.shared.recording.to_messages import inter_formation_links, rss_batches
 from cofuse.shared.tracking.attitude import DEFAULT_ATTITUDE_MAX_AGE_NS
 from cofuse.shared.tracking.formation import DEFAULT_RESTART_AFTER_NS
 from cofuse.shared.tracking.rounds import SEQ_MODULUS

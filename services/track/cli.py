@@ -50,7 +50,8 @@ from cofuse.services.track.report import (
     write_rerun,
 )
 from cofuse.shared.config import ConfigError
-from cofuse.shared.recording import SETTINGS_FILE, RecordingError, load_recording
+from cofuse.shared.recording.files import SETTINGS_FILE, RecordingError
+from cofuse.shared.recording.reader import load_recording
 from cofuse.shared.tracking.settings import (
     TrackingSettings,
     add_tracking_arguments,

@@ -19,13 +19,9 @@ from cofuse.shared import pathloss
 from cofuse.shared.ekf import RssMeasurementModel
 from cofuse.shared.geometry import FloorOutline
 from cofuse.shared.messages import PathLossModelMsg
-from cofuse.shared.recording import (
-    LinkModel,
-    Recording,
-    inter_formation_links,
-    load_model,
-    rss_batches,
-)
+from cofuse.shared.recording.model_file import LinkModel, load_model
+from cofuse.shared.recording.reader import Recording
+from cofuse.shared.recording.to_messages import inter_formation_links, rss_batches
 from cofuse.shared.tracking.assembler import Epoch, EpochAssembler
 from cofuse.shared.tracking.attitude import AttitudeBuffer
 from cofuse.shared.tracking.formation import FormationTracker, TrackEstimate

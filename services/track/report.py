@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from cofuse.services.track.offline import OfflineRun, floor_outline
 from cofuse.shared import baselines, geometry
-from cofuse.shared.recording import Recording
+from cofuse.shared.recording.reader import Recording
 from cofuse.shared.tracking.pipeline import DROPS
 from cofuse.shared.tracking.start import MIN_ANCHORS
 

@@ -9,7 +9,7 @@ What it chooses, each over a fixed grid (Q_GRID, ROBUST_GRID, SIGMA_SCALES, WIND
               every model in play has the same sigma (a settings file holds one number in dB)
   window      the grouping window, s: 0.25 0.5 0.75 1 1.5 2 — only when some recording's
               readings are grouped in windows: no beacon_seq and not in instants
-              (shared/recording.synchronous)
+              (shared/recording/to_messages.synchronous)
 Every other key is written as the starting settings have it.
 
 Criterion: the tracker's mean position error on the recordings themselves, against their truth
@@ -64,7 +64,9 @@ from cofuse.services.tune.search import (
     coordinate_descent,
 )
 from cofuse.shared.config import ConfigError
-from cofuse.shared.recording import Recording, RecordingError, load_recording, synchronous
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.reader import Recording, load_recording
+from cofuse.shared.recording.to_messages import synchronous
 from cofuse.shared.tracking.settings import TrackingSettings, load_settings, write_settings
 
 EXIT_INPUT = 2

@@ -94,7 +94,7 @@ from cofuse.shared.config import EXIT_CONFIG, ConfigError, report_config_error
 from cofuse.shared.inbox import Inbox
 from cofuse.shared.live_sim import site_scenario
 from cofuse.shared.messages import Estimate, GroundTruth, Health, MessageError, decode
-from cofuse.shared.recording import RSS_FILE, SETTINGS_FILE, SITE_FILE
+from cofuse.shared.recording.files import RSS_FILE, SETTINGS_FILE, SITE_FILE
 from cofuse.shared.scenarios import BUILTIN_SCENARIOS, ScenarioError, load_scenario
 from cofuse.shared.service import (
     Counters,

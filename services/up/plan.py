@@ -14,7 +14,7 @@ from pathlib import Path
 
 from cofuse.services.certs.generate import SecureFiles
 from cofuse.services.certs.roles import ROLES
-from cofuse.shared.recording import SETTINGS_FILE
+from cofuse.shared.recording.files import SETTINGS_FILE
 from cofuse.shared.scenarios import Scenario
 from cofuse.shared.site import Formation, Gateway, MobileNode, ReferenceNode, Site
 from cofuse.shared.tracking.settings import TrackingSettings, write_settings

@@ -30,7 +30,7 @@ from cofuse.shared.messages import (
     encode,
 )
 from cofuse.shared.pathloss import PAPER_LOG, LogDistance
-from cofuse.shared.recording import load_model
+from cofuse.shared.recording.model_file import load_model
 from cofuse.shared.site import load_site
 
 from .conftest import SITE_FILE, Collector, lossless_publisher, poll, wait_alive

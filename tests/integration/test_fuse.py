@@ -24,7 +24,7 @@ from cofuse.shared.messages import (
     encode,
 )
 from cofuse.shared.pathloss import PAPER_LOG
-from cofuse.shared.recording import format_model
+from cofuse.shared.recording.model_file import format_model
 from cofuse.shared.scenarios import load_scenario
 from cofuse.shared.service import now_ns
 from cofuse.shared.simulate import Simulation, simulate

@@ -22,7 +22,9 @@ import pytest
 from cofuse.services.record.sites import recording_site
 from cofuse.shared import keys
 from cofuse.shared.messages import Estimate, Health, PathLossModelMsg, RssBatch
-from cofuse.shared.recording import RecordingWriter, format_model, load_recording
+from cofuse.shared.recording.model_file import format_model
+from cofuse.shared.recording.reader import load_recording
+from cofuse.shared.recording.writer import RecordingWriter
 from cofuse.shared.site import load_site
 
 from .conftest import (

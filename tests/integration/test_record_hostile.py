@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 from cofuse.shared import keys
 from cofuse.shared.messages import PathLossModelMsg, RssBatch, encode
-from cofuse.shared.recording import load_recording
+from cofuse.shared.recording.reader import load_recording
 from cofuse.shared.service import now_ns
 
 from .conftest import SITE_FILE, Publisher, stops_cleanly, wait_health

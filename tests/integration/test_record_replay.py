@@ -153,7 +153,7 @@ def test_a_cofuse_up_run_replays_and_tracks_to_its_live_estimates(launch, tmp_pa
 def _small_recording(folder: Path, rounds: int = 20) -> PathLossModelMsg:
     """`rounds` beacons of cart1 (10 Hz) with attitude and truth, and a model; returns the model."""
     from cofuse.services.record.sites import recording_site
-    from cofuse.shared.recording import RecordingWriter
+    from cofuse.shared.recording.writer import RecordingWriter
 
     model = PathLossModelMsg(t_ns=1, kind="log", A=-40.0, n=2.0, sigma=3.0, n_samples=10,
                              residual_sigma=3.0, fitted_at_ns=2)

@@ -21,7 +21,7 @@ from cofuse.services.calibrate.samples import (
 from cofuse.shared.config import ConfigError
 from cofuse.shared.messages import CalibrationSamples, PathLossModelMsg, RssBatch
 from cofuse.shared.pathloss import LogDistance
-from cofuse.shared.recording import load_model
+from cofuse.shared.recording.model_file import load_model
 from cofuse.shared.service import Counters
 from cofuse.shared.site import load_site
 

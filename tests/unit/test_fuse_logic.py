@@ -17,7 +17,7 @@ from cofuse.shared.messages import (
     encode,
 )
 from cofuse.shared.pathloss import PAPER_LOG
-from cofuse.shared.recording import format_model
+from cofuse.shared.recording.model_file import format_model
 from cofuse.shared.service import Counters
 from cofuse.shared.site import Site, load_site
 from cofuse.shared.tracking.settings import TrackingSettings, load_settings

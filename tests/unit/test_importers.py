@@ -11,7 +11,8 @@ import pytest
 from cofuse.services import cli
 from cofuse.services.importers.kolakowski import import_kolakowski
 from cofuse.services.importers.yu import import_yu
-from cofuse.shared.recording import RecordingError, load_recording
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.reader import load_recording
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 KOLAKOWSKI = FIXTURES / "kolakowski2021"

@@ -1,8 +1,8 @@
-"""Property tests of the recording reader, `shared.recording.load_recording` (issue 9): whatever a
-recording folder holds — a valid recording edited at random, files replaced by arbitrary bytes,
-files missing — loading it gives a Recording or raises RecordingError (which every command turns
-into exit 2 with the file, line and column), never another exception and never a hang; and a
-recording that loads can be read as the messages of a live pipeline (`rss_batches`,
+"""Property tests of the recording reader, `shared.recording.reader.load_recording` (issue 9):
+whatever a recording folder holds — a valid recording edited at random, files replaced by
+arbitrary bytes, files missing — loading it gives a Recording or raises RecordingError (which every
+command turns into exit 2 with the file, line and column), never another exception and never a
+hang; and a recording that loads can be read as the messages of a live pipeline (`rss_batches`,
 `inter_formation_links`, what `cofuse track` does next).
 
 1000 examples per property (the `ci` hypothesis profile, tests/unit/conftest.py).
@@ -14,12 +14,9 @@ import re
 import tempfile
 from pathlib import Path
 
-from cofuse.shared.recording import (
-    RecordingError,
-    inter_formation_links,
-    load_recording,
-    rss_batches,
-)
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.reader import load_recording
+from cofuse.shared.recording.to_messages import inter_formation_links, rss_batches
 from hypothesis import example, given
 from hypothesis import strategies as st
 

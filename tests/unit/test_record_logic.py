@@ -40,12 +40,10 @@ from cofuse.shared.messages import (
     encode,
 )
 from cofuse.shared.pathloss import PAPER_LOG
-from cofuse.shared.recording import (
-    RecordingWriter,
-    load_recording,
-    parse_site,
-    rss_batches,
-)
+from cofuse.shared.recording.reader import load_recording
+from cofuse.shared.recording.site_file import parse_site
+from cofuse.shared.recording.to_messages import rss_batches
+from cofuse.shared.recording.writer import RecordingWriter
 from cofuse.shared.service import Counters
 from cofuse.shared.site import Gateway, Site, load_site
 from cofuse.shared.tracking.rounds import seq_newer

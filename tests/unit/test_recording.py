@@ -11,15 +11,11 @@ import numpy as np
 import pytest
 from cofuse.services import cli
 from cofuse.shared.messages import PathLossModelMsg, RssBatch, decode, encode
-from cofuse.shared.recording import (
-    RecordingError,
-    RecordingWriter,
-    Track,
-    inter_formation_links,
-    load_recording,
-    parse_site,
-    rss_batches,
-)
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.reader import Track, load_recording
+from cofuse.shared.recording.site_file import parse_site
+from cofuse.shared.recording.to_messages import inter_formation_links, rss_batches
+from cofuse.shared.recording.writer import RecordingWriter
 from cofuse.shared.site import format_site
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "recording-format.md"
@@ -270,7 +266,7 @@ def test_truth_is_interpolated_inside_its_gaps_only():
 
 
 def test_model_json_is_a_path_loss_model_message():
-    from cofuse.shared.recording import (
+    from cofuse.shared.recording.model_file import (
         ModelFile,
         format_model,
         model_file_from_message,

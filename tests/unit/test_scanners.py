@@ -10,7 +10,7 @@ import pytest
 from cofuse.services.track.offline import OfflineConfig, track_recording
 from cofuse.services.track.report import score
 from cofuse.shared import scanner_sim
-from cofuse.shared.recording import load_recording
+from cofuse.shared.recording.reader import load_recording
 from cofuse.shared.tracking.pipeline import DROPS
 from cofuse.shared.tracking.settings import TrackingSettings
 from cofuse.shared.tracking.start import MIN_ANCHORS

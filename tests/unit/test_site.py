@@ -10,7 +10,8 @@ import msgspec
 import numpy as np
 import pytest
 from cofuse.shared.config import ConfigError
-from cofuse.shared.recording import RecordingError, parse_site
+from cofuse.shared.recording.files import RecordingError
+from cofuse.shared.recording.site_file import parse_site
 from cofuse.shared.site import (
     Formation,
     MobileNode,

@@ -16,7 +16,8 @@ from cofuse.services import cli
 from cofuse.services.importers.kolakowski import import_kolakowski
 from cofuse.services.importers.yu import import_yu
 from cofuse.shared.messages import PathLossModelMsg
-from cofuse.shared.recording import load_model, load_recording
+from cofuse.shared.recording.model_file import load_model
+from cofuse.shared.recording.reader import load_recording
 from cofuse.shared.tracking.settings import TrackingSettings
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
