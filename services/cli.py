@@ -12,10 +12,15 @@ Importing lazily keeps `cofuse --help` and light tools fast (Rerun and Zenoh tak
 from __future__ import annotations
 
 import argparse
+import atexit
 import faulthandler
 import importlib
+import logging
+import os
 import signal
 import sys
+import threading
+from typing import NoReturn
 
 # name -> (module, one-line summary shown by `cofuse --help`)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -97,5 +102,29 @@ def main(argv: list[str] | None = None) -> int:
     return int(module.run(args) or 0)
 
 
+def entry() -> NoReturn:
+    """The `cofuse` program (the console script, and `python -m cofuse.services.cli`).
+
+    A service process, once its `main` has returned (its session closed, its files written),
+    waits for its own threads, runs the atexit handlers, flushes its output and ends with
+    `os._exit`, skipping the interpreter's teardown of every module: on a loaded machine the
+    simulators hung in that teardown's garbage collection (in a native finalizer, with no Python
+    frame left and their Zenoh session already closed) until `cofuse up` killed them."""
+    code = main()
+    if sys.argv[1:2] and sys.argv[1] in SERVICES:
+        for thread in threading.enumerate():
+            if thread is not threading.current_thread() and not thread.daemon:
+                thread.join()
+        atexit._run_exitfuncs()
+        logging.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass  # a closed or broken pipe: nothing more can be written anyway
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

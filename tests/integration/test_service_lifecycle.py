@@ -17,7 +17,7 @@ from cofuse.shared import keys
 from cofuse.shared.messages import AttitudeSample, GroundTruth, RssBatch
 from cofuse.shared.site import load_site
 
-from .conftest import SITE_FILE, Collector, stops_cleanly, wait_alive, wait_health
+from .conftest import SITE_FILE, Collector, free_port, stops_cleanly, wait_alive, wait_health
 
 pytestmark = pytest.mark.integration
 
@@ -206,3 +206,29 @@ def test_a_service_with_a_full_channel_closes_its_session_without_waiting(router
     result = subprocess.run([sys.executable, str(script), router.endpoint], capture_output=True,
                             text=True, timeout=120)
     assert (result.returncode, result.stdout.strip()) == (0, "closed"), result.stderr
+
+
+HANGS_IN_TEARDOWN = """
+import sys, time
+from cofuse.services import cli
+
+class HangsWhenFreed:
+    def __del__(self):
+        time.sleep(600)  # as a native finalizer that never returns
+
+kept = HangsWhenFreed()  # freed only by the interpreter's teardown of this module
+sys.argv = ["cofuse", *sys.argv[1:]]
+cli.entry()
+"""
+
+
+def test_a_service_process_exits_with_its_code_without_the_interpreters_teardown(tmp_path):
+    # `cofuse status` without a router exits 1 at once; an object whose finalizer would hang
+    # is left for the teardown, which a service process skips (services/cli.py entry).
+    script = tmp_path / "teardown.py"
+    script.write_text(HANGS_IN_TEARDOWN)
+    result = subprocess.run(
+        [sys.executable, str(script), "status", "--connect", f"tcp/127.0.0.1:{free_port()}",
+         "--site-config", str(SITE_FILE)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1, result.stderr
+    assert "no Zenoh router answers" in result.stderr + result.stdout, result.stderr
