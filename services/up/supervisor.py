@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import ctypes
 import logging
-import os
 import signal
 import socket
 import subprocess
@@ -187,7 +186,7 @@ class Supervisor:
                             "(its threads' stacks are in its log)",
                             child.name, child.process.pid, timeout_s)
                 dump_stacks(child.process)
-                os.kill(child.process.pid, signal.SIGKILL)
+                child.process.kill()  # a no-op if it ended meanwhile (Popen knows; os.kill raised)
                 child.process.wait()
                 child.exit_code = child.process.returncode
             child.stop_seconds = time.monotonic() - started
