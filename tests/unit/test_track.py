@@ -154,8 +154,8 @@ def test_yu_phones_track_with_and_without_their_link(tmp_path, capsys):
     assert "phone-to-phone links" in capsys.readouterr().out
 
 
-# The suite's 300 s per test catches hangs; this one tunes on the whole calibration run, 90 s
-# on an idle 2-core machine and over 300 s while other suites share it.
+# The suite's 300 s per test catches hangs; this one tunes on the whole calibration run: 94 s
+# alone on a busy 2-core machine, over 300 s within a whole-suite run beside other work.
 @pytest.mark.timeout(900)
 def test_the_whole_kolakowski_run_with_settings_tuned_on_calibration_beats_the_baselines(
         tmp_path, full_dataset):
