@@ -54,7 +54,7 @@ from cofuse.services.fuse.shards import ShardMap
 from cofuse.shared import keys
 from cofuse.shared.clock import add_clock_check_argument
 from cofuse.shared.config import ConfigError
-from cofuse.shared.inbox import Inbox
+from cofuse.shared.inbox import BatchInbox, Inbox
 from cofuse.shared.messages import PathLossModelMsg, encode
 from cofuse.shared.recording import RecordingError, load_model
 from cofuse.shared.service import (
@@ -80,6 +80,9 @@ MAX_PAYLOAD_BYTES = 64 * 1024
 before it is copied or decoded (counted as `oversized`); the inbox itself is bounded in bytes too
 (shared/inbox.py, 64 MiB)."""
 INBOX_CAPACITY = 10_000  # 10 s of 10 Hz beacons from 50 two-node formations
+MODEL_INBOX_CAPACITY = 100
+"""Models and replies to the model query waiting for the next pass: a handful at most (the
+calibration service publishes one every few minutes); a flood on the model's key is dropped."""
 POLL_S = 0.02  # the longest the loop sleeps: bounds the idle-flush and shutdown latency
 DRAIN_MAX = 5000
 PASS_S = 0.010
@@ -90,7 +93,7 @@ formation at K = 100), and empty channels are polled 100 times a second. 10 ms i
 processing latency allowed (50 ms p99); a loaded fuser's passes take longer and never sleep."""
 CHANNEL_CAPACITY = 64
 """Samples per formation that an RSS or attitude subscription's FIFO channel holds (a site-wide
-subscription: that many times the site's formations) until the main loop moves them into the
+subscription: that many times the site's formations) until the main loop moves them into its
 inbox as bytes, every pass: Zenoh's receive threads put them there without running Python, so
 they never wait for the GIL, which the fuser's main loop holds most of the time (as callbacks
 they cost the process more CPU than the fusing). 64 are 3 s of a formation's 20 messages a
@@ -173,12 +176,6 @@ def _describe(model: PathLossModelMsg) -> str:
             f"from {model.n_samples} samples")
 
 
-def _drain(inbox: Inbox, limit: int = DRAIN_MAX) -> list[tuple[str, object]]:
-    """What the inbox holds (up to `limit` items), waiting up to POLL_S for the first: the
-    per-pass work (idle flush, health) then costs once per burst, not once per sample."""
-    return inbox.take(limit, timeout=POLL_S)
-
-
 class LoadGauges:
     """What the fuser's Health shows of its load before anything is dropped, besides its inbox's
     depth and queue age (shared/inbox.py): over the last health period, the latency from an
@@ -189,8 +186,12 @@ class LoadGauges:
         self._latencies_ms: list[float] = []
         self._since = time.monotonic()
 
-    def published(self, estimate_t_ns: int) -> None:
-        self._latencies_ms.append((time.time_ns() - estimate_t_ns) * 1e-6)
+    def published(self, estimate_t_ns: list[int]) -> None:
+        """Estimates of these reading times were just published. One clock reading for the
+        estimates of a pass, published one after the other (a few ms for hundreds): each one's
+        latency is read as of the last put, never shorter than it was."""
+        now = time.time_ns()
+        self._latencies_ms.extend([(now - t_ns) * 1e-6 for t_ns in estimate_t_ns])
 
     def report(self) -> None:
         now = time.monotonic()
@@ -214,38 +215,44 @@ def main(config: FuseConfig) -> int:
         if runtime.session is None:
             return 0
         session = runtime.session
-        # Items are (kind, payload bytes): bytes, not Samples, which hold Zenoh's receive
-        # buffers (10 000 Samples are about 200 MB); bounded in items and in bytes.
-        inbox: Inbox = runtime.watch(Inbox(counters, INBOX_CAPACITY))
-
-        def keep(kind: str, sample: zenoh.Sample) -> None:
-            payload = sample.payload
-            if len(payload) > MAX_PAYLOAD_BYTES:  # dropped before it is copied
-                counters.drop("oversized", f"a {kind} payload over {MAX_PAYLOAD_BYTES} bytes")
-            else:
-                data = payload.to_bytes()
-                inbox.offer((kind, data), len(data))
-
-        def enqueue(kind: str):
-            # The model's subscription (a message every few minutes): a callback on Zenoh's
-            # thread that only keeps the payload's bytes.
-            return lambda sample: keep(kind, sample)
+        # RSS and attitude: (kind, payload bytes) items — bytes, not Samples, which hold Zenoh's
+        # receive buffers (10 000 Samples are about 200 MB) — that this loop drains from the
+        # FIFO channels and queues in batches, bounded in items and in bytes (shared/inbox.py).
+        inbox: BatchInbox = runtime.watch(BatchInbox(counters, INBOX_CAPACITY))
+        # The model's subscription (a message every few minutes) and the replies to its query
+        # come as callbacks on Zenoh's threads, which only keep the payload's bytes (or the
+        # Reply) in an inbox of their own.
+        models: Inbox = Inbox(counters, MODEL_INBOX_CAPACITY, name="model_inbox",
+                              max_payload_bytes=MAX_PAYLOAD_BYTES)
 
         def pull() -> None:
             """Move what the RSS and attitude channels hold into the inbox as payload bytes.
             Attitude first: a round is released once its nodes' samples at or after its time
             are there, so the samples that came with it are taken before it."""
             for kind in (ATTITUDE, RSS):
-                for subscriber, capacity in channels[kind]:
-                    drain(kind, subscriber, capacity)
+                drain(kind, channels[kind])
 
-        def drain(kind: str, subscriber: zenoh.Subscriber, capacity: int) -> None:
-            # At most what the channel holds, so that a pass ends however fast samples come.
-            for _ in range(capacity):
-                sample = subscriber.try_recv()
-                if sample is None:
-                    break
-                keep(kind, sample)
+        def drain(kind: str, from_channels: list[tuple[zenoh.Subscriber, int]]) -> None:
+            """Queue what `from_channels` hold as one batch of `kind`: the inbox's bookkeeping
+            (and the oversized count) then costs once per pass, not per message."""
+            payloads: list[bytes] = []
+            oversized = 0
+            for subscriber, capacity in from_channels:
+                receive = subscriber.try_recv
+                # At most what the channel holds, so that a pass ends however fast samples come.
+                for _ in range(capacity):
+                    sample = receive()
+                    if sample is None:
+                        break
+                    payload = sample.payload
+                    if len(payload) > MAX_PAYLOAD_BYTES:  # dropped before it is copied
+                        oversized += 1
+                    else:
+                        payloads.append(payload.to_bytes())
+            if oversized:
+                counters.drop("oversized", f"a {kind} payload over {MAX_PAYLOAD_BYTES} bytes",
+                              n=oversized)
+            inbox.offer(kind, payloads)
 
         # Ownership: the formations that rendezvous hashing over the ready fusers gives this
         # one (services/fuse/shards.py), followed as fusers come and go.
@@ -275,7 +282,7 @@ def main(config: FuseConfig) -> int:
             for name in set(subscriptions) - wanted:
                 for kind, subscriber, capacity in subscriptions.pop(name):
                     if name == SITE_WIDE:  # what came for the formations kept
-                        drain(kind, subscriber, capacity)
+                        drain(kind, [(subscriber, capacity)])
                     channels[kind].remove((subscriber, capacity))
                     subscriber.undeclare()
             for name in wanted - set(subscriptions):
@@ -298,10 +305,11 @@ def main(config: FuseConfig) -> int:
         follow(set(shards.owned))
         model_key = keys.calibration_model(site.site)
         if current.model is None:
-            session.declare_subscriber(model_key, enqueue(MODEL))
+            session.declare_subscriber(model_key,
+                                       lambda sample: models.offer_payload(MODEL, sample))
 
         def ask_for_model() -> None:
-            session.get(model_key, lambda reply: inbox.offer((MODEL_REPLY, reply)),
+            session.get(model_key, lambda reply: models.offer((MODEL_REPLY, reply)),
                         timeout=MODEL_QUERY_TIMEOUT_S)
 
         def take_model(kind: str, item: object) -> PathLossModelMsg | None:
@@ -330,22 +338,23 @@ def main(config: FuseConfig) -> int:
             if time.monotonic() >= next_query:
                 ask_for_model()
                 next_query = time.monotonic() + MODEL_RETRY_S
-            # One at a time: the batches after the model's arrival are for the filter.
+            for kind, item in models.take(MODEL_INBOX_CAPACITY, timeout=POLL_S):
+                take_model(kind, item)
+            if current.model is not None:
+                break  # what the channels hold now is for the filter
             pull()
-            for item in _drain(inbox, limit=1):
-                if item[0] in (MODEL, MODEL_REPLY):
-                    take_model(item[0], item[1])
-                    continue
-                if not backlog:
-                    log.warning("no path-loss model yet: start `cofuse calibrate` or give "
-                                "--model FILE; the newest %d messages are kept for it", BACKLOG)
-                backlog.append(item)
-                if len(backlog) > BACKLOG:
-                    if backlog.popleft()[0] == RSS:
-                        counters.add("batches")
-                        counters.drop("no_model_yet", "no path-loss model came in time")
-                    else:
-                        counters.add("attitude_samples")
+            items = inbox.take(len(inbox))
+            if items and not backlog:
+                log.warning("no path-loss model yet: start `cofuse calibrate` or give "
+                            "--model FILE; the newest %d messages are kept for it", BACKLOG)
+            backlog.extend(items)
+            for _ in range(len(backlog) - BACKLOG):
+                if backlog.popleft()[0] == RSS:
+                    counters.add("batches")
+                    counters.drop("no_model_yet", "no path-loss model came in time")
+                else:
+                    counters.add("attitude_samples")
+            if items:
                 counters.set("waiting_for_model", len(backlog))
             runtime.tick()
         if runtime.stopping:
@@ -384,30 +393,25 @@ def main(config: FuseConfig) -> int:
                     fuser.resume(reply.ok.payload.to_bytes())
 
         def publish(estimates) -> None:
-            published = 0
+            published: list[int] = []  # their reading times
             for estimate in estimates:
                 publisher = publishers.get(estimate.formation)
                 if publisher is not None:
                     publisher.put(encode(estimate))
-                    published += 1
-                    gauges.published(estimate.t_ns)
+                    published.append(estimate.t_ns)
             if published:
-                counters.add("estimates", published)
+                gauges.published(published)
+                counters.add("estimates", len(published))
 
-        def take(items: list[tuple[str, object]], now: float) -> None:
-            """A burst of inbox items, fused together; a model applies between the readings
-            that came before and after it."""
-            burst = []
-            for kind, value in items:
-                if kind in (RSS, ATTITUDE):
-                    burst.append((kind, value))
-                    continue
-                publish(fuser.take(burst, now))
-                burst = []
-                model = take_model(kind, value)
-                if model is not None:
-                    fuser.add_model(model)
-            publish(fuser.take(burst, now))
+        def take_models() -> None:
+            """The models that came since the last pass, before the readings drained with
+            them: a model applies from its `valid_from_ns` (which the calibration service
+            sets a second ahead), not from where it falls among the readings."""
+            if len(models):
+                for kind, item in models.take(MODEL_INBOX_CAPACITY):
+                    model = take_model(kind, item)
+                    if model is not None:
+                        fuser.add_model(model)
 
         def follow_members() -> None:
             changed = False
@@ -447,14 +451,15 @@ def main(config: FuseConfig) -> int:
             keys.shard(site.site, SERVICE, config.instance))
         counters.set("formations_owned", len(shards.owned))
         log.info("fusing %s", ", ".join(sorted(shards.owned)) or "nothing yet")
-        take(list(backlog), time.monotonic())
+        publish(fuser.take(backlog, time.monotonic()))
         counters.set("waiting_for_model", 0)
         next_gauges = time.monotonic() + config.health_period
         while not runtime.stopping:
             started = time.monotonic()
             follow_members()
+            take_models()
             pull()
-            take(inbox.take(DRAIN_MAX), started)
+            publish(fuser.take(inbox.take(DRAIN_MAX), started))
             publish(fuser.release_due(started))
             if started >= next_gauges:
                 next_gauges = started + config.health_period
@@ -465,7 +470,8 @@ def main(config: FuseConfig) -> int:
                 runtime.wait(idle)
         # Stopping: what has arrived is fused, and the rounds still open or waiting for their
         # attitude are published, as `cofuse track` ends a recording.
+        take_models()
         pull()
-        take(inbox.take(len(inbox)), time.monotonic())
+        publish(fuser.take(inbox.take(len(inbox)), time.monotonic()))
         publish(fuser.flush())
     return 0

@@ -8,7 +8,7 @@ import threading
 
 import pytest
 
-from cofuse.shared.inbox import Inbox
+from cofuse.shared.inbox import BatchInbox, Inbox
 from cofuse.shared.messages import Health, MessageError, decode, encode
 from cofuse.shared.service import Counters
 
@@ -150,3 +150,45 @@ def test_health_carries_gauges_and_rejects_non_finite_ones():
         b"\xa6gauges\x80", b"\xa6gauges\x81\xa1x\xcb\x7f\xf8\x00\x00\x00\x00\x00\x00")
     with pytest.raises(MessageError, match="gauges"):
         decode(Health, bad)
+
+
+def test_a_batch_inbox_keeps_the_order_and_splits_batches_at_the_limit():
+    inbox = BatchInbox(Counters(), capacity=10)
+    assert inbox.offer("attitude", [b"a1", b"a2"]) == 2
+    assert inbox.offer("rss", [b"r1", b"r2", b"r3"]) == 3
+    assert inbox.offer("rss", []) == 0
+    assert (len(inbox), inbox.bytes) == (5, 10)
+    assert inbox.take(3) == [("attitude", b"a1"), ("attitude", b"a2"), ("rss", b"r1")]
+    assert (len(inbox), inbox.bytes) == (2, 4)
+    assert inbox.take(10) == [("rss", b"r2"), ("rss", b"r3")]
+    assert inbox.take(10) == [] and (len(inbox), inbox.bytes) == (0, 0)
+
+
+def test_a_batch_inbox_drops_what_does_not_fit_as_an_inbox_does():
+    counters = Counters()
+    inbox = BatchInbox(counters, capacity=3, max_bytes=10)
+    assert inbox.offer("rss", [b"1234", b"12345678901", b"12", b"123", b"1234"]) == 3
+    assert counters["oversized_input"] == 1  # larger than the whole budget
+    assert counters["inbox_full"] == 1  # the last: 3 items queued already
+    assert inbox.take(5) == [("rss", b"1234"), ("rss", b"12"), ("rss", b"123")]
+    assert inbox.offer("rss", [b"1234567", b"1234"]) == 1  # 11 bytes would not fit
+    assert counters["inbox_full"] == 2 and inbox.bytes == 7
+
+
+def test_a_batch_inbox_measures_waits_from_when_each_batch_was_queued():
+    clock = FakeClock()
+    inbox = BatchInbox(Counters(), capacity=10, clock=clock)
+    assert inbox.gauges()["inbox_oldest_age_s"] == 0.0
+    inbox.offer("rss", [b"a", b"b"])
+    clock.now += 0.5
+    inbox.offer("rss", [b"c"])
+    clock.now += 0.25
+    assert inbox.take(1) == [("rss", b"a")]  # its batch waited 0.75 s; b is still queued
+    assert inbox.gauges() == {"inbox_depth": 2.0, "inbox_bytes": 2.0,
+                              "inbox_oldest_age_s": pytest.approx(0.75),
+                              "inbox_max_wait_s": pytest.approx(0.75),
+                              "inbox_capacity": 10.0, "inbox_max_bytes": float(inbox.max_bytes)}
+    clock.now += 1.0
+    assert inbox.take(5) == [("rss", b"b"), ("rss", b"c")]
+    assert inbox.gauges()["inbox_max_wait_s"] == pytest.approx(1.75)
+    assert inbox.gauges()["inbox_max_wait_s"] == 0.0
