@@ -106,7 +106,11 @@ def main(config: ConsumerConfig) -> int:
         runtime.session.declare_subscriber(keys.health(config.site, "fuse"),
                                            lambda sample: inbox.offer_payload(HEALTH, sample))
         while not runtime.stopping:
-            _note(inbox.take(TAKE_MAX, POLL_S), arrivals, counters)
+            # What came in the last POLL_S, taken at once: waiting in `take` instead woke this
+            # loop for each estimate (thousands a second), a thread switch and a GIL hand-over
+            # each. The arrival times are the callbacks', whenever the loop takes them.
+            runtime.wait(POLL_S)
+            _note(inbox.take(TAKE_MAX), arrivals, counters)
             runtime.tick()
         _note(inbox.take(len(inbox)), arrivals, counters)
     arrivals.malformed = counters["malformed"]

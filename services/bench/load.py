@@ -6,8 +6,10 @@ round publishes one RssBatch per MN on cofuse/{site}/rss/{formation}/{gateway} �
 readings of its beacon and its reading of its buddy's, with the round's `beacon_seq`, as ingest
 does for a coordinator — and each MN's IMU an AttitudeSample on
 cofuse/{site}/attitude/{formation}/{node}, at the times of services/bench/schedule.py. Every
-message's `t_ns` is its scheduled reading time on this machine's wall clock; it is published as
-soon as that time has come, and how late it went out (the lag behind schedule) is measured.
+message's `t_ns` is its scheduled reading time on this machine's wall clock; it is published
+once that time has come — the generator wakes at most every millisecond (WAKE_S) and sends
+what has come due, each on its own put — and how late it went out (the lag behind schedule) is
+measured.
 
 The formations walk ellipses around the corridor's centre at about 0.5 m/s (each its own start
 angle, half of them the other way round), facing where they go; the RSS is the log-distance
@@ -46,6 +48,12 @@ KEPT_UP_LAG_S = 0.010
 10 ms of their reading time: well under one beacon period, and small against the latencies it
 is there to measure."""
 TICK_EVERY = 1000  # an overloaded generator still publishes its Health every this many messages
+WAKE_S = 0.001
+"""The shortest the generator sleeps before a message that is not due yet: waking for each
+message (12 000 a second at K = 300, 83 µs apart) cost it three times the CPU of its puts
+(about 30 µs a message in all, 10 µs so), which it took from the fusers it measures. A message
+then goes out up to about 1 ms after its reading time (a gateway's serial line delivers frames
+in such clusters too), with the puts of that millisecond one after the other."""
 
 
 class LoadConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -269,7 +277,7 @@ class Generator:
                     continue
                 self._count(sent_rss, sent_attitude)
                 runtime.tick()
-                if runtime.wait((t - clock()) / 1e9):
+                if runtime.wait(max((t - clock()) / 1e9, WAKE_S)):
                     break
                 continue
             if t_rss <= t_attitude:
