@@ -361,8 +361,8 @@ class ServiceRuntime:
 def offer(inbox: queue.Queue, item: object, counters: Counters,
           reason: str = "inbox_full") -> None:
     """Hand `item` from a Zenoh callback to a plain queue.Queue without blocking; a full inbox
-    drops the sample (counted) instead of stalling Zenoh's callback thread. The fuser still
-    uses this; every other service uses an Inbox (shared/inbox.py), which also bounds the bytes
+    drops the sample (counted) instead of stalling Zenoh's callback thread. `cofuse status`
+    uses this; the other services use an Inbox (shared/inbox.py), which also bounds the bytes
     held and reports its depth and queue age in Health."""
     try:
         inbox.put_nowait(item)
