@@ -24,6 +24,8 @@ Two engines implement `EkfEngine`:
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Literal, Protocol
@@ -186,6 +188,8 @@ class RssMeasurementModel:
         if not np.all(np.isfinite(self.rn_positions)):
             raise ValueError("rn_positions must be finite")
         N = self.rn_positions.shape[0]
+        self._rn_columns = [self.rn_positions[:, a].copy() for a in range(self.D)]
+        """X_j by coordinate, each contiguous: `components` subtracts them on every update."""
         self.path_loss = path_loss
         self.bias = None if bias is None else np.array(bias, dtype=np.float64)
         # (K, M, N): one bias per formation of a stack (the model's per-node offsets differ).
@@ -219,6 +223,19 @@ class RssMeasurementModel:
                 raise ValueError(f"reference_variance must be ≥ 0 dB², got {reference_variance}")
             self.common_variance = variance
 
+    LINK_ARRAYS: tuple[str, ...] = ("bias",)
+    """The arrays of the model, (M, N) per formation, that `stacked` stacks (None: unused)."""
+
+    def stacked(self, models: Sequence[RssMeasurementModel]) -> RssMeasurementModel:
+        """One model for the formations of `models`, which are this model but for their link
+        arrays (LINK_ARRAYS): those stacked (K, M, N). Each was checked when its model was
+        built, so the stack is not checked again (the live fuser builds one per pass)."""
+        stack = copy.copy(self)
+        for name in self.LINK_ARRAYS:
+            if getattr(self, name) is not None:
+                setattr(stack, name, np.array([getattr(m, name) for m in models]))
+        return stack
+
     @property
     def N(self) -> int:
         return self.rn_positions.shape[0]
@@ -250,8 +267,8 @@ class RssMeasurementModel:
         Coordinate by coordinate so that every array is (..., M, N) and contiguous: this is the
         batched engine's inner loop, several times faster than a (..., M, N, D) layout.
         """
-        D = self.D
-        diff = [(x[..., None, a] + offsets_world[..., :, a])[..., None] - self.rn_positions[:, a] for a in range(D)]
+        nodes = x[..., None, :self.D] + offsets_world  # (..., M, D)
+        diff = [nodes[..., a, None] - rn for a, rn in enumerate(self._rn_columns)]
         d2 = diff[0] * diff[0]
         for component in diff[1:]:
             d2 += component * component
@@ -323,8 +340,10 @@ def _check_inputs(settings: FilterSettings, x0: ArrayLike, P0: ArrayLike) -> tup
 
 
 def _time_steps(T: ArrayLike, K: int) -> Array:
-    T = np.broadcast_to(np.asarray(T, dtype=np.float64), (K,))
-    if not np.all(np.isfinite(T) & (T >= 0)):
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (K,):
+        T = np.broadcast_to(T, (K,))
+    if not (np.isfinite(T) & (T >= 0)).all():
         raise ValueError(f"time steps must be finite and ≥ 0 s, got {T[~(np.isfinite(T) & (T >= 0))][:3]}")
     return T
 
@@ -341,10 +360,15 @@ def _readings(measurement: RssMeasurementModel, z: ArrayLike, offsets_world: Arr
         raise ValueError(f"z must be (K={K}, M·N={M * measurement.N}), got {z.shape}")
     if measurement.bias is not None and measurement.bias.shape[-2] != M:
         raise ValueError(f"the measurement bias is for {measurement.bias.shape[-2]} nodes, offsets for {M}")
-    z = measurement.measurements(z)
-    node_ok = np.all(np.isfinite(offsets_world), axis=-1)
-    valid = np.isfinite(z) & np.repeat(node_ok, measurement.N, axis=1)
-    offsets_world = np.where(node_ok[..., None], offsets_world, 0.0)
+    if measurement.drss_reference is not None:
+        z = measurement.measurements(z)
+    # Absolute readings need no transformation: a non-finite one is only ever read through
+    # `valid`, so it is not replaced by NaN first.
+    valid = np.isfinite(z)
+    node_ok = np.isfinite(offsets_world).all(axis=-1)
+    if not node_ok.all():
+        valid &= np.repeat(node_ok, measurement.N, axis=1)
+        offsets_world = np.where(node_ok[..., None], offsets_world, 0.0)
     return z, offsets_world, valid
 
 
@@ -454,6 +478,7 @@ class BatchedEngine:
         self.measurement = measurement
         self.x, self.P = _check_inputs(settings, x0, P0)
         self._eye_S = np.eye(settings.S)
+        self._eye_D = np.eye(settings.D)
 
     def predict(self, T: ArrayLike) -> None:
         D, q = self.settings.D, self.settings.q
@@ -468,10 +493,11 @@ class BatchedEngine:
         P[:, :D, :D] += Tm * (P[:, :D, D:] + P[:, D:, :D]) + Tm * Tm * P[:, D:, D:]
         P[:, :D, D:] = P_pv
         P[:, D:, :D] = P_vp
-        eye = np.eye(D)
+        eye = self._eye_D
         P[:, :D, :D] += (q / 3.0) * Tm**3 * eye
-        P[:, :D, D:] += (q / 2.0) * Tm**2 * eye
-        P[:, D:, :D] += (q / 2.0) * Tm**2 * eye
+        Q_pv = (q / 2.0) * Tm**2 * eye
+        P[:, :D, D:] += Q_pv
+        P[:, D:, :D] += Q_pv
         P[:, D:, D:] += q * Tm * eye
 
     def update(self, z: ArrayLike, offsets_world: ArrayLike) -> UpdateReport:
@@ -503,17 +529,17 @@ class BatchedEngine:
         # C = (I + P Hᵀ R⁻¹ H)⁻¹ P[:, :, :D]; K = C H_posᵀ R⁻¹, K H = [C Y, 0], K ν = C b.
         P_pp, P_vp = P[:, :D, :D], P[:, D:, :D]
         B = P_pp @ Y
-        B[:, range(D), range(D)] += 1.0
+        B.reshape(K, D * D)[:, ::D + 1] += 1.0  # + I: B is a fresh contiguous stack
         C_p = _solve_small(B, P_pp)
         C = np.concatenate([C_p, P_vp - P_vp @ (Y @ C_p)], axis=1)  # (K, S, D)
         CY = C @ Y
         K_nu = np.einsum("ksd,kd->ks", C, b)
-        I_KH = np.broadcast_to(self._eye_S, P.shape).copy()
+        I_KH = self._eye_S[None].repeat(K, axis=0)
         I_KH[:, :, :D] -= CY
-        P[...] = I_KH @ P @ np.swapaxes(I_KH, 1, 2) + CY @ np.swapaxes(C, 1, 2)
+        P[...] = I_KH @ P @ I_KH.transpose(0, 2, 1) + CY @ C.transpose(0, 2, 1)
         x += K_nu
-        used = np.count_nonzero(weight, axis=1)
-        nis = e - np.sum(b * K_nu[:, :D], axis=1)
+        used = (weight != 0).sum(axis=1)
+        nis = e - (b * K_nu[:, :D]).sum(axis=1)
         return UpdateReport(used=used, rejected=rejected, nis=np.where(used > 0, nis, np.nan))
 
     def _information(self, G: list[Array], nu: Array, weight: Array, M: int) -> tuple[Array, Array, Array]:
@@ -530,9 +556,11 @@ class BatchedEngine:
         Y = np.empty((nu.shape[0], D, D))
         for a in range(D):
             for c in range(a, D):
-                Y[:, a, c] = Y[:, c, a] = np.sum(RG[a] * G[c], axis=1)
-        b = np.stack([np.sum(rg * nu, axis=1) for rg in RG], axis=1)
-        e = np.sum(r_inv * nu * nu, axis=1)
+                Y[:, a, c] = Y[:, c, a] = (RG[a] * G[c]).sum(axis=1)
+        b = np.empty((nu.shape[0], D))
+        for a in range(D):
+            b[:, a] = (RG[a] * nu).sum(axis=1)
+        e = (r_inv * nu * nu).sum(axis=1)
         common = self.measurement.common_variance
         if common > 0:
             K, N = nu.shape[0], self.measurement.N
@@ -565,7 +593,8 @@ def _solve_small(B: Array, rhs: Array) -> Array:
     """
     if B.shape[-1] == 2:
         a, b_, c, d = B[:, 0, 0], B[:, 0, 1], B[:, 1, 0], B[:, 1, 1]
-        adjugate = np.stack([np.stack([d, -b_], -1), np.stack([-c, a], -1)], -2)
+        adjugate = np.empty_like(B)  # C-contiguous, as the product below expects
+        adjugate[:, 0, 0], adjugate[:, 0, 1], adjugate[:, 1, 0], adjugate[:, 1, 1] = d, -b_, -c, a
         det = a * d - b_ * c
     else:
         cols = [B[:, :, 0], B[:, :, 1], B[:, :, 2]]

@@ -77,18 +77,29 @@ class TrackEstimate:
         construction (FormationTracker.finish never reports a non-finite state, the offsets
         come from checked attitude, times from checked readings). Checking 30 numbers again
         costs more than the rest of building the message."""
-        fields = dict(t_ns=self.t_ns, position=self.position.tolist(),
-                      velocity=self.velocity.tolist(),
-                      covariance=self.covariance.ravel().tolist(),
-                      node_position=self.node_positions.tolist(), readings_used=self.used,
-                      readings_rejected=self.rejected, attitude_age_ns=self.attitude_age_ns,
-                      attitude_stale=self.attitude_stale, track_start=self.start)
         if like is None:
-            return Estimate(formation=self.formation, covariance_dim=self.covariance.shape[0],
-                            node=list(nodes), fuser=fuser, **fields)
-        message = like.__copy__()  # msgspec's copy: no __post_init__
-        for name, value in fields.items():
-            setattr(message, name, value)
+            return Estimate(t_ns=self.t_ns, formation=self.formation,
+                            position=self.position.tolist(), velocity=self.velocity.tolist(),
+                            covariance=self.covariance.ravel().tolist(),
+                            covariance_dim=self.covariance.shape[0], node=list(nodes),
+                            node_position=self.node_positions.tolist(),
+                            readings_used=self.used, readings_rejected=self.rejected,
+                            attitude_age_ns=self.attitude_age_ns,
+                            attitude_stale=self.attitude_stale, track_start=self.start,
+                            fuser=fuser)
+        # msgspec's copy runs no __post_init__; plain assignments, a dict of fields and a loop
+        # of setattr cost as much again.
+        message = like.__copy__()
+        message.t_ns = self.t_ns
+        message.position = self.position.tolist()
+        message.velocity = self.velocity.tolist()
+        message.covariance = self.covariance.ravel().tolist()
+        message.node_position = self.node_positions.tolist()
+        message.readings_used = self.used
+        message.readings_rejected = self.rejected
+        message.attitude_age_ns = self.attitude_age_ns
+        message.attitude_stale = self.attitude_stale
+        message.track_start = self.start
         return message
 
 Before = tuple[int | None, Array | None, Array | None, int]
@@ -125,11 +136,12 @@ class TrackerCounters:
     link_updates: int = 0
     links_dropped: int = 0
 
-@dataclass(frozen=True)
 class UpdatePlan:
-    """An epoch that is an ordinary EKF update of a running track: its readings (1, M·N)."""
+    """`prepare`'s answer for an epoch that is an ordinary EKF update of a running track: the
+    caller runs the update with the epoch's readings. One instance, UPDATE: nothing to carry."""
 
-    z: Array
+
+UPDATE = UpdatePlan()
 
 @dataclass(frozen=True)
 class StartSettings:
@@ -206,6 +218,7 @@ class FormationTracker:
         self.counters = TrackerCounters()
         self.model: PathLossModelMsg | None = None
         """The model message `use_model` last switched to (None: the constructor's path loss)."""
+        self.stack_key = self._stack_key()
         self.pool = StartPool(start.window_ns, start.min_anchors)
         self.consistency = ConsistencyMonitor(start.consistency_window_ns,
                                               start.consistency_probability)
@@ -230,10 +243,19 @@ class FormationTracker:
     def started(self) -> bool:
         return self.engine is not None
 
+    def _stack_key(self) -> tuple:
+        """Trackers with equal keys are stacked in one engine by `step_many`: the same filter
+        settings, model in force and shape (M, N, slant ranges or not). Kept up to date by
+        `set_path_loss` and `use_model` rather than built for every epoch."""
+        m = self.measurement
+        return (id(self.settings), id(self.model) if self.model is not None
+                else id(m.path_loss), self.M, self.N, type(m), m.bias is None)
+
     def set_path_loss(self, path_loss: PathLossModel, bias: ArrayLike | None = None) -> None:
         """Use a new model from the next update on (a calibration refit); the track continues."""
         self.measurement = measurement_model(self.rn_positions, path_loss, bias,
                                              self.height_delta)
+        self.stack_key = self._stack_key()
         if self.engine is not None:
             self.engine = BatchedEngine(self.settings, self.measurement, self.engine.x,
                                         self.engine.P)
@@ -245,6 +267,7 @@ class FormationTracker:
         if model is not self.model:
             self.set_path_loss(*model_for_formation(model, rn_names, nodes))
             self.model = model
+            self.stack_key = self._stack_key()
 
     def resume(self, t_ns: int, x: ArrayLike, P: ArrayLike) -> bool:
         """Continue the track that an estimate published at t_ns describes (state x (S,) =
@@ -280,21 +303,22 @@ class FormationTracker:
         (unless confirming a candidate time base), has no reading, is pooled for a start's fix,
         or diverged. `step_many` does the same for many trackers at once."""
         plan = self.prepare(epoch)
-        if not isinstance(plan, UpdatePlan):
+        if plan is not UPDATE:
             return plan
         self._before = (self.last_t_ns, self.engine.x.copy(), self.engine.P.copy(), 0)
         self.advance(epoch.t_ns)
+        z = np.asarray(epoch.z, dtype=np.float64).reshape(1, self.M * self.N)
         with np.errstate(all="ignore"):  # a diverging update is caught in finish()
-            report = self.engine.update(plan.z, self.offsets_world[None])
+            report = self.engine.update(z, self.offsets_world[None])
         return self.finish(epoch, int(report.used[0]), int(report.rejected[0]),
                            float(report.nis[0]))
 
-    def prepare(self, epoch: Epoch, offsets_world: Array | None = None
-                ) -> UpdatePlan | TrackEstimate | None:
-        """Everything of `step` before the EKF update: the guards, and a track's (re)start. An
-        UpdatePlan when the epoch is an ordinary update of a running track, else what `step`
-        returns for it. `offsets_world`: the epoch's world offsets when the caller computed
-        them (`step_many`, for many formations at once)."""
+    def prepare(self, epoch: Epoch, offsets_world: Array | None = None,
+                heard: bool | None = None) -> UpdatePlan | TrackEstimate | None:
+        """Everything of `step` before the EKF update: the guards, and a track's (re)start.
+        UPDATE when the epoch is an ordinary update of a running track, else what `step`
+        returns for it. `offsets_world` and `heard` (whether any reading of the epoch is
+        finite): when the caller computed them (`step_many`, for many formations at once)."""
         if self.last_t_ns is not None and epoch.t_ns < self.last_t_ns:
             before = self._before
             if before is None or (before[0] is not None and epoch.t_ns < before[0]):
@@ -309,8 +333,9 @@ class FormationTracker:
             self.counters.future_timestamp += 1
             self._candidate_t_ns = epoch.t_ns
             return None
-        z = np.asarray(epoch.z, dtype=np.float64).reshape(1, self.M * self.N)
-        if not np.isfinite(z).any():
+        if heard is None:
+            heard = bool(np.isfinite(epoch.z).any())
+        if not heard:
             self.counters.silent += 1
             return None
         if offsets_world is None:
@@ -327,7 +352,7 @@ class FormationTracker:
             if self.engine is not None:
                 self._before = before
             return estimate
-        return UpdatePlan(z)
+        return UPDATE
 
     def _undo(self, before: Before) -> None:
         """Put the track back as it was before its last update (see the class)."""
@@ -351,9 +376,19 @@ class FormationTracker:
     def finish(self, epoch: Epoch, used: int, rejected: int, nis: float,
                finite: bool | None = None) -> TrackEstimate | None:
         """Everything of `step` after the EKF update of an UpdatePlan; `finite`: whether the
-        updated state and covariance are finite, when the caller checked (`step_many`)."""
+        updated state and covariance are finite, when the caller checked."""
         if finite is None:
             finite = bool(np.isfinite(self.engine.x).all() and np.isfinite(self.engine.P).all())
+        outcome = self._conclude(epoch, used, nis, finite)
+        if not isinstance(outcome, str):
+            return outcome
+        return self.estimate(epoch, used, rejected, nis, start=outcome)
+
+    def _conclude(self, epoch: Epoch, used: int, nis: float, finite: bool
+                  ) -> str | TrackEstimate | None:
+        """`finish` but for making the estimate of an update that stands: then the estimate's
+        `start` flag; else what `finish` returns (None when diverged, a restart's estimate).
+        `step_many` makes the estimates of a whole stack at once."""
         if not finite:
             self.counters.diverged += 1
             self._stop_track("diverged")
@@ -366,7 +401,7 @@ class FormationTracker:
         self.counters.epochs += 1
         start = "rolled_back" if self._undone else "resumed" if self._resumed else ""
         self._resumed = self._undone = False
-        return self.estimate(epoch, used, rejected, nis, start=start)
+        return start
 
     def _stop_track(self, reason: str) -> None:
         self.engine = None
@@ -414,10 +449,11 @@ class FormationTracker:
     def estimate(self, epoch: Epoch, used: int, rejected: int, nis: float, start: str = ""
                  ) -> TrackEstimate:
         D = self.settings.D
-        x, P = self.engine.x[0], self.engine.P[0]
-        position = x[position_slice(D)].copy()
-        return TrackEstimate(self.formation, epoch.t_ns, position, x[velocity_slice(D)].copy(),
-                             P.copy(), geometry.node_positions(position, self.offsets_world),
+        x = self.engine.x[0].copy()
+        position = x[position_slice(D)]
+        return TrackEstimate(self.formation, epoch.t_ns, position, x[velocity_slice(D)],
+                             self.engine.P[0].copy(),
+                             geometry.node_positions(position, self.offsets_world),
                              used, rejected, nis, epoch.attitude_stale, epoch.attitude_age_ns,
                              start)
 
@@ -428,75 +464,94 @@ class FormationTracker:
 def step_many(work: Sequence[tuple[FormationTracker, Epoch]]) -> list[TrackEstimate | None]:
     """`tracker.step(epoch)` for each (tracker, epoch) pair — each tracker at most once — with
     the EKF predict and update of every ordinary update done in one BatchedEngine call per
-    stack of alike formations: the same filter settings, model in force and shape (M, N, slant
-    ranges or not). Formations are stacked with their own state, covariance, time step, attitude
-    offsets, per-node model offsets and heights, so the estimates are those of `step`, bit for
-    bit (tests/unit/test_tracker.py), at a fraction of the cost per formation. The attitude
-    offsets and the finiteness checks are computed for a whole stack too."""
+    stack of alike formations (`FormationTracker.stack_key`). Formations are stacked with their
+    own state, covariance, time step, attitude offsets, per-node model offsets and heights, so
+    the estimates are those of `step`, bit for bit (tests/unit/test_tracker.py), at a fraction
+    of the cost per formation: whatever numpy does per formation costs more than the filter
+    maths of a stack, so the attitude offsets, the readings' finiteness, the state checks and
+    the estimates' arrays are computed for a whole stack too."""
     out: list[TrackEstimate | None] = [None] * len(work)
-    offsets = _offsets_of(work)
     stacks: dict[tuple, list[int]] = {}
-    plans: dict[int, UpdatePlan] = {}
-    for k, (tracker, epoch) in enumerate(work):
-        plan = tracker.prepare(epoch, offsets[k])
-        if isinstance(plan, UpdatePlan):
-            plans[k] = plan
-            m = tracker.measurement
-            key = (id(tracker.settings), id(tracker.model) if tracker.model is not None
-                   else id(m.path_loss), tracker.M, tracker.N, type(m), m.bias is None)
-            stacks.setdefault(key, []).append(k)
+    for k, (tracker, _) in enumerate(work):
+        stacks.setdefault(tracker.stack_key, []).append(k)
+    for members in stacks.values():
+        _step_stack(work, members, out)
+    return out
+
+
+def _step_stack(work: Sequence[tuple[FormationTracker, Epoch]], members: list[int],
+                out: list[TrackEstimate | None]) -> None:
+    """`step_many` for the pairs `members` of `work`, of one stack; their results into `out`."""
+    trackers = [work[k][0] for k in members]
+    epochs = [work[k][1] for k in members]
+    first = trackers[0]
+    # np.array of a list of equal arrays stacks them in C, np.stack in Python per array.
+    offsets = geometry.world_offsets_many(np.array([t.body_offsets for t in trackers]),
+                                          np.array([e.carrier_attitude for e in epochs]))
+    z = np.array([e.z for e in epochs], dtype=np.float64).reshape(len(members),
+                                                                    first.M * first.N)
+    heard = np.isfinite(z).any(axis=1).tolist()
+    rows = []
+    for i, (k, tracker, epoch) in enumerate(zip(members, trackers, epochs)):
+        plan = tracker.prepare(epoch, offsets[i], heard[i])
+        if plan is UPDATE:
+            rows.append(i)
         else:
             out[k] = plan
-    for members in stacks.values():
-        x = np.concatenate([work[k][0].engine.x for k in members])
-        P = np.concatenate([work[k][0].engine.P for k in members])
+    if not rows:
+        return
+    if len(rows) < len(members):
+        members = [members[i] for i in rows]
+        trackers = [trackers[i] for i in rows]
+        epochs = [epochs[i] for i in rows]
+        z, offsets = z[rows], offsets[rows]
+    x = np.concatenate([t.engine.x for t in trackers])
+    P = np.concatenate([t.engine.P for t in trackers])
+    if not (np.isfinite(x).all() and np.isfinite(P).all()):
+        # A state gone bad before the update (a link update can do that): counted as diverged.
         finite = np.isfinite(x).all(axis=1) & np.isfinite(P).all(axis=(1, 2))
-        if not finite.all():  # a state gone bad before the update: counted as diverged
-            for k in np.asarray(members)[~finite].tolist():
-                out[k] = work[k][0].finish(work[k][1], 0, 0, float("nan"), finite=False)
-            members = np.asarray(members)[finite].tolist()
-            x, P = x[finite], P[finite]
-            if not members:
-                continue
-        trackers = [work[k][0] for k in members]
-        epochs = [work[k][1] for k in members]
-        first = trackers[0]
-        m = first.measurement
-        T = np.array([(e.t_ns - t.last_t_ns) * 1e-9 for t, e in zip(trackers, epochs)])
-        bias = None if m.bias is None else np.stack([t.measurement.bias for t in trackers])
-        heights = getattr(m, "height_delta", None)
-        if heights is not None:
-            heights = np.stack([t.measurement.height_delta for t in trackers])
-        stacked = measurement_model(first.rn_positions, m.path_loss, bias, heights)
-        engine = BatchedEngine(first.settings, stacked, x, P)
-        engine.predict(T)
-        z = np.concatenate([plans[k].z for k in members])
-        offsets_world = np.stack([t.offsets_world for t in trackers])
-        with np.errstate(all="ignore"):  # a diverging update is caught in finish()
-            report = engine.update(z, offsets_world)
-        finite = (np.isfinite(engine.x).all(axis=1)
-                  & np.isfinite(engine.P).all(axis=(1, 2))).tolist()
-        used, rejected, nis = report.used.tolist(), report.rejected.tolist(), report.nis.tolist()
-        for i, (k, tracker, epoch) in enumerate(zip(members, trackers, epochs)):
-            tracker._before = (tracker.last_t_ns, x, P, i)  # x, P: copied into the engine
-            tracker.engine.x[0] = engine.x[i]
-            tracker.engine.P[0] = engine.P[i]
-            tracker.last_t_ns = epoch.t_ns
-            out[k] = tracker.finish(epoch, used[i], rejected[i], nis[i], finite[i])
-    return out
-
-
-def _offsets_of(work: Sequence[tuple[FormationTracker, Epoch]]) -> list[Array]:
-    """The world offsets of each epoch's formation at its attitude, computed per stack of
-    formations with the same body shape."""
-    out: list[Array | None] = [None] * len(work)
-    shapes: dict[tuple[int, int], list[int]] = {}
-    for k, (tracker, _) in enumerate(work):
-        shapes.setdefault(tracker.body_offsets.shape, []).append(k)
-    for members in shapes.values():
-        bodies = np.stack([work[k][0].body_offsets for k in members])
-        attitudes = np.stack([work[k][1].carrier_attitude for k in members])
-        offsets = geometry.world_offsets_many(bodies, attitudes)
-        for i, k in enumerate(members):
-            out[k] = offsets[i]
-    return out
+        for i in np.flatnonzero(~finite).tolist():
+            out[members[i]] = trackers[i].finish(epochs[i], 0, 0, float("nan"), finite=False)
+        keep = np.flatnonzero(finite).tolist()
+        if not keep:
+            return
+        members = [members[i] for i in keep]
+        trackers = [trackers[i] for i in keep]
+        epochs = [epochs[i] for i in keep]
+        x, P, z, offsets = x[keep], P[keep], z[keep], offsets[keep]
+    T = np.array([(e.t_ns - t.last_t_ns) * 1e-9 for t, e in zip(trackers, epochs)])
+    measurement = first.measurement.stacked([t.measurement for t in trackers])
+    engine = BatchedEngine(first.settings, measurement, x, P)  # copies x, P: kept for undo
+    engine.predict(T)
+    with np.errstate(all="ignore"):  # a diverging update is caught below
+        report = engine.update(z, offsets)
+    xs, Ps = engine.x, engine.P
+    if np.isfinite(xs).all() and np.isfinite(Ps).all():
+        finite = [True] * len(members)
+    else:
+        finite = (np.isfinite(xs).all(axis=1) & np.isfinite(Ps).all(axis=(1, 2))).tolist()
+    used, rejected, nis = report.used.tolist(), report.rejected.tolist(), report.nis.tolist()
+    stand = []
+    for i, (k, tracker, epoch) in enumerate(zip(members, trackers, epochs)):
+        tracker._before = (tracker.last_t_ns, x, P, i)
+        # The track's state is its row of the stack from now on: nothing else writes to it.
+        tracker.engine.x, tracker.engine.P = xs[i:i + 1], Ps[i:i + 1]
+        tracker.last_t_ns = epoch.t_ns
+        outcome = tracker._conclude(epoch, used[i], nis[i], finite[i])
+        if isinstance(outcome, str):
+            stand.append((i, outcome))
+        else:
+            out[k] = outcome
+    if not stand:
+        return
+    # The estimates' arrays: copies of the stack (the tracks' rows change with their next
+    # updates), taken after the floor projection, each estimate its views of them.
+    D = first.settings.D
+    states, covariances = xs.copy(), Ps.copy()
+    nodes = geometry.node_positions(states[:, position_slice(D)], offsets)
+    for i, start in stand:
+        tracker, epoch, state = trackers[i], epochs[i], states[i]
+        out[members[i]] = TrackEstimate(
+            tracker.formation, epoch.t_ns, state[position_slice(D)], state[velocity_slice(D)],
+            covariances[i], nodes[i], used[i], rejected[i], nis[i], epoch.attitude_stale,
+            epoch.attitude_age_ns, start)

@@ -28,6 +28,8 @@ class SlantRangeMeasurementModel(RssMeasurementModel):
     Absolute RSS only (no DRSS).
     """
 
+    LINK_ARRAYS = ("bias", "height_delta")
+
     def __init__(self, rn_positions: ArrayLike, path_loss: PathLossModel,
                  bias: ArrayLike | None, height_delta: ArrayLike) -> None:
         super().__init__(rn_positions, path_loss, bias)
