@@ -25,6 +25,7 @@ Two engines implement `EkfEngine`:
 from __future__ import annotations
 
 import copy
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -334,7 +335,7 @@ def _check_inputs(settings: FilterSettings, x0: ArrayLike, P0: ArrayLike) -> tup
     S = settings.S
     if x0.ndim != 2 or x0.shape[1] != S or P0.shape != (x0.shape[0], S, S):
         raise ValueError(f"x0 must be (K, {S}) and P0 (K, {S}, {S}), got {x0.shape} and {P0.shape}")
-    if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(P0))):
+    if not (np.isfinite(x0).all() and np.isfinite(P0).all()):
         raise ValueError("x0 and P0 must be finite")
     return x0, P0
 
@@ -477,28 +478,29 @@ class BatchedEngine:
         self.settings = settings
         self.measurement = measurement
         self.x, self.P = _check_inputs(settings, x0, P0)
-        self._eye_S = np.eye(settings.S)
-        self._eye_D = np.eye(settings.D)
+        self._eye_S = _identity(settings.S)
+        self._eye_D = _identity(settings.D)
 
     def predict(self, T: ArrayLike) -> None:
         D, q = self.settings.D, self.settings.q
         T = _time_steps(T, self.x.shape[0])
         x, P = self.x, self.P
-        Tc = T[:, None]
-        x[:, :D] += Tc * x[:, D:]
-        # F P Fᵀ + Q block by block, F = [[I, T I], [0, I]].
+        x_p, x_v = x[:, :D], x[:, D:]
+        x_p += T[:, None] * x_v
+        # F P Fᵀ + Q block by block, F = [[I, T I], [0, I]], on views of P's blocks (each
+        # in-place operation on P[...] would index P twice more).
+        P_pp, P_pv, P_vp, P_vv = P[:, :D, :D], P[:, :D, D:], P[:, D:, :D], P[:, D:, D:]
         Tm = T[:, None, None]
-        P_pv = P[:, :D, D:] + Tm * P[:, D:, D:]
-        P_vp = P[:, D:, :D] + Tm * P[:, D:, D:]
-        P[:, :D, :D] += Tm * (P[:, :D, D:] + P[:, D:, :D]) + Tm * Tm * P[:, D:, D:]
-        P[:, :D, D:] = P_pv
-        P[:, D:, :D] = P_vp
+        T_vv = Tm * P_vv
+        FP_pv = P_pv + T_vv
+        FP_vp = P_vp + T_vv
+        P_pp += Tm * (P_pv + P_vp) + Tm * Tm * P_vv
         eye = self._eye_D
-        P[:, :D, :D] += (q / 3.0) * Tm**3 * eye
+        P_pp += (q / 3.0) * Tm**3 * eye
         Q_pv = (q / 2.0) * Tm**2 * eye
-        P[:, :D, D:] += Q_pv
-        P[:, D:, :D] += Q_pv
-        P[:, D:, D:] += q * Tm * eye
+        np.add(FP_pv, Q_pv, out=P_pv)
+        np.add(FP_vp, Q_pv, out=P_vp)
+        P_vv += q * Tm * eye
 
     def update(self, z: ArrayLike, offsets_world: ArrayLike) -> UpdateReport:
         settings, measurement = self.settings, self.measurement
@@ -535,7 +537,8 @@ class BatchedEngine:
         CY = C @ Y
         K_nu = np.einsum("ksd,kd->ks", C, b)
         I_KH = self._eye_S[None].repeat(K, axis=0)
-        I_KH[:, :, :D] -= CY
+        I_KH_p = I_KH[:, :, :D]  # a view: I − K H differs from I in its position columns
+        I_KH_p -= CY
         P[...] = I_KH @ P @ I_KH.transpose(0, 2, 1) + CY @ C.transpose(0, 2, 1)
         x += K_nu
         used = (weight != 0).sum(axis=1)
@@ -552,15 +555,21 @@ class BatchedEngine:
         sigma2 = self.measurement.sigma2
         r_inv = weight / sigma2
         D = len(G)
+        K = nu.shape[0]
         RG = [r_inv * g for g in G]
-        Y = np.empty((nu.shape[0], D, D))
+        # The terms of Y's upper triangle, b and e, summed over the readings in one reduction
+        # (each row as its own sum would: the same additions in the same order).
+        pairs = _upper_triangle(D)
+        terms = np.empty((len(pairs) + D + 1,) + nu.shape)
+        for j, (a, c) in enumerate(pairs):
+            np.multiply(RG[a], G[c], out=terms[j])
         for a in range(D):
-            for c in range(a, D):
-                Y[:, a, c] = Y[:, c, a] = (RG[a] * G[c]).sum(axis=1)
-        b = np.empty((nu.shape[0], D))
-        for a in range(D):
-            b[:, a] = (RG[a] * nu).sum(axis=1)
-        e = (r_inv * nu * nu).sum(axis=1)
+            np.multiply(RG[a], nu, out=terms[len(pairs) + a])
+        np.multiply(r_inv * nu, nu, out=terms[-1])
+        sums = terms.sum(axis=2)
+        Y = sums[_symmetric_index(D)].T.reshape(K, D, D)
+        b = sums[len(pairs):len(pairs) + D].T.copy()
+        e = sums[-1]
         common = self.measurement.common_variance
         if common > 0:
             K, N = nu.shape[0], self.measurement.N
@@ -575,6 +584,27 @@ class BatchedEngine:
         return Y, b, e
 
 
+@functools.cache
+def _identity(n: int) -> Array:
+    """np.eye(n), made once (the live fuser makes an engine per pass); read-only, as shared."""
+    eye = np.eye(n)
+    eye.setflags(write=False)
+    return eye
+
+
+@functools.cache
+def _upper_triangle(D: int) -> list[tuple[int, int]]:
+    """The (a, c) with a ≤ c of a symmetric D × D matrix, row by row."""
+    return [(a, c) for a in range(D) for c in range(a, D)]
+
+
+@functools.cache
+def _symmetric_index(D: int) -> Array:
+    """For each entry of a D × D symmetric matrix, row-major, its place in `_upper_triangle`."""
+    pairs = _upper_triangle(D)
+    return np.array([pairs.index((min(a, c), max(a, c))) for a in range(D) for c in range(D)])
+
+
 def _quadratic_form(G: list[Array], P: Array) -> Array:
     """(H P Hᵀ)_ii (K, L) from the position columns G[a] (K, L) of H."""
     D = len(G)
@@ -586,16 +616,20 @@ def _quadratic_form(G: list[Array], P: Array) -> Array:
     return total
 
 
+_ADJUGATE_2X2 = np.array([3, 1, 2, 0])
+_ADJUGATE_SIGNS = np.array([1.0, -1.0, -1.0, 1.0])
+
+
 def _solve_small(B: Array, rhs: Array) -> Array:
     """B⁻¹ rhs for stacks of 2×2 or 3×3 B by the adjugate: no per-matrix LAPACK call.
 
     B = I + P_pp Y has eigenvalues ≥ 1 (P_pp Y is similar to a PSD matrix), so det(B) ≥ 1.
     """
     if B.shape[-1] == 2:
-        a, b_, c, d = B[:, 0, 0], B[:, 0, 1], B[:, 1, 0], B[:, 1, 1]
-        adjugate = np.empty_like(B)  # C-contiguous, as the product below expects
-        adjugate[:, 0, 0], adjugate[:, 0, 1], adjugate[:, 1, 0], adjugate[:, 1, 1] = d, -b_, -c, a
-        det = a * d - b_ * c
+        flat = B.reshape(-1, 4)  # B: a fresh contiguous stack
+        # [[d, -b], [-c, a]]: a gather and exact sign flips, contiguous as the product expects.
+        adjugate = (flat[:, _ADJUGATE_2X2] * _ADJUGATE_SIGNS).reshape(B.shape)
+        det = flat[:, 0] * flat[:, 3] - flat[:, 1] * flat[:, 2]
     else:
         cols = [B[:, :, 0], B[:, :, 1], B[:, :, 2]]
         # Rows of the adjugate are cross products of B's columns.

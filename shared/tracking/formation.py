@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 from cofuse.shared import geometry
 from cofuse.shared.ekf import (
@@ -49,10 +50,13 @@ one frame far in the future) until the next round confirms the new time base: fu
 move the track's time there and drop every genuine round after it as older. Longer than any
 restart gap worth bridging, far shorter than a clock error that would freeze a track."""
 
-@dataclass(frozen=True)
-class TrackEstimate:
+class TrackEstimate(msgspec.Struct, frozen=True, gc=False):
     """The state of one formation after fusing one epoch. `start` is why this estimate begins a
-    track ("first", "silence", "diverged", "inconsistent"), "" when it continues one."""
+    track ("first", "silence", "diverged", "inconsistent"), "" when it continues one.
+
+    A msgspec Struct rather than a frozen dataclass, whose __init__ sets each field through
+    object.__setattr__: msgspec's takes a tenth of the time, and the live fuser makes one per
+    update. Not tracked by the garbage collector: its fields cannot form a cycle."""
 
     formation: str
     t_ns: int
@@ -66,6 +70,10 @@ class TrackEstimate:
     attitude_stale: bool
     attitude_age_ns: int
     start: str = ""
+    lists: tuple[list[float], list[float], list[float], list[list[float]]] | None = None
+    """position, velocity, covariance (row-major) and node_positions as Python lists, when
+    whoever made the estimate had them (`step_many`: one tolist per stack, not four per
+    formation); `to_message` hands them to the message."""
 
     def to_message(self, nodes: Sequence[str], fuser: str = "", like: Estimate | None = None
                    ) -> Estimate:
@@ -77,13 +85,17 @@ class TrackEstimate:
         construction (FormationTracker.finish never reports a non-finite state, the offsets
         come from checked attitude, times from checked readings). Checking 30 numbers again
         costs more than the rest of building the message."""
+        lists = self.lists
+        if lists is None:
+            lists = (self.position.tolist(), self.velocity.tolist(),
+                     self.covariance.ravel().tolist(), self.node_positions.tolist())
+        position, velocity, covariance, node_position = lists
         if like is None:
-            return Estimate(t_ns=self.t_ns, formation=self.formation,
-                            position=self.position.tolist(), velocity=self.velocity.tolist(),
-                            covariance=self.covariance.ravel().tolist(),
+            return Estimate(t_ns=self.t_ns, formation=self.formation, position=position,
+                            velocity=velocity, covariance=covariance,
                             covariance_dim=self.covariance.shape[0], node=list(nodes),
-                            node_position=self.node_positions.tolist(),
-                            readings_used=self.used, readings_rejected=self.rejected,
+                            node_position=node_position, readings_used=self.used,
+                            readings_rejected=self.rejected,
                             attitude_age_ns=self.attitude_age_ns,
                             attitude_stale=self.attitude_stale, track_start=self.start,
                             fuser=fuser)
@@ -91,10 +103,10 @@ class TrackEstimate:
         # of setattr cost as much again.
         message = like.__copy__()
         message.t_ns = self.t_ns
-        message.position = self.position.tolist()
-        message.velocity = self.velocity.tolist()
-        message.covariance = self.covariance.ravel().tolist()
-        message.node_position = self.node_positions.tolist()
+        message.position = position
+        message.velocity = velocity
+        message.covariance = covariance
+        message.node_position = node_position
         message.readings_used = self.used
         message.readings_rejected = self.rejected
         message.attitude_age_ns = self.attitude_age_ns
@@ -549,9 +561,13 @@ def _step_stack(work: Sequence[tuple[FormationTracker, Epoch]], members: list[in
     D = first.settings.D
     states, covariances = xs.copy(), Ps.copy()
     nodes = geometry.node_positions(states[:, position_slice(D)], offsets)
+    state_lists = states.tolist()
+    covariance_lists = covariances.reshape(len(members), -1).tolist()
+    node_lists = nodes.tolist()
     for i, start in stand:
-        tracker, epoch, state = trackers[i], epochs[i], states[i]
+        tracker, epoch, state, state_list = trackers[i], epochs[i], states[i], state_lists[i]
         out[members[i]] = TrackEstimate(
             tracker.formation, epoch.t_ns, state[position_slice(D)], state[velocity_slice(D)],
             covariances[i], nodes[i], used[i], rejected[i], nis[i], epoch.attitude_stale,
-            epoch.attitude_age_ns, start)
+            epoch.attitude_age_ns, start,
+            (state_list[:D], state_list[D:], covariance_lists[i], node_lists[i]))
