@@ -351,7 +351,8 @@ def _time_steps(T: ArrayLike, K: int) -> Array:
 
 def _readings(measurement: RssMeasurementModel, z: ArrayLike, offsets_world: ArrayLike,
               K: int, D: int) -> tuple[Array, Array, NDArray[np.bool_]]:
-    """Validated (z', offsets, valid): a node whose offset is not finite has all readings missing."""
+    """Validated (z', offsets, valid): a node whose offset is not finite has all readings missing.
+    z' counts only where `valid` (the engines read it nowhere else)."""
     offsets_world = np.asarray(offsets_world, dtype=np.float64)
     if offsets_world.ndim != 3 or offsets_world.shape[0] != K or offsets_world.shape[2] != D:
         raise ValueError(f"offsets_world must be (K={K}, M, D={D}), got {offsets_world.shape}")
@@ -363,8 +364,8 @@ def _readings(measurement: RssMeasurementModel, z: ArrayLike, offsets_world: Arr
         raise ValueError(f"the measurement bias is for {measurement.bias.shape[-2]} nodes, offsets for {M}")
     if measurement.drss_reference is not None:
         z = measurement.measurements(z)
-    # Absolute readings need no transformation: a non-finite one is only ever read through
-    # `valid`, so it is not replaced by NaN first.
+    # Absolute readings need no transformation: a non-finite one is masked by `valid`, so it is
+    # not replaced by NaN first (a copy and two calls per update).
     valid = np.isfinite(z)
     node_ok = np.isfinite(offsets_world).all(axis=-1)
     if not node_ok.all():
