@@ -24,6 +24,9 @@ Two engines implement `EkfEngine`:
 
 from __future__ import annotations
 
+import copy
+import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Literal, Protocol
@@ -186,6 +189,8 @@ class RssMeasurementModel:
         if not np.all(np.isfinite(self.rn_positions)):
             raise ValueError("rn_positions must be finite")
         N = self.rn_positions.shape[0]
+        self._rn_columns = [self.rn_positions[:, a].copy() for a in range(self.D)]
+        """X_j by coordinate, each contiguous: `components` subtracts them on every update."""
         self.path_loss = path_loss
         self.bias = None if bias is None else np.array(bias, dtype=np.float64)
         # (K, M, N): one bias per formation of a stack (the model's per-node offsets differ).
@@ -219,6 +224,19 @@ class RssMeasurementModel:
                 raise ValueError(f"reference_variance must be ≥ 0 dB², got {reference_variance}")
             self.common_variance = variance
 
+    LINK_ARRAYS: tuple[str, ...] = ("bias",)
+    """The arrays of the model, (M, N) per formation, that `stacked` stacks (None: unused)."""
+
+    def stacked(self, models: Sequence[RssMeasurementModel]) -> RssMeasurementModel:
+        """One model for the formations of `models`, which are this model but for their link
+        arrays (LINK_ARRAYS): those stacked (K, M, N). Each was checked when its model was
+        built, so the stack is not checked again (the live fuser builds one per pass)."""
+        stack = copy.copy(self)
+        for name in self.LINK_ARRAYS:
+            if getattr(self, name) is not None:
+                setattr(stack, name, np.array([getattr(m, name) for m in models]))
+        return stack
+
     @property
     def N(self) -> int:
         return self.rn_positions.shape[0]
@@ -250,8 +268,8 @@ class RssMeasurementModel:
         Coordinate by coordinate so that every array is (..., M, N) and contiguous: this is the
         batched engine's inner loop, several times faster than a (..., M, N, D) layout.
         """
-        D = self.D
-        diff = [(x[..., None, a] + offsets_world[..., :, a])[..., None] - self.rn_positions[:, a] for a in range(D)]
+        nodes = x[..., None, :self.D] + offsets_world  # (..., M, D)
+        diff = [nodes[..., a, None] - rn for a, rn in enumerate(self._rn_columns)]
         d2 = diff[0] * diff[0]
         for component in diff[1:]:
             d2 += component * component
@@ -317,21 +335,24 @@ def _check_inputs(settings: FilterSettings, x0: ArrayLike, P0: ArrayLike) -> tup
     S = settings.S
     if x0.ndim != 2 or x0.shape[1] != S or P0.shape != (x0.shape[0], S, S):
         raise ValueError(f"x0 must be (K, {S}) and P0 (K, {S}, {S}), got {x0.shape} and {P0.shape}")
-    if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(P0))):
+    if not (np.isfinite(x0).all() and np.isfinite(P0).all()):
         raise ValueError("x0 and P0 must be finite")
     return x0, P0
 
 
 def _time_steps(T: ArrayLike, K: int) -> Array:
-    T = np.broadcast_to(np.asarray(T, dtype=np.float64), (K,))
-    if not np.all(np.isfinite(T) & (T >= 0)):
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (K,):
+        T = np.broadcast_to(T, (K,))
+    if not (np.isfinite(T) & (T >= 0)).all():
         raise ValueError(f"time steps must be finite and ≥ 0 s, got {T[~(np.isfinite(T) & (T >= 0))][:3]}")
     return T
 
 
 def _readings(measurement: RssMeasurementModel, z: ArrayLike, offsets_world: ArrayLike,
               K: int, D: int) -> tuple[Array, Array, NDArray[np.bool_]]:
-    """Validated (z', offsets, valid): a node whose offset is not finite has all readings missing."""
+    """Validated (z', offsets, valid): a node whose offset is not finite has all readings missing.
+    z' counts only where `valid` (the engines read it nowhere else)."""
     offsets_world = np.asarray(offsets_world, dtype=np.float64)
     if offsets_world.ndim != 3 or offsets_world.shape[0] != K or offsets_world.shape[2] != D:
         raise ValueError(f"offsets_world must be (K={K}, M, D={D}), got {offsets_world.shape}")
@@ -341,10 +362,15 @@ def _readings(measurement: RssMeasurementModel, z: ArrayLike, offsets_world: Arr
         raise ValueError(f"z must be (K={K}, M·N={M * measurement.N}), got {z.shape}")
     if measurement.bias is not None and measurement.bias.shape[-2] != M:
         raise ValueError(f"the measurement bias is for {measurement.bias.shape[-2]} nodes, offsets for {M}")
-    z = measurement.measurements(z)
-    node_ok = np.all(np.isfinite(offsets_world), axis=-1)
-    valid = np.isfinite(z) & np.repeat(node_ok, measurement.N, axis=1)
-    offsets_world = np.where(node_ok[..., None], offsets_world, 0.0)
+    if measurement.drss_reference is not None:
+        z = measurement.measurements(z)
+    # Absolute readings need no transformation: a non-finite one is masked by `valid`, so it is
+    # not replaced by NaN first (a copy and two calls per update).
+    valid = np.isfinite(z)
+    node_ok = np.isfinite(offsets_world).all(axis=-1)
+    if not node_ok.all():
+        valid &= np.repeat(node_ok, measurement.N, axis=1)
+        offsets_world = np.where(node_ok[..., None], offsets_world, 0.0)
     return z, offsets_world, valid
 
 
@@ -453,26 +479,29 @@ class BatchedEngine:
         self.settings = settings
         self.measurement = measurement
         self.x, self.P = _check_inputs(settings, x0, P0)
-        self._eye_S = np.eye(settings.S)
+        self._eye_S = _identity(settings.S)
+        self._eye_D = _identity(settings.D)
 
     def predict(self, T: ArrayLike) -> None:
         D, q = self.settings.D, self.settings.q
         T = _time_steps(T, self.x.shape[0])
         x, P = self.x, self.P
-        Tc = T[:, None]
-        x[:, :D] += Tc * x[:, D:]
-        # F P Fᵀ + Q block by block, F = [[I, T I], [0, I]].
+        x_p, x_v = x[:, :D], x[:, D:]
+        x_p += T[:, None] * x_v
+        # F P Fᵀ + Q block by block, F = [[I, T I], [0, I]], on views of P's blocks (each
+        # in-place operation on P[...] would index P twice more).
+        P_pp, P_pv, P_vp, P_vv = P[:, :D, :D], P[:, :D, D:], P[:, D:, :D], P[:, D:, D:]
         Tm = T[:, None, None]
-        P_pv = P[:, :D, D:] + Tm * P[:, D:, D:]
-        P_vp = P[:, D:, :D] + Tm * P[:, D:, D:]
-        P[:, :D, :D] += Tm * (P[:, :D, D:] + P[:, D:, :D]) + Tm * Tm * P[:, D:, D:]
-        P[:, :D, D:] = P_pv
-        P[:, D:, :D] = P_vp
-        eye = np.eye(D)
-        P[:, :D, :D] += (q / 3.0) * Tm**3 * eye
-        P[:, :D, D:] += (q / 2.0) * Tm**2 * eye
-        P[:, D:, :D] += (q / 2.0) * Tm**2 * eye
-        P[:, D:, D:] += q * Tm * eye
+        T_vv = Tm * P_vv
+        FP_pv = P_pv + T_vv
+        FP_vp = P_vp + T_vv
+        P_pp += Tm * (P_pv + P_vp) + Tm * Tm * P_vv
+        eye = self._eye_D
+        P_pp += (q / 3.0) * Tm**3 * eye
+        Q_pv = (q / 2.0) * Tm**2 * eye
+        np.add(FP_pv, Q_pv, out=P_pv)
+        np.add(FP_vp, Q_pv, out=P_vp)
+        P_vv += q * Tm * eye
 
     def update(self, z: ArrayLike, offsets_world: ArrayLike) -> UpdateReport:
         settings, measurement = self.settings, self.measurement
@@ -503,17 +532,18 @@ class BatchedEngine:
         # C = (I + P Hᵀ R⁻¹ H)⁻¹ P[:, :, :D]; K = C H_posᵀ R⁻¹, K H = [C Y, 0], K ν = C b.
         P_pp, P_vp = P[:, :D, :D], P[:, D:, :D]
         B = P_pp @ Y
-        B[:, range(D), range(D)] += 1.0
+        B.reshape(K, D * D)[:, ::D + 1] += 1.0  # + I: B is a fresh contiguous stack
         C_p = _solve_small(B, P_pp)
         C = np.concatenate([C_p, P_vp - P_vp @ (Y @ C_p)], axis=1)  # (K, S, D)
         CY = C @ Y
         K_nu = np.einsum("ksd,kd->ks", C, b)
-        I_KH = np.broadcast_to(self._eye_S, P.shape).copy()
-        I_KH[:, :, :D] -= CY
-        P[...] = I_KH @ P @ np.swapaxes(I_KH, 1, 2) + CY @ np.swapaxes(C, 1, 2)
+        I_KH = self._eye_S[None].repeat(K, axis=0)
+        I_KH_p = I_KH[:, :, :D]  # a view: I − K H differs from I in its position columns
+        I_KH_p -= CY
+        P[...] = I_KH @ P @ I_KH.transpose(0, 2, 1) + CY @ C.transpose(0, 2, 1)
         x += K_nu
-        used = np.count_nonzero(weight, axis=1)
-        nis = e - np.sum(b * K_nu[:, :D], axis=1)
+        used = (weight != 0).sum(axis=1)
+        nis = e - (b * K_nu[:, :D]).sum(axis=1)
         return UpdateReport(used=used, rejected=rejected, nis=np.where(used > 0, nis, np.nan))
 
     def _information(self, G: list[Array], nu: Array, weight: Array, M: int) -> tuple[Array, Array, Array]:
@@ -526,13 +556,21 @@ class BatchedEngine:
         sigma2 = self.measurement.sigma2
         r_inv = weight / sigma2
         D = len(G)
+        K = nu.shape[0]
         RG = [r_inv * g for g in G]
-        Y = np.empty((nu.shape[0], D, D))
+        # The terms of Y's upper triangle, b and e, summed over the readings in one reduction
+        # (each row as its own sum would: the same additions in the same order).
+        pairs = _upper_triangle(D)
+        terms = np.empty((len(pairs) + D + 1,) + nu.shape)
+        for j, (a, c) in enumerate(pairs):
+            np.multiply(RG[a], G[c], out=terms[j])
         for a in range(D):
-            for c in range(a, D):
-                Y[:, a, c] = Y[:, c, a] = np.sum(RG[a] * G[c], axis=1)
-        b = np.stack([np.sum(rg * nu, axis=1) for rg in RG], axis=1)
-        e = np.sum(r_inv * nu * nu, axis=1)
+            np.multiply(RG[a], nu, out=terms[len(pairs) + a])
+        np.multiply(r_inv * nu, nu, out=terms[-1])
+        sums = terms.sum(axis=2)
+        Y = sums[_symmetric_index(D)].T.reshape(K, D, D)
+        b = sums[len(pairs):len(pairs) + D].T.copy()
+        e = sums[-1]
         common = self.measurement.common_variance
         if common > 0:
             K, N = nu.shape[0], self.measurement.N
@@ -547,6 +585,27 @@ class BatchedEngine:
         return Y, b, e
 
 
+@functools.cache
+def _identity(n: int) -> Array:
+    """np.eye(n), made once (the live fuser makes an engine per pass); read-only, as shared."""
+    eye = np.eye(n)
+    eye.setflags(write=False)
+    return eye
+
+
+@functools.cache
+def _upper_triangle(D: int) -> list[tuple[int, int]]:
+    """The (a, c) with a ≤ c of a symmetric D × D matrix, row by row."""
+    return [(a, c) for a in range(D) for c in range(a, D)]
+
+
+@functools.cache
+def _symmetric_index(D: int) -> Array:
+    """For each entry of a D × D symmetric matrix, row-major, its place in `_upper_triangle`."""
+    pairs = _upper_triangle(D)
+    return np.array([pairs.index((min(a, c), max(a, c))) for a in range(D) for c in range(D)])
+
+
 def _quadratic_form(G: list[Array], P: Array) -> Array:
     """(H P Hᵀ)_ii (K, L) from the position columns G[a] (K, L) of H."""
     D = len(G)
@@ -558,15 +617,20 @@ def _quadratic_form(G: list[Array], P: Array) -> Array:
     return total
 
 
+_ADJUGATE_2X2 = np.array([3, 1, 2, 0])
+_ADJUGATE_SIGNS = np.array([1.0, -1.0, -1.0, 1.0])
+
+
 def _solve_small(B: Array, rhs: Array) -> Array:
     """B⁻¹ rhs for stacks of 2×2 or 3×3 B by the adjugate: no per-matrix LAPACK call.
 
     B = I + P_pp Y has eigenvalues ≥ 1 (P_pp Y is similar to a PSD matrix), so det(B) ≥ 1.
     """
     if B.shape[-1] == 2:
-        a, b_, c, d = B[:, 0, 0], B[:, 0, 1], B[:, 1, 0], B[:, 1, 1]
-        adjugate = np.stack([np.stack([d, -b_], -1), np.stack([-c, a], -1)], -2)
-        det = a * d - b_ * c
+        flat = B.reshape(-1, 4)  # B: a fresh contiguous stack
+        # [[d, -b], [-c, a]]: a gather and exact sign flips, contiguous as the product expects.
+        adjugate = (flat[:, _ADJUGATE_2X2] * _ADJUGATE_SIGNS).reshape(B.shape)
+        det = flat[:, 0] * flat[:, 3] - flat[:, 1] * flat[:, 2]
     else:
         cols = [B[:, :, 0], B[:, :, 1], B[:, :, 2]]
         # Rows of the adjugate are cross products of B's columns.
