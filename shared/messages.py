@@ -133,19 +133,31 @@ class RssBatch(_Message, kw_only=True):
     peer_rss_dbm: list[float] = []
 
     def __post_init__(self) -> None:
+        # A fuser validates thousands of these a second: one expression that holds for every
+        # valid batch (and implies each check of `_check`), the checks one by one, naming what
+        # is wrong, only when it fails.
+        seq, times = self.beacon_seq, self.rss_t_ns
+        if not (self.schema <= _KNOWN_SCHEMA.get(type(self), -1)
+                and 0 <= self.t_ns <= MAX_TIME_NS
+                and (seq is None or seq >= 0)
+                and len(self.rn) == len(self.rss_dbm)
+                and len(self.peer) == len(self.peer_rss_dbm)
+                and (not times or (len(times) == len(self.rn)
+                                   and 0 <= min(times) and max(times) <= MAX_TIME_NS))
+                and all(map(math.isfinite, self.rss_dbm))
+                and all(map(math.isfinite, self.peer_rss_dbm))):
+            self._check()
+
+    def _check(self) -> None:
         super().__post_init__()
         if self.beacon_seq is not None:
             _non_negative("beacon_seq", self.beacon_seq)
-        # Each check's cheap test first: a fuser validates thousands of these a second.
-        if len(self.rn) != len(self.rss_dbm):
-            _same_length(rn=self.rn, rss_dbm=self.rss_dbm)
+        _same_length(rn=self.rn, rss_dbm=self.rss_dbm)
         if self.rss_t_ns:
             _same_length(rn=self.rn, rss_t_ns=self.rss_t_ns)
-            if not 0 <= min(self.rss_t_ns) <= max(self.rss_t_ns) <= MAX_TIME_NS:
-                for i, t in enumerate(self.rss_t_ns):
-                    _time(f"rss_t_ns[{i}]", t)
-        if len(self.peer) != len(self.peer_rss_dbm):
-            _same_length(peer=self.peer, peer_rss_dbm=self.peer_rss_dbm)
+            for i, t in enumerate(self.rss_t_ns):
+                _time(f"rss_t_ns[{i}]", t)
+        _same_length(peer=self.peer, peer_rss_dbm=self.peer_rss_dbm)
         _finite("rss_dbm", self.rss_dbm)
         _finite("peer_rss_dbm", self.peer_rss_dbm)
 
@@ -170,8 +182,13 @@ class AttitudeSample(_Message, kw_only=True):
     yaw: float
 
     def __post_init__(self) -> None:
-        super().__post_init__()
-        _finite("roll, pitch, yaw", (self.roll, self.pitch, self.yaw))
+        # As RssBatch's: the valid case in one expression, the named checks when it fails.
+        isfinite = math.isfinite
+        if not (self.schema <= _KNOWN_SCHEMA.get(type(self), -1)
+                and 0 <= self.t_ns <= MAX_TIME_NS
+                and isfinite(self.roll) and isfinite(self.pitch) and isfinite(self.yaw)):
+            super().__post_init__()
+            _finite("roll, pitch, yaw", (self.roll, self.pitch, self.yaw))
 
 
 class CalibrationSamples(_Message, kw_only=True):
@@ -428,8 +445,11 @@ def decode(message_type: type[M], payload: bytes | bytearray | memoryview | obje
     decoder = _DECODERS.get(message_type)
     if decoder is None:
         raise TypeError(f"{message_type!r} is not a cofuse message type")
-    to_bytes = getattr(payload, "to_bytes", None)
-    data = to_bytes() if callable(to_bytes) else payload
+    if type(payload) is bytes:  # what the services' inboxes hold: no look-up of to_bytes
+        data = payload
+    else:
+        to_bytes = getattr(payload, "to_bytes", None)
+        data = to_bytes() if callable(to_bytes) else payload
     try:
         return decoder.decode(data)
     # RecursionError: msgspec's answer to nesting deeper than the interpreter's recursion limit

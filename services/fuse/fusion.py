@@ -126,19 +126,12 @@ class FormationFusion:
         self._last_batch = now
         self.pending.extend(self.assembler.add(batch))
 
-    def release(self, clock_ns: int | None) -> None:
+    def release(self, clock_ns: int | None) -> bool:
         """The rounds whose attitude has arrived or that waited long enough by the attitude
-        clock `clock_ns`."""
-        if self.assembler.held:
-            self.pending.extend(self.assembler.release(clock_ns))
-
-    def release_after(self) -> int | None:
-        """The attitude clock past which the oldest held round stops waiting (None: none
-        held)."""
-        assembler = self.assembler
-        if not assembler.held or assembler.attitude is None:
-            return None
-        return assembler.oldest_held_ns + assembler.attitude.max_age_ns
+        clock `clock_ns`; whether there were any."""
+        released = self.assembler.release(clock_ns)
+        self.pending.extend(released)
+        return bool(released)
 
     def close_if_idle(self, now: float) -> None:
         """Once no batch came for `epoch_timeout_s`: close an open coordinator round, however
@@ -334,10 +327,11 @@ class Fuser:
         if formation is None:
             self.counters.drop("unknown_formation", f"RSS batch of {batch.formation!r}")
             return
-        times = batch.rss_t_ns
-        if not self._plausible(max(times, default=batch.t_ns), min(times, default=batch.t_ns),
-                               "RSS batch", batch.node):
-            return
+        if self.clock is not None:
+            times = batch.rss_t_ns
+            if not self._plausible(max(times, default=batch.t_ns),
+                                   min(times, default=batch.t_ns), "RSS batch", batch.node):
+                return
         formation.add(batch, now)
         self._queue_idle(formation)
         self._queue_release(formation)
@@ -350,24 +344,26 @@ class Fuser:
         except MessageError as exc:
             self.counters.drop("malformed", str(exc))
             return
-        formation = self.formations.get(self._formation_of_node.get(sample.node, ""))
+        node, t_ns = sample.node, sample.t_ns
+        formation = self.formations.get(self._formation_of_node.get(node, ""))
         if formation is None or formation.name != sample.formation:
             self.counters.drop("unknown_formation",
-                               f"attitude of {sample.node!r} in {sample.formation!r}")
+                               f"attitude of {node!r} in {sample.formation!r}")
             return
-        if not self._plausible(sample.t_ns, sample.t_ns, "attitude", sample.node):
+        if self.clock is not None and not self._plausible(t_ns, t_ns, "attitude", node):
             return
-        self.attitude.add(sample.node, sample.t_ns, sample.roll, sample.pitch, sample.yaw)
-        self._tick_clock(sample.t_ns, now)
-        formation.release(self.clock_ns)
-        self._queue_release(formation)
-        self._touched.add(formation)
+        self.attitude.add(node, t_ns, sample.roll, sample.pitch, sample.yaw)
+        self._tick_clock(t_ns, now)
+        # Most samples release nothing (a round waits for every node's IMU): then the oldest
+        # held round, and so its place in the release queue, is what it was.
+        if formation.release(self.clock_ns):
+            self._queue_release(formation)
+            self._touched.add(formation)
 
     def _plausible(self, newest_ns: int, oldest_ns: int, kind: str, node: str) -> bool:
         """Whether the times of an input are within the tolerance of the receiver's clock; an
-        input that is not is dropped whole (counted) before it reaches any round or clock."""
-        if self.clock is None:
-            return True
+        input that is not is dropped whole (counted) before it reaches any round or clock. Only
+        with a clock."""
         now_ns = self.clock()
         if newest_ns - now_ns > READING_MAX_AHEAD_NS:
             self.counters.drop("ahead_of_clock", f"{kind} of {node!r} stamped "
@@ -418,7 +414,7 @@ class Fuser:
             heapq.heappush(self._idle, (due, next(self._order), formation))
 
     def _queue_release(self, formation: FormationFusion) -> None:
-        due = formation.release_after()
+        due = formation.assembler.release_after()
         if due is not None and due != formation.release_key:
             formation.release_key = due
             heapq.heappush(self._releases, (due, next(self._order), formation))

@@ -32,7 +32,7 @@ RN_LIST_CACHE = 64
 scanners a few; forged ones cannot grow it beyond this."""
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Epoch:
     """One formation's readings for one update: a coordinator round or a window of readings
     (shared/tracking/rounds.py), with the attitude at its time.
@@ -43,6 +43,10 @@ class Epoch:
     None when the formation never had one. `attitude_stale` is True when no sample was within the
     maximum age (the last known or zero attitude was used, or none exists); `attitude_age_ns` is
     |t − t_sample| of the carrier attitude, -1 when none.
+
+    Not frozen, though nothing changes an epoch once made: a frozen dataclass's __init__ sets
+    each field through object.__setattr__, five times the cost, and a fuser makes thousands a
+    second.
     """
 
     formation: str
@@ -140,6 +144,8 @@ class EpochAssembler:
         self._rn_index = {name: j for j, name in enumerate(self.rn_names)}
         self.attitude = attitude
         self.grouping = grouping
+        self._with_seq = choose_grouping(grouping.grouping, True)
+        """The policy of a batch with a `beacon_seq` (looked up once: every batch asks)."""
         self.counters = AssemblerCounters()
         self.rounds: SequenceRounds | None = None
         self.windows: WindowRounds | None = None
@@ -159,6 +165,14 @@ class EpochAssembler:
     def oldest_held_ns(self) -> int:
         """The time of the oldest round waiting for its attitude (needs `held`)."""
         return self._held[0].t_ns
+
+    def release_after(self) -> int | None:
+        """The attitude clock past which the oldest held round stops waiting (None: none held,
+        or no attitude to wait for)."""
+        held, buffer = self._held, self.attitude
+        if not held or buffer is None:
+            return None
+        return held[0].t_ns + buffer.max_age_ns
 
     @property
     def round_counters(self) -> RoundCounters:
@@ -229,8 +243,10 @@ class EpochAssembler:
             times = np.asarray(listed, dtype=np.int64)
         elif listed:
             times = int(listed[0])
-        if (all_known and rss and all(map(math.isfinite, rss))
-                and min(rss) >= -120.0 and max(rss) < 0.0):
+        # Every reading in range, in three C-level passes: a NaN can hide from min and max (it
+        # compares False) but not from the sum, which is finite once the rest is in range.
+        if (all_known and rss and min(rss) >= -120.0 and max(rss) < 0.0
+                and math.isfinite(sum(rss))):
             return rn, rss, times, layout
         rss = np.asarray(rss, dtype=np.float64)
         valid = (rn >= 0) & (rss >= -120.0) & (rss < 0.0)  # NaN compares False: not valid
@@ -246,25 +262,36 @@ class EpochAssembler:
     def _policy_for(self, batch: BeaconBatch) -> SequenceRounds | WindowRounds | None:
         """The policy of the batch's shape (auto), or the one asked for; None when a batch
         without a round meets `--grouping sequence`."""
-        has_seq = batch.beacon_seq is not None
-        if self.grouping.grouping == "sequence" and not has_seq:
+        if batch.beacon_seq is not None:
+            if self._with_seq == "sequence":
+                if self.rounds is None:
+                    self.rounds = SequenceRounds(len(self.nodes), len(self.rn_names))
+                return self.rounds
+        elif self.grouping.grouping == "sequence":
             return None
-        M, N = len(self.nodes), len(self.rn_names)
-        if choose_grouping(self.grouping.grouping, has_seq) == "sequence":
-            if self.rounds is None:
-                self.rounds = SequenceRounds(M, N)
-            return self.rounds
         if self.windows is None:
-            self.windows = WindowRounds(M, N, self.grouping.window_ns, self.grouping.lateness_ns)
+            self.windows = WindowRounds(len(self.nodes), len(self.rn_names),
+                                        self.grouping.window_ns, self.grouping.lateness_ns)
         return self.windows
 
     def release(self, clock_ns: int | None = None) -> list[Epoch]:
         """The held rounds whose attitude is now known, or — with the attitude clock `clock_ns`
         (the newest attitude sample time) past their time by more than the maximum attitude age
         — that waited long enough."""
-        out = []
-        while self._held and self._settled(self._held[0].t_ns, clock_ns):
-            out.append(self._epoch(self._held.popleft()))
+        held, buffer = self._held, self.attitude
+        out: list[Epoch] = []
+        if buffer is None:  # no attitude to wait for
+            while held:
+                out.append(self._epoch(held.popleft()))
+            return out
+        # Looked up once, not per round: this runs on every attitude sample.
+        waited_ns = None if clock_ns is None else clock_ns - buffer.max_age_ns
+        while held:
+            t_ns = held[0].t_ns
+            if not ((waited_ns is not None and waited_ns > t_ns)
+                    or buffer.reported_from(self.nodes, t_ns)):
+                break
+            out.append(self._epoch(held.popleft()))
         return out
 
     def release_all(self) -> list[Epoch]:
@@ -307,14 +334,6 @@ class EpochAssembler:
             else:
                 bisect.insort(held, r, key=_round_time)
 
-    def _settled(self, t_ns: int, clock_ns: int | None) -> bool:
-        buffer = self.attitude
-        if buffer is None:
-            return True
-        if clock_ns is not None and clock_ns > t_ns + buffer.max_age_ns:
-            return True
-        return buffer.reported_from(self.nodes, t_ns)
-
     def _epoch(self, held: Round) -> Epoch:
         attitude, stale, age = self._attitude_at(held.t_ns)
         return Epoch(self.formation, held.t_ns, held.beacon_seq, held.z, attitude, stale, age,
@@ -322,15 +341,19 @@ class EpochAssembler:
 
     def _attitude_at(self, t_ns: int) -> tuple[Array | None, bool, int]:
         buffer = self.attitude
-        if buffer is None or not buffer.knows_any(self.nodes):
+        fresh = None if buffer is None else buffer.nearest_values(self.nodes, t_ns)
+        if fresh is None:
             return None, True, -1
-        fresh = [buffer.nearest_value(n, t_ns) for n in self.nodes]
-        carrier = next((f for f in fresh if f is not None), None)
-        if carrier is None:
-            last = self._last_carrier
-            fallback = np.zeros(3) if last is None else last
-            return np.tile(fallback, (len(self.nodes), 1)), True, -1
-        rows = np.array([carrier[0]] + [f[0] if f is not None else carrier[0]
-                                        for f in fresh[1:]])
+        if None not in fresh:  # every node has a fresh sample: the usual case
+            carrier = fresh[0]
+            rows = np.array([f[0] for f in fresh])
+        else:
+            carrier = next((f for f in fresh if f is not None), None)
+            if carrier is None:
+                last = self._last_carrier
+                fallback = np.zeros(3) if last is None else last
+                return np.tile(fallback, (len(self.nodes), 1)), True, -1
+            rows = np.array([carrier[0]] + [f[0] if f is not None else carrier[0]
+                                            for f in fresh[1:]])
         self._last_carrier = carrier[0]
         return rows, False, int(carrier[1])

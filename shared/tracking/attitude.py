@@ -11,6 +11,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
+Angles = tuple[float, float, float]
+"""(roll, pitch, yaw) in radians."""
 
 
 DEFAULT_ATTITUDE_MAX_AGE_NS = 500_000_000
@@ -35,8 +37,10 @@ class AttitudeBuffer:
                              f"{capacity}")
         self.max_age_ns = int(max_age_ns)
         self.capacity = int(capacity)
-        self._times: dict[str, list[int]] = {}
-        self._values: dict[str, list[tuple[float, float, float]]] = {}
+        self._samples: dict[str, tuple[list[int], list[Angles]]] = {}
+        """Node → (times, angles) of its samples in time order; a node is there once it has one
+        (and never loses it: the oldest goes only when the capacity is passed). One entry per
+        node: a fuser looks its nodes up tens of thousands of times a second."""
         self.rejected = 0
         """Samples with a non-finite angle, dropped."""
 
@@ -44,11 +48,10 @@ class AttitudeBuffer:
         if not (math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(yaw)):
             self.rejected += 1
             return
-        times = self._times.get(node)
-        if times is None:
-            times = self._times[node] = []
-            self._values[node] = []
-        values = self._values[node]
+        samples = self._samples.get(node)
+        if samples is None:
+            samples = self._samples[node] = ([], [])
+        times, values = samples
         t_ns = int(t_ns)
         value = (float(roll), float(pitch), float(yaw))
         if not times or t_ns >= times[-1]:  # the usual case: samples arrive in time order
@@ -62,25 +65,23 @@ class AttitudeBuffer:
             del times[0], values[0]
 
     def knows(self, node: str) -> bool:
-        return bool(self._times.get(node))
+        return node in self._samples
 
     def has_sample_from(self, node: str, t_ns: int) -> bool:
         """Whether a sample of `node` at or after t_ns has arrived: then, the node's samples
         arriving in time order, both samples bracketing t_ns are in the buffer."""
-        times = self._times.get(node)
-        return bool(times) and times[-1] >= t_ns
+        samples = self._samples.get(node)
+        return samples is not None and samples[0][-1] >= t_ns
 
     def reported_from(self, nodes: Iterable[str], t_ns: int) -> bool:
         """Whether every node of `nodes` that has an IMU (has delivered a sample) has delivered
         one at or after t_ns (`has_sample_from` of each)."""
+        get = self._samples.get
         for node in nodes:
-            times = self._times.get(node)
-            if times and times[-1] < t_ns:
+            samples = get(node)
+            if samples is not None and samples[0][-1] < t_ns:
                 return False
         return True
-
-    def knows_any(self, nodes: Iterable[str]) -> bool:
-        return any(self._times.get(node) for node in nodes)
 
     def nearest(self, node: str, t_ns: int) -> tuple[Array, int] | None:
         """(roll, pitch, yaw) of the sample nearest to t_ns among the two that bracket it (the
@@ -89,20 +90,32 @@ class AttitudeBuffer:
         found = self.nearest_value(node, t_ns)
         return None if found is None else (np.array(found[0]), found[1])
 
-    def nearest_value(self, node: str, t_ns: int
-                      ) -> tuple[tuple[float, float, float], int] | None:
+    def nearest_value(self, node: str, t_ns: int) -> tuple[Angles, int] | None:
         """`nearest`, the angles as a tuple."""
-        times = self._times.get(node)
-        if not times:
-            return None
-        at = bisect.bisect_left(times, t_ns)
-        if at == len(times):
-            i, age = at - 1, t_ns - times[at - 1]
-        elif at == 0:
-            i, age = 0, times[0] - t_ns
-        else:  # a tie goes to the earlier sample
-            before, after = t_ns - times[at - 1], times[at] - t_ns
-            i, age = (at - 1, before) if before <= after else (at, after)
-        if age > self.max_age_ns:
-            return None
-        return self._values[node][i], age
+        found = self.nearest_values((node,), t_ns)
+        return None if found is None else found[0]
+
+    def nearest_values(self, nodes: Iterable[str], t_ns: int
+                       ) -> list[tuple[Angles, int] | None] | None:
+        """`nearest_value` of each node, in one call per epoch (a fuser makes thousands a
+        second); None when no node of `nodes` has a sample."""
+        get, max_age_ns, bisect_left = self._samples.get, self.max_age_ns, bisect.bisect_left
+        found: list[tuple[Angles, int] | None] = []
+        known = False
+        for node in nodes:
+            samples = get(node)
+            if samples is None:
+                found.append(None)
+                continue
+            known = True
+            times = samples[0]
+            at = bisect_left(times, t_ns)
+            if at == len(times):
+                i, age = at - 1, t_ns - times[at - 1]
+            elif at == 0:
+                i, age = 0, times[0] - t_ns
+            else:  # a tie goes to the earlier sample
+                before, after = t_ns - times[at - 1], times[at] - t_ns
+                i, age = (at - 1, before) if before <= after else (at, after)
+            found.append(None if age > max_age_ns else (samples[1][i], age))
+        return found if known else None

@@ -130,6 +130,23 @@ class Layout(IntEnum):
     """Every RN of the site once, in the site's order: the batch's readings are a row of z."""
 
 
+_ALL_IN_ORDER = Layout.ALL_IN_ORDER
+"""Looked up once: an enum member's attribute look-up costs more than the comparison."""
+
+
+def _one_each(M: int, N: int) -> NDArray[np.int64]:
+    """The counts of a round in which every link was heard once: one read-only array per shape,
+    shared by those rounds (a fuser closes thousands a second; its readers only read it)."""
+    ones = _ONE_EACH.get((M, N))
+    if ones is None:
+        ones = _ONE_EACH[M, N] = np.ones((M, N), dtype=np.int64)
+        ones.flags.writeable = False
+    return ones
+
+
+_ONE_EACH: dict[tuple[int, int], NDArray[np.int64]] = {}
+
+
 class _Accumulator:
     """Sums and counts of one round's readings, per link.
 
@@ -138,6 +155,9 @@ class _Accumulator:
     takes thousands of batches a second, and array work per batch costs more than the rest of
     its grouping. A node's second batch, or a batch that repeats a link, folds them into sums
     and counts, which combine any number of readings per link."""
+
+    __slots__ = ("M", "N", "rows", "total", "count", "t_max", "t_base", "t_sum", "n",
+                 "in_order", "nodes")
 
     def __init__(self, M: int, N: int) -> None:
         self.M, self.N = M, N
@@ -162,7 +182,8 @@ class _Accumulator:
         n = len(rn)
         if self.total is None and layout and node not in self.nodes:
             self.rows[node] = (rn, rss)
-            self.in_order += layout == Layout.ALL_IN_ORDER
+            if layout == _ALL_IN_ORDER:
+                self.in_order += 1
         else:
             self._fold()
             counts = self.count[node]
@@ -181,19 +202,21 @@ class _Accumulator:
         self.nodes.add(node)
         if not n:
             return
-        if isinstance(t_ns, int):
-            newest = first = t_ns
-        else:
-            newest, first = int(t_ns.max()), int(t_ns[0])
-        self.t_max = max(self.t_max, newest)
-        if self.t_base is None:
-            self.t_base = first
         # Offsets from the first reading, summed as Python ints: a sum of epoch nanoseconds
         # overflows int64, and so does one of offsets when a reading is years from the first.
-        if isinstance(t_ns, int):
+        if isinstance(t_ns, int):  # every reading at the batch's time: the coordinator's
+            if t_ns > self.t_max:
+                self.t_max = t_ns
+            if self.t_base is None:
+                self.t_base = t_ns
             self.t_sum += (t_ns - self.t_base) * n
-        else:
-            self.t_sum += sum((t_ns - self.t_base).tolist())
+            return
+        newest = int(t_ns.max())
+        if newest > self.t_max:
+            self.t_max = newest
+        if self.t_base is None:
+            self.t_base = int(t_ns[0])
+        self.t_sum += sum((t_ns - self.t_base).tolist())
 
     def _fold(self) -> None:
         """Lay the batches kept as columns out as sums and counts."""
@@ -213,8 +236,9 @@ class _Accumulator:
     def result(self) -> tuple[Array, NDArray[np.int64]]:
         """(mean dBm per link, NaN where not heard; readings per link)."""
         if self.total is None and self.in_order == self.M:  # every node heard every RN
-            z = np.array([self.rows[node][1] for node in range(self.M)], dtype=np.float64)
-            return z, np.ones((self.M, self.N), dtype=np.int64)
+            rows = self.rows
+            z = np.array([rows[node][1] for node in range(self.M)], dtype=np.float64)
+            return z, _one_each(self.M, self.N)
         if self.total is None:
             z = np.full((self.M, self.N), np.nan)
             count = np.zeros((self.M, self.N), dtype=np.int64)
@@ -319,7 +343,7 @@ class SequenceRounds:
                     return out
                 # A counter that restarted, or a closed round ahead of the stream (as above).
                 self.counters.sequence_restarts += 1
-            elif self._closed is not None:
+            elif closed is not None and (r - closed[0]) % SEQ_MODULUS != 1:  # a gap
                 self._count_missing(r, batch_t_ns)
             acc = self._open = _Accumulator(self.M, self.N)
             self._seq = r
