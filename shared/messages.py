@@ -135,7 +135,8 @@ class RssBatch(_Message, kw_only=True):
     def __post_init__(self) -> None:
         # A fuser validates thousands of these a second: one expression that holds for every
         # valid batch (and implies each check of `_check`), the checks one by one, naming what
-        # is wrong, only when it fails.
+        # is wrong, only when it fails. A finite sum has no NaN or infinity among its terms (a
+        # sum of finite values too large for a float goes the long way, and passes there).
         seq, times = self.beacon_seq, self.rss_t_ns
         if not (self.schema <= _KNOWN_SCHEMA.get(type(self), -1)
                 and 0 <= self.t_ns <= MAX_TIME_NS
@@ -144,8 +145,7 @@ class RssBatch(_Message, kw_only=True):
                 and len(self.peer) == len(self.peer_rss_dbm)
                 and (not times or (len(times) == len(self.rn)
                                    and 0 <= min(times) and max(times) <= MAX_TIME_NS))
-                and all(map(math.isfinite, self.rss_dbm))
-                and all(map(math.isfinite, self.peer_rss_dbm))):
+                and math.isfinite(sum(self.rss_dbm) + sum(self.peer_rss_dbm))):
             self._check()
 
     def _check(self) -> None:
