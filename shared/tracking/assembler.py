@@ -27,6 +27,9 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
+RnList = tuple[NDArray[np.int64], bool, Layout]
+"""What an RN list of a batch gives: (RN indices, -1 unknown; all known; Layout)."""
+
 RN_LIST_CACHE = 64
 """Distinct RN lists whose indices an assembler keeps: a coordinator sends one list, a set of
 scanners a few; forged ones cannot grow it beyond this."""
@@ -150,8 +153,12 @@ class EpochAssembler:
         self.rounds: SequenceRounds | None = None
         self.windows: WindowRounds | None = None
         """The policies in use, made when a batch of their shape first comes."""
-        self._rn_lists: dict[tuple[str, ...], tuple[NDArray[np.int64], bool, Layout]] = {}
+        self._rn_lists: dict[tuple[str, ...], RnList] = {}
         """RN list of a batch → (RN indices, -1 unknown; all known; Layout)."""
+        self._last_rn_list: tuple[list[str], RnList] | None = None
+        """The last RN list looked up and what it gave: a receiver's next batch has the same
+        list, and comparing two lists is cheaper than hashing a fresh one (its names are new
+        strings, whose hashes are not computed yet)."""
         self._held: deque[Round] = deque()
         """Closed rounds waiting for their attitude, oldest first."""
         self._last_carrier: tuple[float, float, float] | None = None
@@ -193,13 +200,15 @@ class EpochAssembler:
             self.counters.unknown_node += 1
             return []
         rn, rss, times, layout = self._readings(batch)
-        policy = self._policy_for(batch)
+        seq = batch.beacon_seq
+        # A coordinator's batch once its rounds exist: the usual case, without a look-up.
+        policy = (self.rounds if seq is not None and self.rounds is not None
+                  else self._policy_for(batch))
         if policy is None:
             self.counters.no_beacon_seq += len(rn)
             return []
         if isinstance(policy, SequenceRounds):
-            rounds = policy.add(node, int(batch.beacon_seq), rn, rss, times, int(batch.t_ns),
-                                layout)
+            rounds = policy.add(node, int(seq), rn, rss, times, int(batch.t_ns), layout)
         else:
             if isinstance(times, int):
                 times = np.full(len(rn), times, dtype=np.int64)
@@ -221,20 +230,12 @@ class EpochAssembler:
         A receiver sends the same RN list batch after batch, so its indices are looked up once
         per list; the range is checked in one pass over the list in the common case that every
         reading is in it."""
-        names = tuple(batch.rn)
-        known = self._rn_lists.get(names)
-        if known is None:
-            if len(self._rn_lists) >= RN_LIST_CACHE:
-                self._rn_lists.clear()  # a stream of forged lists: start over, stay bounded
-            index = self._rn_index
-            rn = np.fromiter((index.get(name, -1) for name in names), dtype=np.int64,
-                             count=len(names))
-            layout = Layout.REPEATS
-            if len(set(names)) == len(names):
-                in_order = (len(rn) == len(self.rn_names)
-                            and bool((rn == np.arange(len(rn))).all()))
-                layout = Layout.ALL_IN_ORDER if in_order else Layout.UNIQUE
-            known = self._rn_lists[names] = (rn, bool((rn >= 0).all()), layout)
+        last = self._last_rn_list
+        if last is not None and batch.rn == last[0]:
+            known = last[1]
+        else:
+            known = self._rn_list(batch.rn)
+            self._last_rn_list = (list(batch.rn), known)
         rn, all_known, layout = known
         rss = batch.rss_dbm
         listed = batch.reading_times()
@@ -258,6 +259,24 @@ class EpochAssembler:
                 times = times[valid]
             layout = min(layout, Layout.UNIQUE)  # a subset: no longer every RN
         return rn, rss, times, layout
+
+    def _rn_list(self, rn_names: list[str]) -> RnList:
+        """(RN indices, -1 unknown; all known; Layout) of a batch's RN list."""
+        names = tuple(rn_names)
+        known = self._rn_lists.get(names)
+        if known is None:
+            if len(self._rn_lists) >= RN_LIST_CACHE:
+                self._rn_lists.clear()  # a stream of forged lists: start over, stay bounded
+            index = self._rn_index
+            rn = np.fromiter((index.get(name, -1) for name in names), dtype=np.int64,
+                             count=len(names))
+            layout = Layout.REPEATS
+            if len(set(names)) == len(names):
+                in_order = (len(rn) == len(self.rn_names)
+                            and bool((rn == np.arange(len(rn))).all()))
+                layout = Layout.ALL_IN_ORDER if in_order else Layout.UNIQUE
+            known = self._rn_lists[names] = (rn, bool((rn >= 0).all()), layout)
+        return known
 
     def _policy_for(self, batch: BeaconBatch) -> SequenceRounds | WindowRounds | None:
         """The policy of the batch's shape (auto), or the one asked for; None when a batch
