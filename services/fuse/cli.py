@@ -82,7 +82,9 @@ MAX_PAYLOAD_BYTES = 64 * 1024
 """A coordinator round of 2 nodes heard by 1 000 RNs is about 20 KiB; a larger payload is dropped
 before it is copied or decoded (counted as `oversized`); the inbox itself is bounded in bytes too
 (shared/inbox.py, 64 MiB)."""
-INBOX_CAPACITY = 10_000  # 10 s of 10 Hz beacons from 50 two-node formations
+INBOX_CAPACITY = 10_000
+"""Messages the inbox holds at least (10 s of 10 Hz beacons from 50 two-node formations), and
+more with many formations: as many as the FIFO channels can hold (see `follow`)."""
 MODEL_INBOX_CAPACITY = 100
 """Models and replies to the model query waiting for the next pass: a handful at most (the
 calibration service publishes one every few minutes); a flood on the model's key is dropped."""
@@ -297,6 +299,11 @@ def main(config: FuseConfig) -> int:
                                       (ATTITUDE, keys.attitude(site.site, formation)))]
                 for kind, subscriber, _ in subscriptions[name]:
                     channels[kind].append((subscriber, capacity))
+            # Room in the inbox for all that the channels can hold: a pass that drains full
+            # channels (the warm-up, when every track's first fix takes some 5 ms) then drops
+            # nothing that the channels had kept; the byte bound still caps its memory.
+            inbox.capacity = max(INBOX_CAPACITY, sum(capacity for held in channels.values()
+                                                     for _, capacity in held))
 
         def publish_for(name: str) -> None:
             publishers[name] = session.declare_publisher(keys.estimate(site.site, name))
