@@ -121,6 +121,13 @@ _LAYOUTS: dict[str, tuple[str, ...]] = {
 }
 
 
+def formation_of(key: str) -> str:
+    """The formation chunk of a concrete `rss` or `attitude` key, with no checks: for a hot path
+    that receives on a subscription built by `rss(site)` or `attitude(site)`, whose keys Zenoh
+    has already matched to that layout (anything else: `parse`)."""
+    return key.split("/", 4)[3]
+
+
 def parse(key: str) -> ParsedKey:
     """The kind and parts of a concrete cofuse key (as received in `sample.key_expr`)."""
     chunks = str(key).split("/")

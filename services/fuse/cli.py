@@ -1,9 +1,8 @@
 """Cooperative EKF of a site's formations: RSS batches and attitude in, fused positions out.
 
-Subscribes to the RSS batches of its formations (cofuse/{site}/rss/{formation}/*), their nodes'
-attitude (cofuse/{site}/attitude/{formation}/*) — with cofuse/{site}/rss/*/* and
-cofuse/{site}/attitude/*/* when it runs every formation of the site — and the calibration model
-(cofuse/{site}/calibration/model, queried at start so that a fuser started long after
+Subscribes to the site's RSS batches (cofuse/{site}/rss/*/*) and attitude
+(cofuse/{site}/attitude/*/*), of which it keeps its formations' (a fuser sharing the site with
+others skips theirs by key), and the calibration model (cofuse/{site}/calibration/model, queried at start so that a fuser started long after
 `cofuse calibrate` has the current model at once). It groups each formation's readings into
 epochs — coordinator rounds by `beacon_seq`, or fixed windows of message time for receivers that
 report on their own clocks (--grouping, shared/tracking/rounds.py) — holds each epoch until every IMU of the formation has reported a sample at or after the
@@ -97,8 +96,8 @@ as much as one formation's alone (`cofuse bench engine`: some 200 µs at K = 1, 
 formation at K = 100), and empty channels are polled 100 times a second. 10 ms is a fifth of the
 processing latency allowed (50 ms p99); a loaded fuser's passes take longer and never sleep."""
 CHANNEL_CAPACITY = 64
-"""Samples per formation that an RSS or attitude subscription's FIFO channel holds (a site-wide
-subscription: that many times the site's formations) until the main loop moves them into its
+"""Samples per formation of the site that the RSS or the attitude subscription's FIFO channel holds
+until the main loop moves them into its
 inbox as bytes, every pass: Zenoh's receive threads put them there without running Python, so
 they never wait for the GIL, which the fuser's main loop holds most of the time (as callbacks
 they cost the process more CPU than the fusing). 64 are 3 s of a formation's 20 messages a
@@ -119,8 +118,6 @@ COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "att
 
 # Inbox item kinds.
 RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
-SITE_WIDE = ""
-"""The key of `subscriptions` for the pair of the whole site's (no formation is named "")."""
 
 
 class FuseConfig(msgspec.Struct, frozen=True):
@@ -239,9 +236,11 @@ def main(config: FuseConfig) -> int:
 
         def drain(kind: str, from_channels: list[tuple[zenoh.Subscriber, int]]) -> None:
             """Queue what `from_channels` hold as one batch of `kind`: the inbox's bookkeeping
-            (and the oversized count) then costs once per pass, not per message."""
+            (and the oversized count) then costs once per pass, not per message. A fuser that
+            shares the site with others skips, by key, what another fuser owns."""
             payloads: list[bytes] = []
             oversized = 0
+            mine = None if shards.owned == every else shards.owned
             for subscriber, capacity in from_channels:
                 receive = subscriber.try_recv
                 # At most what the channel holds, so that a pass ends however fast samples come.
@@ -249,6 +248,8 @@ def main(config: FuseConfig) -> int:
                     sample = receive()
                     if sample is None:
                         break
+                    if mine is not None and keys.formation_of(str(sample.key_expr)) not in mine:
+                        continue  # another fuser's: it receives the same sample
                     payload = sample.payload
                     if len(payload) > MAX_PAYLOAD_BYTES:  # dropped before it is copied
                         oversized += 1
@@ -270,40 +271,21 @@ def main(config: FuseConfig) -> int:
                 for reply in session.liveliness().get(shard_key, timeout=SHARD_QUERY_TIMEOUT_S)
                 if reply.ok is not None}
         shards.update(live)
-        subscriptions: dict[str, list[tuple[str, zenoh.Subscriber, int]]] = {}
-        """(kind, subscriber, capacity) of the RSS and attitude subscriptions, by formation, or
-        under SITE_WIDE the pair of the whole site's."""
-        channels: dict[str, list[tuple[zenoh.Subscriber, int]]] = {ATTITUDE: [], RSS: []}
-        """The same subscriptions, by kind."""
+        # One pair of site-wide subscriptions, whatever this fuser owns: Zenoh's receive threads
+        # (in the fuser and in the router) pay per subscription for every sample, so a pair per
+        # owned formation cost more than receiving every formation's samples and skipping
+        # another fuser's by key (at 150 formations, 0.5 of a core with a pair each, 0.1 with
+        # one pair for all; two fusers sharing 300 formations took 470 µs per update each).
+        capacity = CHANNEL_CAPACITY * len(site.formations)
+        channels: dict[str, list[tuple[zenoh.Subscriber, int]]] = {
+            kind: [(runtime.channel_subscriber(key, capacity), capacity)]
+            for kind, key in ((RSS, keys.rss(site.site)), (ATTITUDE, keys.attitude(site.site)))}
+        # Room in the inbox for all that the channels can hold: a pass that drains full
+        # channels (the warm-up, when every track's first fix takes some 5 ms) then drops
+        # nothing that the channels had kept; the byte bound still caps its memory.
+        inbox.capacity = max(INBOX_CAPACITY, 2 * capacity)
         publishers: dict[str, object] = {}
         every = frozenset(f.name for f in site.formations)
-
-        def follow(owned: set[str]) -> None:
-            """Subscribe to the RSS and attitude of the `owned` formations: with one pair of
-            site-wide subscriptions when they are all the site's, else a pair per formation.
-            Zenoh's receive threads pay per subscription for every sample (at 150 formations,
-            0.5 of a core with a pair each, 0.1 with one pair for all)."""
-            wanted = {SITE_WIDE} if owned == every else owned
-            for name in set(subscriptions) - wanted:
-                for kind, subscriber, capacity in subscriptions.pop(name):
-                    if name == SITE_WIDE:  # what came for the formations kept
-                        drain(kind, [(subscriber, capacity)])
-                    channels[kind].remove((subscriber, capacity))
-                    runtime.undeclare(subscriber)
-            for name in wanted - set(subscriptions):
-                formation = keys.ANY if name == SITE_WIDE else name
-                capacity = CHANNEL_CAPACITY * (len(every) if name == SITE_WIDE else 1)
-                subscriptions[name] = [
-                    (kind, runtime.channel_subscriber(key, capacity), capacity)
-                    for kind, key in ((RSS, keys.rss(site.site, formation)),
-                                      (ATTITUDE, keys.attitude(site.site, formation)))]
-                for kind, subscriber, _ in subscriptions[name]:
-                    channels[kind].append((subscriber, capacity))
-            # Room in the inbox for all that the channels can hold: a pass that drains full
-            # channels (the warm-up, when every track's first fix takes some 5 ms) then drops
-            # nothing that the channels had kept; the byte bound still caps its memory.
-            inbox.capacity = max(INBOX_CAPACITY, sum(capacity for held in channels.values()
-                                                     for _, capacity in held))
 
         def publish_for(name: str) -> None:
             publishers[name] = session.declare_publisher(keys.estimate(site.site, name))
@@ -311,7 +293,6 @@ def main(config: FuseConfig) -> int:
         for name in config.formations:
             if name in shards.owned:
                 publish_for(name)
-        follow(set(shards.owned))
         model_key = keys.calibration_model(site.site)
         if current.model is None:
             session.declare_subscriber(model_key,
@@ -450,7 +431,6 @@ def main(config: FuseConfig) -> int:
             for name in gained:
                 publish_for(name)
                 fuser.own(site.formation_by_name[name])
-            follow(set(shards.owned))
             resume(set(gained))
             if gained or lost:
                 log.info("fusers %s: took %d formation(s), handed %d over; fusing %d",

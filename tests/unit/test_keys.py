@@ -50,3 +50,10 @@ def test_parse_rejects_non_cofuse_keys(key):
 def test_bad_chunks_are_rejected(bad):
     with pytest.raises(keys.KeyExprError, match="formation"):
         keys.estimate("lab", bad)
+
+
+def test_the_formation_of_an_rss_or_attitude_key_is_its_fourth_chunk():
+    assert keys.formation_of(keys.rss("lab", "cart1", "gw0")) == "cart1"
+    assert keys.formation_of(keys.attitude("lab", "cart-2", "mn2a")) == "cart-2"
+    assert keys.formation_of(keys.rss("lab", "cart1", "gw0")) == \
+        keys.parse(keys.rss("lab", "cart1", "gw0")).formation
