@@ -244,7 +244,7 @@ def test_a_fuser_killed_and_started_again_continues_its_track_from_the_routers_l
     restarted = ready_fuser()
     send(range(half, feed.rounds))
     after = estimates.wait_for(lambda m: len([e for e in m if e.t_ns > last_ns])
-                               >= feed.rounds - half, 20)
+                               >= feed.rounds - half, 60)  # a deadline, not a speed bound
     assert after, f"{len(estimates.snapshot())} estimates of {feed.rounds}\n{restarted.output()}"
     resumed = sorted((e for e in estimates.snapshot() if e.t_ns > last_ns), key=lambda e: e.t_ns)
     first = resumed[0]

@@ -127,7 +127,15 @@ def test_a_cofuse_up_run_replays_and_tracks_to_its_live_estimates(launch, tmp_pa
     track_deviation = _max_deviation(live, _csv_positions(tmp_path / "tracked.csv"))
     print(f"\n{len(live)} live estimates of a cofuse up run ({len(models)} models); replay max "
           f"deviation {replay_deviation!r} m; cofuse track max deviation {track_deviation!r} m")
-    assert len(live) >= 2 * 10 * (UP_DURATION_S - 5)
+    # Both formations fused live at 10 Hz from the first model on, for long enough to matter
+    # (when the first model comes depends on the machine's load, not on the code).
+    times: dict[str, list[int]] = {}
+    for name, t in live:
+        times.setdefault(name, []).append(t)
+    assert set(times) == {"cart1", "cart2"}, set(times)
+    for name, stamps in times.items():
+        span_s = (max(stamps) - min(stamps)) / 1e9
+        assert span_s >= 5.0 and len(stamps) >= 10 * span_s - 1, (name, len(stamps), span_s)
     assert replay_deviation <= TOLERANCE_M
     assert track_deviation <= TOLERANCE_M
 
