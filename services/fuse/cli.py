@@ -2,8 +2,9 @@
 
 Subscribes to the site's RSS batches (cofuse/{site}/rss/*/*) and attitude
 (cofuse/{site}/attitude/*/*), of which it keeps its formations' (a fuser sharing the site with
-others skips theirs by key), and the calibration model (cofuse/{site}/calibration/model, queried at start so that a fuser started long after
-`cofuse calibrate` has the current model at once). It groups each formation's readings into
+others skips theirs by key), and the calibration model (cofuse/{site}/calibration/model,
+queried at start so that a fuser started long after `cofuse calibrate` has the current model at
+once). It groups each formation's readings into
 epochs — coordinator rounds by `beacon_seq`, or fixed windows of message time for receivers that
 report on their own clocks (--grouping, shared/tracking/rounds.py) — holds each epoch until every IMU of the formation has reported a sample at or after the
 round's time, takes each node's attitude nearest in time among the two samples bracketing it
@@ -83,7 +84,7 @@ before it is copied or decoded (counted as `oversized`); the inbox itself is bou
 (shared/inbox.py, 64 MiB)."""
 INBOX_CAPACITY = 10_000
 """Messages the inbox holds at least (10 s of 10 Hz beacons from 50 two-node formations), and
-more with many formations: as many as the FIFO channels can hold (see `follow`)."""
+more with many formations: as many as the FIFO channels can hold (see `channels` in main)."""
 MODEL_INBOX_CAPACITY = 100
 """Models and replies to the model query waiting for the next pass: a handful at most (the
 calibration service publishes one every few minutes); a flood on the model's key is dropped."""
@@ -96,11 +97,11 @@ as much as one formation's alone (`cofuse bench engine`: some 200 µs at K = 1, 
 formation at K = 100), and empty channels are polled 100 times a second. 10 ms is a fifth of the
 processing latency allowed (50 ms p99); a loaded fuser's passes take longer and never sleep."""
 CHANNEL_CAPACITY = 64
-"""Samples per formation of the site that the RSS or the attitude subscription's FIFO channel holds
-until the main loop moves them into its
-inbox as bytes, every pass: Zenoh's receive threads put them there without running Python, so
-they never wait for the GIL, which the fuser's main loop holds most of the time (as callbacks
-they cost the process more CPU than the fusing). 64 are 3 s of a formation's 20 messages a
+"""Samples per formation of the site that the RSS or the attitude subscription's FIFO channel
+holds until the main loop moves them into its inbox as bytes, every pass: Zenoh's receive
+threads put them there without running Python, so they never wait for the GIL, which the
+fuser's main loop holds most of the time (as callbacks they cost the process more CPU than the
+fusing). 64 are 3 s of a formation's 20 messages a
 second, far longer than a pass; a full channel makes Zenoh wait (back-pressure towards the
 router), and rounds the router then drops show as `missing_rounds`."""
 BACKLOG = INBOX_CAPACITY  # messages kept while no model is known (see phase 1)
