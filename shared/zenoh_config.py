@@ -43,6 +43,14 @@ Zenoh while it arrives, before any buffer of that size exists, so a flood of hug
 grow a process's memory. cofuse's largest messages are a few tens of KiB (a round of 1 000 RNs is
 about 20 KiB); the services' own payload limits (64 KiB and below, counted as `oversized`) sit
 under it. Zenoh does not report these drops to cofuse: they appear in no counter."""
+TX_QUEUE_BATCHES = 16
+"""Batches (up to 64 KiB each, allocated when used) that a link's data queue holds before Zenoh
+drops a put (`transport/link/tx/queue/size/data`; Zenoh's own default is 2, its maximum 16).
+Zenoh batches for about 1 ms, so 2 batches are a couple of milliseconds of traffic: a sender
+whose transmit thread is not scheduled for longer — any process on a loaded 2-core gateway —
+dropped readings and estimates that nothing counted (`cofuse bench pipeline` at 500 formations:
+0.1–0.2 % of the rounds lost on the way; with 16, none in five runs). A slow receiver still
+meets Zenoh's drop policy, only later."""
 MODES = ("client", "peer", "router")
 # Link protocols that never leave the machine; every other one must name a loopback host.
 LOCAL_PROTOCOLS = frozenset({"unixsock-stream", "unixpipe", "serial"})
@@ -62,7 +70,8 @@ def safe_defaults(mode: Mode) -> dict:
                     "timeout_ms": CONNECT_ATTEMPT_MS, "retry": dict(CONNECT_RETRY)},
         "listen": {"endpoints": listen},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"rx": {"max_message_size": MAX_MESSAGE_BYTES}}},
+        "transport": {"link": {"rx": {"max_message_size": MAX_MESSAGE_BYTES},
+                               "tx": {"queue": {"size": {"data": TX_QUEUE_BATCHES}}}}},
     }
 
 

@@ -137,6 +137,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           help="keep each run's site file, model, process logs and records in "
                                "DIR/K{K} (default: a temporary directory, removed)")
     pipeline.add_argument("--seed", type=int, default=0, help="seed of the RSS noise (default 0)")
+    pipeline.add_argument("--transport-only", action="store_true",
+                          help="replace each fuser by a relay that receives as a fuser does and "
+                               "publishes an estimate per complete round without fusing "
+                               "(services/bench/relay.py): what carrying the messages alone "
+                               "costs the machine, the floor under any fuser at that load")
 
     from cofuse.shared.service import add_service_arguments
 
@@ -157,6 +162,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     load.add_argument("--seed", type=int, default=0, help="seed of the RSS noise (default 0)")
     add_service_arguments(load)
 
+    relay = benchmarks.add_parser("relay", help="the fuser stand-in of `bench pipeline --transport-only` (a process of it)",
+                                  description="Receive as `cofuse fuse` does and publish an Estimate-sized message "
+                                              "per complete round, without fusing (see services/bench/relay.py).")
+    relay.add_argument("--instances", required=True, metavar="NAME[,NAME...]",
+                       help="every relay instance of the run, this one included: they split the "
+                            "formations as fusers do")
+    add_service_arguments(relay, instance="f0")
+
     consume = benchmarks.add_parser("consume", help="the pipeline benchmark's consumer (a process of `bench pipeline`)",
                                     description="Note every estimate's arrival time, formation and t_ns until stopped, "
                                                 "then write them to --out (see services/bench/consumer.py).")
@@ -175,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.benchmark == "load":
         from cofuse.services.bench.load import SERVICE, build_config, main
+    elif args.benchmark == "relay":
+        from cofuse.services.bench.relay import SERVICE, build_config, main
     else:
         from cofuse.services.bench.consumer import SERVICE, build_config, main
     return run_service(args, SERVICE, build_config, main)
@@ -246,12 +261,14 @@ def _run_pipeline(args: argparse.Namespace) -> int:
             formations=args.formations, rate_hz=args.rate, imu_rate_hz=args.imu_rate,
             duration_s=args.duration, warmup_s=args.warmup, fusers=args.fusers,
             routers=args.routers, json_path=None if args.json is None else str(args.json),
-            run_dir=None if args.run_dir is None else str(args.run_dir), seed=args.seed),
+            run_dir=None if args.run_dir is None else str(args.run_dir), seed=args.seed,
+            transport_only=args.transport_only),
             pipeline.PipelineConfig)
     except (ValueError, msgspec.ValidationError) as error:
         return _usage_error(args, error)
+    fusers = "relay(s) that fuse nothing" if config.transport_only else "fuser(s)"
     print(f"pipeline: {config.rate_hz:g} Hz rounds, attitude {config.imu_rate_hz:g} Hz, "
-          f"{config.fusers} fuser(s), {config.routers} router(s); warm-up {config.warmup_s:g} s "
+          f"{config.fusers} {fusers}, {config.routers} router(s); warm-up {config.warmup_s:g} s "
           f"excluded, {config.duration_s:g} s measured per K")
     print(pipeline.HEADER, flush=True)
     try:

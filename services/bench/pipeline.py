@@ -92,6 +92,8 @@ class PipelineConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     run_dir: str | None = None
     """Where each run's site, model, logs and records go (kept); None: a temporary directory."""
     seed: int = 0
+    transport_only: bool = False
+    """Relays that fuse nothing in place of the fusers (services/bench/relay.py)."""
 
     def __post_init__(self) -> None:
         if self.fusers > min(self.formations):
@@ -151,10 +153,12 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
                                     "--connect", fuser_side, *common), STAGE_CONSUMER))
         # The fusers share the site's formations by rendezvous hashing over their liveliness
         # tokens (services/fuse/shards.py); the warm-up covers them finding each other.
+        names = [f"f{i}" for i in range(config.fusers)]
+        fuser = (("bench", "relay", "--instances", ",".join(names)) if config.transport_only
+                 else ("fuse", "--model", str(model_file)))
         fusers = [supervisor.start(ProcessSpec(
-            f"fuse/f{i}", ("fuse", "--model", str(model_file), "--instance", f"f{i}",
-                           "--connect", fuser_side, *common), STAGE_FUSERS))
-            for i in range(config.fusers)]
+            f"fuse/{name}", (*fuser, "--instance", name, "--connect", fuser_side, *common),
+            STAGE_FUSERS)) for name in names]
         expected = {child.name for child in (consumer, *fusers)}
         if config.routers == 2:
             expected.add(f"router/{ROUTERS[0]}")  # its Health reaching the second router
@@ -201,7 +205,8 @@ def measure(config: PipelineConfig, K: int, run_dir: Path) -> stats.PipelineRow:
                            attitude_published=load_report.published_attitude,
                            load_lag_p99_ms=load_report.lag_p99_ms,
                            load_lag_max_ms=load_report.lag_max_ms,
-                           load_kept_up=load_report.kept_up)
+                           load_kept_up=load_report.kept_up,
+                           transport_only=config.transport_only)
 
 
 def _start_routers(supervisor: Supervisor, count: int, common: tuple[str, ...]) -> list[str]:

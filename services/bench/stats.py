@@ -212,6 +212,8 @@ class PipelineRow(msgspec.Struct, frozen=True):
     load_lag_p99_ms: float
     load_lag_max_ms: float
     load_kept_up: bool
+    transport_only: bool = False
+    """The fusers were relays that fuse nothing (`--transport-only`, services/bench/relay.py)."""
 
 
 def latencies(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival,
@@ -317,7 +319,8 @@ def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, 
               fusers: Sequence[str], routers: int,
               warmup_s: float, readings_per_round: int, consumer_dropped: int,
               rss_published: int, attitude_published: int, load_lag_p99_ms: float,
-              load_lag_max_ms: float, load_kept_up: bool) -> PipelineRow:
+              load_lag_max_ms: float, load_kept_up: bool,
+              transport_only: bool = False) -> PipelineRow:
     """One row of the benchmark; `fusers` names the fuser processes in `usage` and `health`,
     `final_health` has the Health each published as it stopped (see FuserHealth)."""
     split = latencies(schedule, window_ns, arrival, readings_per_round)
@@ -376,7 +379,7 @@ def summarize(schedule: Schedule, window_ns: tuple[int, int], arrival: Arrival, 
         memory_peak_mb=usage.memory_peak_mb, fuser_memory_growth=growth,
         fuser_us_per_update=fuser_cpu_s / split.delivered * 1e6 if split.delivered else math.nan,
         load_lag_p99_ms=load_lag_p99_ms, load_lag_max_ms=load_lag_max_ms,
-        load_kept_up=load_kept_up)
+        load_kept_up=load_kept_up, transport_only=transport_only)
 
 
 def knee(rows: Iterable[PipelineRow], max_processing_p99_ms: float = MAX_PROCESSING_P99_MS

@@ -50,11 +50,12 @@ from pathlib import Path
 import msgspec
 import zenoh
 from cofuse.services.fuse.current_model import CurrentModel
+from cofuse.services.fuse.intake import INBOX_CAPACITY, MAX_PAYLOAD_BYTES, RSS, Intake
 from cofuse.services.fuse.shards import ShardMap
 from cofuse.shared import keys
 from cofuse.shared.clock import add_clock_check_argument
 from cofuse.shared.config import ConfigError
-from cofuse.shared.inbox import BatchInbox, Inbox
+from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import PathLossModelMsg, encode
 from cofuse.shared.recording.files import RecordingError
 from cofuse.shared.recording.model_file import load_model
@@ -78,13 +79,6 @@ from cofuse.shared.tracking.settings import (
 log = logging.getLogger("cofuse.fuse")
 
 SERVICE = "fuse"
-MAX_PAYLOAD_BYTES = 64 * 1024
-"""A coordinator round of 2 nodes heard by 1 000 RNs is about 20 KiB; a larger payload is dropped
-before it is copied or decoded (counted as `oversized`); the inbox itself is bounded in bytes too
-(shared/inbox.py, 64 MiB)."""
-INBOX_CAPACITY = 10_000
-"""Messages the inbox holds at least (10 s of 10 Hz beacons from 50 two-node formations), and
-more with many formations: as many as the FIFO channels can hold (see `channels` in main)."""
 MODEL_INBOX_CAPACITY = 100
 """Models and replies to the model query waiting for the next pass: a handful at most (the
 calibration service publishes one every few minutes); a flood on the model's key is dropped."""
@@ -96,14 +90,6 @@ formations whose rounds came in those 10 ms are fused in one stacked update, whi
 as much as one formation's alone (`cofuse bench engine`: some 200 µs at K = 1, a few µs per
 formation at K = 100), and empty channels are polled 100 times a second. 10 ms is a fifth of the
 processing latency allowed (50 ms p99); a loaded fuser's passes take longer and never sleep."""
-CHANNEL_CAPACITY = 64
-"""Samples per formation of the site that the RSS or the attitude subscription's FIFO channel
-holds until the main loop moves them into its inbox as bytes, every pass: Zenoh's receive
-threads put them there without running Python, so they never wait for the GIL, which the
-fuser's main loop holds most of the time (as callbacks they cost the process more CPU than the
-fusing). 64 are 3 s of a formation's 20 messages a
-second, far longer than a pass; a full channel makes Zenoh wait (back-pressure towards the
-router), and rounds the router then drops show as `missing_rounds`."""
 BACKLOG = INBOX_CAPACITY  # messages kept while no model is known (see phase 1)
 MODEL_QUERY_TIMEOUT_S = 2.0
 MODEL_RETRY_S = 1.0  # while no model is known, ask again this often (a calibration service
@@ -117,8 +103,8 @@ COUNTERS = ("batches", "attitude_samples", "models", "epochs", "estimates", "att
             "handed_over", "latency_p50_ms", "latency_p99_ms", "estimates_per_s", "ahead_of_clock", "behind_clock", "oversized",
             "missing_rounds")
 
-# Inbox item kinds.
-RSS, ATTITUDE, MODEL, MODEL_REPLY = "rss", "attitude", "model", "model_reply"
+# Model inbox item kinds.
+MODEL, MODEL_REPLY = "model", "model_reply"
 
 
 class FuseConfig(msgspec.Struct, frozen=True):
@@ -218,48 +204,11 @@ def main(config: FuseConfig) -> int:
         if runtime.session is None:
             return 0
         session = runtime.session
-        # RSS and attitude: (kind, payload bytes) items — bytes, not Samples, which hold Zenoh's
-        # receive buffers (10 000 Samples are about 200 MB) — that this loop drains from the
-        # FIFO channels and queues in batches, bounded in items and in bytes (shared/inbox.py).
-        inbox: BatchInbox = runtime.watch(BatchInbox(counters, INBOX_CAPACITY))
         # The model's subscription (a message every few minutes) and the replies to its query
         # come as callbacks on Zenoh's threads, which only keep the payload's bytes (or the
         # Reply) in an inbox of their own.
         models: Inbox = Inbox(counters, MODEL_INBOX_CAPACITY, name="model_inbox",
                               max_payload_bytes=MAX_PAYLOAD_BYTES)
-
-        def pull() -> None:
-            """Move what the RSS and attitude channels hold into the inbox as payload bytes.
-            Attitude first: a round is released once its nodes' samples at or after its time
-            are there, so the samples that came with it are taken before it."""
-            for kind in (ATTITUDE, RSS):
-                drain(kind, channels[kind])
-
-        def drain(kind: str, from_channels: list[tuple[zenoh.Subscriber, int]]) -> None:
-            """Queue what `from_channels` hold as one batch of `kind`: the inbox's bookkeeping
-            (and the oversized count) then costs once per pass, not per message. A fuser that
-            shares the site with others skips, by key, what another fuser owns."""
-            payloads: list[bytes] = []
-            oversized = 0
-            mine = None if shards.owned == every else shards.owned
-            for subscriber, capacity in from_channels:
-                receive = subscriber.try_recv
-                # At most what the channel holds, so that a pass ends however fast samples come.
-                for _ in range(capacity):
-                    sample = receive()
-                    if sample is None:
-                        break
-                    if mine is not None and keys.formation_of(str(sample.key_expr)) not in mine:
-                        continue  # another fuser's: it receives the same sample
-                    payload = sample.payload
-                    if len(payload) > MAX_PAYLOAD_BYTES:  # dropped before it is copied
-                        oversized += 1
-                    else:
-                        payloads.append(payload.to_bytes())
-            if oversized:
-                counters.drop("oversized", f"a {kind} payload over {MAX_PAYLOAD_BYTES} bytes",
-                              n=oversized)
-            inbox.offer(kind, payloads)
 
         # Ownership: the formations that rendezvous hashing over the ready fusers gives this
         # one (services/fuse/shards.py), followed as fusers come and go.
@@ -272,21 +221,18 @@ def main(config: FuseConfig) -> int:
                 for reply in session.liveliness().get(shard_key, timeout=SHARD_QUERY_TIMEOUT_S)
                 if reply.ok is not None}
         shards.update(live)
-        # One pair of site-wide subscriptions, whatever this fuser owns: Zenoh's receive threads
-        # (in the fuser and in the router) pay per subscription for every sample, so a pair per
-        # owned formation cost more than receiving every formation's samples and skipping
-        # another fuser's by key (at 150 formations, 0.5 of a core with a pair each, 0.1 with
-        # one pair for all; two fusers sharing 300 formations took 470 µs per update each).
-        capacity = CHANNEL_CAPACITY * len(site.formations)
-        channels: dict[str, list[tuple[zenoh.Subscriber, int]]] = {
-            kind: [(runtime.channel_subscriber(key, capacity), capacity)]
-            for kind, key in ((RSS, keys.rss(site.site)), (ATTITUDE, keys.attitude(site.site)))}
-        # Room in the inbox for all that the channels can hold: a pass that drains full
-        # channels (the warm-up, when every track's first fix takes some 5 ms) then drops
-        # nothing that the channels had kept; the byte bound still caps its memory.
-        inbox.capacity = max(INBOX_CAPACITY, 2 * capacity)
-        publishers: dict[str, object] = {}
+        # RSS and attitude: (kind, payload bytes) items that this loop drains from the site's
+        # subscriptions in batches, bounded in items and in bytes (services/fuse/intake.py).
+        intake = Intake(runtime, site.site, len(site.formations), counters)
+        inbox, pull = intake.inbox, intake.pull
         every = frozenset(f.name for f in site.formations)
+
+        def keep_owned() -> None:
+            """A fuser that shares the site with others skips, by key, what another owns."""
+            intake.only = None if shards.owned == every else frozenset(shards.owned)
+
+        keep_owned()
+        publishers: dict[str, object] = {}
 
         def publish_for(name: str) -> None:
             publishers[name] = session.declare_publisher(keys.estimate(site.site, name))
@@ -432,6 +378,7 @@ def main(config: FuseConfig) -> int:
             for name in gained:
                 publish_for(name)
                 fuser.own(site.formation_by_name[name])
+            keep_owned()
             resume(set(gained))
             if gained or lost:
                 log.info("fusers %s: took %d formation(s), handed %d over; fusing %d",

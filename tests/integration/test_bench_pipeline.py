@@ -79,3 +79,32 @@ def test_estimates_fused_on_the_second_router_come_from_readings_on_the_first(la
         assert all(health["healths"] >= 2 for health in row["fuser_health"].values())
         for name, peak in row["memory_peak_mb"].items():
             assert peak >= row["memory_after_warmup_mb"][name] > 0
+
+
+def test_transport_only_relays_receive_as_fusers_do_and_deliver_every_formation(launch, tmp_path):
+    """`--transport-only`: each fuser replaced by a `bench relay` process (services/bench/
+    relay.py) that receives as a fuser does and publishes an estimate per complete round: the
+    consumer gets every formation's, with whole rounds' readings, and the relays took every
+    reading the generator published, between them."""
+    out, runs = tmp_path / "rows.json", tmp_path / "runs"
+    bench = launch("bench", "pipeline", "--formations", "3", "--rate", "10", "--imu-rate", "10",
+                   "--warmup", "1", "--duration", "2", "--fusers", "2", "--transport-only",
+                   "--json", out, "--run-dir", runs)
+    code = bench.wait(HANG_GUARD_S)
+    assert code == 0, bench.output()
+    assert "relay(s) that fuse nothing" in bench.output()
+    [row] = json.loads(out.read_text())
+    assert row["transport_only"] is True and row["fusers"] == 2
+    run = runs / "K3"
+    processes = json.loads((run / "processes.json").read_text())
+    for name in ("fuse/f0", "fuse/f1"):
+        assert processes[name][:4] == ["bench", "relay", "--instances", "f0,f1"]
+    notes = msgspec.msgpack.decode((run / "arrivals.msgpack").read_bytes(), type=Arrivals)
+    assert set(notes.formation) == {f.name for f in load_site(run / "site.toml").formations}
+    assert set(notes.readings) == {20}  # 2 MNs x 10 RNs: whole rounds only
+    assert row["rss_received"] == row["rss_published"] == 40 * 2 * 3
+    assert row["attitude_received"] == row["attitude_published"]
+    assert row["lost_on_the_way"] == 0
+    assert 0 < row["delivered_per_s"] <= row["offered_per_s"] == pytest.approx(30)
+    assert 0 <= row["attitude_wait_p99_ms"] <= 100.0
+    assert row["processing_p50_ms"] >= 0  # released only once the attitude is in, as a fuser

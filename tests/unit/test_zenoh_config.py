@@ -8,6 +8,7 @@ import json
 import logging
 
 import pytest
+import zenoh
 
 from cofuse.shared import zenoh_config
 from cofuse.shared.config import ConfigError
@@ -145,3 +146,22 @@ def test_a_bad_file_is_a_configuration_error_naming_it(tmp_path, write, text, me
     with pytest.raises(ConfigError, match=message) as error:
         parse("--config", path)
     assert path in str(error.value)
+
+
+def test_the_data_queue_outlasts_a_sender_that_is_not_scheduled_for_a_while(write):
+    """cofuse's processes queue 16 batches of data per link (Zenoh's maximum) before Zenoh drops
+    a put, not Zenoh's 2: on a loaded machine a few ms without the transmit thread lost readings
+    (shared/zenoh_config.TX_QUEUE_BATCHES). The other priorities keep Zenoh's default, and a
+    user's file still decides."""
+    zenoh_default = zenoh.Config()
+    config = parse().to_config()
+    sizes = value(config, "transport/link/tx/queue/size")
+    assert sizes["data"] == zenoh_config.TX_QUEUE_BATCHES == 16
+    assert {k: v for k, v in sizes.items() if k != "data"} == {
+        k: v for k, v in value(zenoh_default, "transport/link/tx/queue/size").items()
+        if k != "data"}
+    assert value(config, "transport/link/rx/max_message_size") == zenoh_config.MAX_MESSAGE_BYTES
+    path = write("{ transport: { link: { tx: { queue: { size: { data: 4 } } } } } }")
+    assert value(parse("--config", path).to_config(), "transport/link/tx/queue/size/data") == 4
+    with zenoh.open(parse("--mode", "peer").to_config()) as session:  # Zenoh takes it
+        assert str(session.zid())
