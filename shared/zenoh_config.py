@@ -44,13 +44,19 @@ grow a process's memory. cofuse's largest messages are a few tens of KiB (a roun
 about 20 KiB); the services' own payload limits (64 KiB and below, counted as `oversized`) sit
 under it. Zenoh does not report these drops to cofuse: they appear in no counter."""
 TX_QUEUE_BATCHES = 16
-"""Batches (up to 64 KiB each, allocated when used) that a link's data queue holds before Zenoh
-drops a put (`transport/link/tx/queue/size/data`; Zenoh's own default is 2, its maximum 16).
-Zenoh batches for about 1 ms, so 2 batches are a couple of milliseconds of traffic: a sender
-whose transmit thread is not scheduled for longer — any process on a loaded 2-core gateway —
-dropped readings and estimates that nothing counted (`cofuse bench pipeline` at 500 formations:
-0.1–0.2 % of the rounds lost on the way; with 16, none in five runs). A slow receiver still
-meets Zenoh's drop policy, only later."""
+TX_BATCH_BYTES = 16 * 1024
+"""How many batches a link's data queue holds before Zenoh drops a put
+(`transport/link/tx/queue/size/data`; Zenoh's own default is 2, its maximum 16), and how large a
+batch is (`transport/link/tx/batch_size`, Zenoh's default 65 535 bytes). Zenoh batches for about
+1 ms, so 2 batches are a couple of milliseconds of traffic: a sender whose transmit thread is not
+scheduled for longer — any process on a loaded 2-core gateway — dropped readings and estimates
+that nothing counted (`cofuse bench pipeline` at 500 formations: 0.1–0.2 % of the rounds lost on
+the way; with 16 batches, none in seven runs). 16 batches of 64 KiB, though, cost the fuser
+about a tenth more CPU and its processing latency with it (K = 300: 0.67–0.76 core against
+0.62–0.67), which 16 batches of 16 KiB do not (0.64–0.65), in a quarter of the memory the queue
+cycles through. Either way the queue holds some 16 ms of traffic: a batch leaves after about
+1 ms, long before cofuse's messages (under 1 KiB but for a rare large round, which Zenoh
+fragments) fill 16 KiB. A slow receiver still meets Zenoh's drop policy, only later."""
 MODES = ("client", "peer", "router")
 # Link protocols that never leave the machine; every other one must name a loopback host.
 LOCAL_PROTOCOLS = frozenset({"unixsock-stream", "unixpipe", "serial"})
@@ -71,7 +77,8 @@ def safe_defaults(mode: Mode) -> dict:
         "listen": {"endpoints": listen},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"link": {"rx": {"max_message_size": MAX_MESSAGE_BYTES},
-                               "tx": {"queue": {"size": {"data": TX_QUEUE_BATCHES}}}}},
+                               "tx": {"queue": {"size": {"data": TX_QUEUE_BATCHES}},
+                                      "batch_size": TX_BATCH_BYTES}}},
     }
 
 

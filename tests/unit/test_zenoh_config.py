@@ -149,9 +149,9 @@ def test_a_bad_file_is_a_configuration_error_naming_it(tmp_path, write, text, me
 
 
 def test_the_data_queue_outlasts_a_sender_that_is_not_scheduled_for_a_while(write):
-    """cofuse's processes queue 16 batches of data per link (Zenoh's maximum) before Zenoh drops
-    a put, not Zenoh's 2: on a loaded machine a few ms without the transmit thread lost readings
-    (shared/zenoh_config.TX_QUEUE_BATCHES). The other priorities keep Zenoh's default, and a
+    """cofuse's processes queue 16 batches of data per link (Zenoh's maximum) of 16 KiB before
+    Zenoh drops a put, not Zenoh's 2 of 64 KiB: on a loaded machine a few ms without the transmit
+    thread lost readings (shared/zenoh_config.TX_QUEUE_BATCHES). The other priorities keep Zenoh's default, and a
     user's file still decides."""
     zenoh_default = zenoh.Config()
     config = parse().to_config()
@@ -160,6 +160,7 @@ def test_the_data_queue_outlasts_a_sender_that_is_not_scheduled_for_a_while(writ
     assert {k: v for k, v in sizes.items() if k != "data"} == {
         k: v for k, v in value(zenoh_default, "transport/link/tx/queue/size").items()
         if k != "data"}
+    assert value(config, "transport/link/tx/batch_size") == zenoh_config.TX_BATCH_BYTES == 16384
     assert value(config, "transport/link/rx/max_message_size") == zenoh_config.MAX_MESSAGE_BYTES
     path = write("{ transport: { link: { tx: { queue: { size: { data: 4 } } } } } }")
     assert value(parse("--config", path).to_config(), "transport/link/tx/queue/size/data") == 4
