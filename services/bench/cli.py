@@ -8,15 +8,17 @@
                                       generator's message stream, without transport, and its
                                       ratio to the batched engine's
   cofuse bench pipeline --formations K[,K...] [--rate HZ] [--imu-rate HZ] [--duration S]
-                        [--fusers F] [--routers 1|2] [--json PATH]
+                        [--fusers F] [--routers 1|2] [--transport-only] [--json PATH]
                                       the live pipeline as separate processes (router(s),
                                       fusers, a load generator, a consumer) under K formations:
                                       estimates offered and delivered, latency split into the
                                       attitude wait and the processing, CPU and memory of each
-                                      process, and the knee over the list of K
-  cofuse bench load ..., cofuse bench consume ...
-                                      the load generator and the consumer that `bench pipeline`
-                                      starts as processes of their own
+                                      process, and the knee over the list of K; with
+                                      --transport-only, relays that fuse nothing in place of
+                                      the fusers (the floor)
+  cofuse bench load ..., cofuse bench consume ..., cofuse bench relay ...
+                                      the load generator, the consumer and the relay that
+                                      `bench pipeline` starts as processes of their own
 """
 
 from __future__ import annotations
@@ -71,10 +73,14 @@ before the first lost round. The warm-up is excluded from every figure. Then the
 largest K with nothing lost and processing p99 <= 50 ms.
 
 The F fusers (--fusers) share the formations by rendezvous hashing over their liveliness tokens,
-as any number of `cofuse fuse` instances of a site do.
+as any number of `cofuse fuse` instances of a site do. With --transport-only each fuser is
+replaced by a relay (`cofuse bench relay`) that receives as a fuser does and publishes an
+estimate per complete round once its attitude is in, without fusing: what carrying the messages
+alone costs the machine, the floor under any fuser at that load.
 
-example:
+examples:
   cofuse bench pipeline --formations 50,100 --rate 10 --imu-rate 10 --duration 20 --json out/pipeline.json
+  cofuse bench pipeline --formations 1000 --rate 10 --imu-rate 10 --fusers 2 --transport-only
 """
 
 
@@ -168,7 +174,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     relay.add_argument("--instances", required=True, metavar="NAME[,NAME...]",
                        help="every relay instance of the run, this one included: they split the "
                             "formations as fusers do")
-    add_service_arguments(relay, instance="f0")
+    add_service_arguments(relay, instance="relay")
 
     consume = benchmarks.add_parser("consume", help="the pipeline benchmark's consumer (a process of `bench pipeline`)",
                                     description="Note every estimate's arrival time, formation and t_ns until stopped, "
