@@ -427,3 +427,49 @@ def test_inputs_stamped_far_from_the_receivers_clock_are_dropped_before_any_roun
         now[0] = T0 + seq * PERIOD
         assert len(round_of(fuser, seq, [4.0, 3.0])) == 1
     assert counters["future_timestamp"] == 0 and counters["late_readings"] == 0
+
+
+def test_fusing_leaves_no_cyclic_garbage_so_the_fuser_may_postpone_full_collections():
+    """`own_full_collections` rests on this: the fuser's data hold no reference cycles, so
+    refcounting frees what fusing leaves behind and a full collection finds nothing (measured
+    live: 0 objects in every automatic full collection at 500 formations). Rounds with attitude,
+    a jump of the carrier and a malformed payload, with the collector off, after a first run
+    (msgspec leaves a small cycle behind once per message type, when it first inspects it)."""
+    import gc
+
+    fuser, counters = make_fuser()
+    host = np.array([4.0, 3.0])
+
+    def rounds(first: int) -> list:
+        estimates = []
+        for seq in range(first, first + 60):
+            t_ns = T0 + seq * PERIOD
+            for node in CART.nodes:
+                estimates += fuser.attitude_sample(attitude(node, t_ns, 0.1), 0.0)
+            estimates += round_of(fuser, seq, host if seq < first + 40 else host + 6.0, yaw=0.1)
+        return estimates
+
+    rounds(0)
+    gc.collect()
+    gc.disable()
+    try:
+        published = len(rounds(60))  # a fuser keeps nothing of what it published
+        fuser.rss(b"\x92 not a batch", 0.0)
+        left = gc.collect()
+    finally:
+        gc.enable()
+    assert published == 60 and counters["epochs"] == 120 and counters["malformed"] == 1
+    assert left == 0
+
+
+def test_the_fuser_leaves_full_collections_to_its_loop_and_keeps_the_young_ones():
+    import gc
+
+    before = gc.get_threshold()
+    try:
+        cli.own_full_collections()
+        young, middle, full = gc.get_threshold()
+        assert (young, middle) == before[:2]
+        assert full >= 10**9  # never reached: middle collections run a few times a second
+    finally:
+        gc.set_threshold(*before)
