@@ -31,6 +31,7 @@ import numpy as np
 from cofuse.services.bench.schedule import Schedule, measured_window
 from cofuse.shared import geometry, keys
 from cofuse.shared.config import ConfigError
+from cofuse.shared.full_collections import FullCollections
 from cofuse.shared.messages import AttitudeSample, RssBatch, encode
 from cofuse.shared.pathloss import LogDistance
 from cofuse.shared.recording.files import RecordingError
@@ -266,6 +267,9 @@ class Generator:
         attitude_times, attitude_nodes, yaw = self._sweep(0)
         sent = sent_rss = sent_attitude = 0
         finished = False
+        # Its full collections paused it for up to 30 ms, 8 times in 30 s at K = 500: every
+        # message of the pause then went out late (shared/full_collections.py).
+        collections = FullCollections()
         while True:
             t_rss, t_attitude = rss_times[k], attitude_times[i]
             t = min(t_rss, t_attitude)
@@ -313,6 +317,7 @@ class Generator:
                     break
                 self._count(sent_rss, sent_attitude)
                 runtime.tick()
+                collections.tick(time.monotonic())
         self._count(sent_rss, sent_attitude)
         lag_ms = np.asarray(lags, dtype=np.float64) / 1e6 if lags else np.zeros(1)
         p99 = float(np.percentile(lag_ms, 99))

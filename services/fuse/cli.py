@@ -40,7 +40,6 @@ examples:
 from __future__ import annotations
 
 import argparse
-import gc
 import logging
 import queue
 import time
@@ -55,6 +54,7 @@ from cofuse.services.fuse.shards import ShardMap
 from cofuse.shared import keys
 from cofuse.shared.clock import add_clock_check_argument
 from cofuse.shared.config import ConfigError
+from cofuse.shared.full_collections import FullCollections
 from cofuse.shared.inbox import Inbox
 from cofuse.shared.messages import PathLossModelMsg, encode
 from cofuse.shared.recording.files import RecordingError
@@ -94,9 +94,6 @@ BACKLOG = INBOX_CAPACITY  # messages kept while no model is known (see phase 1)
 MODEL_QUERY_TIMEOUT_S = 2.0
 MODEL_RETRY_S = 1.0  # while no model is known, ask again this often (a calibration service
 # started later publishes on its own, but a put racing the fuser's subscription can be missed)
-FULL_COLLECTION_S = 600.0
-"""How often the fusing loop runs a full garbage collection, in place of the collector's own
-schedule (see `own_full_collections`)."""
 SHARD_QUERY_TIMEOUT_S = 1.0  # the ready fusers' tokens, asked once at start
 RESUME_QUERY_TIMEOUT_S = 1.0  # the last estimates, from the router's cache
 
@@ -166,19 +163,6 @@ def run(args: argparse.Namespace) -> int:
 def _describe(model: PathLossModelMsg) -> str:
     return (f"{model.kind} A={model.A:.2f} dBm n={model.n:.3f} sigma={model.sigma:.2f} dB "
             f"from {model.n_samples} samples")
-
-
-def own_full_collections() -> None:
-    """Leave full (generation 2) garbage collections to the fusing loop, every
-    FULL_COLLECTION_S. On the collector's schedule they paused a loaded fuser for 20–32 ms,
-    7–8 times in 30 s at 500 formations (a pause is that long for every round then waiting),
-    and freed nothing: the fuser's data hold no reference cycles, which refcounting frees. The
-    young generations still run as before and free the few cycles there are (exceptions'
-    tracebacks, some hundreds in 30 s); only a cycle that outlives them waits for the loop's
-    collection. Measured with `cofuse bench pipeline --formations 500 --imu-rate 10`, processing
-    p99 27.0 and 49.7 ms against 55.8 and 41.5 ms in alternating runs (docs/scaling.md)."""
-    young, middle, _ = gc.get_threshold()
-    gc.set_threshold(young, middle, 1_000_000_000)  # about a century of middle collections
 
 
 class LoadGauges:
@@ -332,11 +316,8 @@ def main(config: FuseConfig) -> int:
                       clock=time.time_ns if config.clock_check else None)
         gauges = LoadGauges(counters)
         # The modules, the site and the formations' state live as long as the process: out of
-        # the collector's sight, its full collections (30 ms at 200 formations, in the middle of
-        # a pass) become rare and short.
-        gc.collect()
-        gc.freeze()
-        own_full_collections()
+        # the collector's sight; its full collections come from this loop (shared/full_collections.py).
+        collections = FullCollections()
 
         def resume(names: set[str]) -> None:
             """Continue each formation in `names` from its last published estimate (the
@@ -414,7 +395,6 @@ def main(config: FuseConfig) -> int:
         publish(fuser.take(backlog, time.monotonic()))
         counters.set("waiting_for_model", 0)
         next_gauges = time.monotonic() + config.health_period
-        next_full_collection = time.monotonic() + FULL_COLLECTION_S
         while not runtime.stopping:
             started = time.monotonic()
             follow_members()
@@ -425,9 +405,7 @@ def main(config: FuseConfig) -> int:
             if started >= next_gauges:
                 next_gauges = started + config.health_period
                 gauges.report()
-            if started >= next_full_collection:
-                next_full_collection = started + FULL_COLLECTION_S
-                gc.collect()
+            collections.tick(started)
             runtime.tick()
             idle = PASS_S - (time.monotonic() - started)
             if idle > 0:

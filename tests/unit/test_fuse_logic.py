@@ -430,7 +430,7 @@ def test_inputs_stamped_far_from_the_receivers_clock_are_dropped_before_any_roun
 
 
 def test_fusing_leaves_no_cyclic_garbage_so_the_fuser_may_postpone_full_collections():
-    """`own_full_collections` rests on this: the fuser's data hold no reference cycles, so
+    """shared/full_collections.py rests on this: the fuser's data hold no reference cycles, so
     refcounting frees what fusing leaves behind and a full collection finds nothing (measured
     live: 0 objects in every automatic full collection at 500 formations). Rounds with attitude,
     a jump of the carrier and a malformed payload, with the collector off, after a first run
@@ -460,16 +460,3 @@ def test_fusing_leaves_no_cyclic_garbage_so_the_fuser_may_postpone_full_collecti
         gc.enable()
     assert published == 60 and counters["epochs"] == 120 and counters["malformed"] == 1
     assert left == 0
-
-
-def test_the_fuser_leaves_full_collections_to_its_loop_and_keeps_the_young_ones():
-    import gc
-
-    before = gc.get_threshold()
-    try:
-        cli.own_full_collections()
-        young, middle, full = gc.get_threshold()
-        assert (young, middle) == before[:2]
-        assert full >= 10**9  # never reached: middle collections run a few times a second
-    finally:
-        gc.set_threshold(*before)
