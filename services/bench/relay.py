@@ -25,19 +25,18 @@ import time
 from collections import deque
 
 import msgspec
+from cofuse.services.fuse.cli import DRAIN_MAX, PASS_S
 from cofuse.services.fuse.intake import RSS, Intake
 from cofuse.services.fuse.shards import ShardMap
 from cofuse.shared import keys
-from cofuse.shared.messages import Estimate, encode
 from cofuse.shared.config import ConfigError
+from cofuse.shared.messages import Estimate, encode
 from cofuse.shared.service import Counters, ServiceRuntime, ZenohSettings, zenoh_settings
 from cofuse.shared.site import Formation, Site, load_site
 
 log = logging.getLogger("cofuse.bench.relay")
 
 SERVICE = "fuse"  # read by the benchmark as a fuser's Health (module docstring)
-PASS_S = 0.010  # the fuser's pass (services/fuse/cli.py)
-DRAIN_MAX = 5000
 
 
 class RelayConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
