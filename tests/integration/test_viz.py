@@ -81,7 +81,10 @@ def test_viz_records_what_is_published_at_the_messages_time(launch, router, sess
     recording = tmp_path / "viz.rrd"
     viz = launch("viz", "--save", recording, "--site-config", SITE_FILE, "--connect",
                  router.endpoint, "--health-period", "0.3")
-    assert wait_alive(session, keys.alive(SITE.site, "viz", "main"), 60), viz.output()
+    # Its first Health comes from its loop, after its subscriptions, on the same link: once it is
+    # here the router has them (its liveliness token comes before them, and a model put then
+    # was lost on a loaded machine).
+    assert wait_health(session, SITE.site, "viz", "main", lambda c: True, 60), viz.output()
     put = Publisher(session).put
     model = PathLossModelMsg(t_ns=T0, kind="log", A=-37.3, n=1.92, sigma=3.0, n_samples=500,
                              residual_sigma=3.1, fitted_at_ns=T0, rx_offsets={"rn01": 0.5})
