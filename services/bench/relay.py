@@ -87,15 +87,19 @@ class Relay:
         """Each formation's newest attitude time per node."""
         self.malformed = 0
 
-    def rss(self, payload: bytes) -> list[tuple[str, bytes]]:
+    def _read(self, decoder: msgspec.msgpack.Decoder, payload: bytes):
+        """The payload's fields, or None (counted) when it is not that message."""
         try:
-            batch = _ROUND.decode(payload)
+            return decoder.decode(payload)
         except msgspec.DecodeError:
             self.malformed += 1
+            return None
+
+    def rss(self, payload: bytes) -> list[tuple[str, bytes]]:
+        batch = self._read(_ROUND, payload)
+        if batch is None or batch.formation not in self.estimates:
             return []
         name = batch.formation
-        if name not in self.estimates:
-            return []
         seen = self.open.get(name)
         if seen is None or seen[0] != batch.beacon_seq:
             seen = self.open[name] = [batch.beacon_seq, batch.t_ns, 0, 0]
@@ -108,12 +112,8 @@ class Relay:
         return self._release(name)
 
     def attitude(self, payload: bytes) -> list[tuple[str, bytes]]:
-        try:
-            sample = _SAMPLE.decode(payload)
-        except msgspec.DecodeError:
-            self.malformed += 1
-            return []
-        newest = self.newest.get(sample.formation)
+        sample = self._read(_SAMPLE, payload)
+        newest = None if sample is None else self.newest.get(sample.formation)
         if newest is None:
             return []
         if sample.t_ns > newest.get(sample.node, -1):
