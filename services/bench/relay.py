@@ -1,7 +1,7 @@
 """The pipeline benchmark's relay: a fuser that fuses nothing, for `--transport-only`.
 
-It receives exactly as `cofuse fuse` does — the site's pair of channel subscriptions drained into
-the same inbox, another instance's formations skipped by key (services/fuse/intake.py) — reads
+It receives exactly as `cofuse fuse` does — channel subscriptions to its own formations (the
+site's pair when it owns them all) drained into the same inbox (services/fuse/intake.py) — reads
 the few fields of each message it needs, and publishes, for every coordinator round whose
 nodes' batches are all in, an Estimate of the size a fuser's has (a 2-node formation's position,
 velocity, 4×4 covariance and node positions) with the round's reading time and readings on the
@@ -161,9 +161,8 @@ def main(config: RelayConfig) -> int:
             return 0
         shards = ShardMap(config.instance, [f.name for f in site.formations])
         shards.update(config.instances)
-        intake = Intake(runtime, site.site, len(site.formations), counters)
-        if len(shards.owned) < len(site.formations):
-            intake.only = frozenset(shards.owned)
+        intake = Intake(runtime, site.site, (f.name for f in site.formations), counters)
+        intake.own(shards.owned)
         owned = [f for f in site.formations if f.name in shards.owned]
         publishers = {f.name: runtime.session.declare_publisher(keys.estimate(site.site, f.name))
                       for f in owned}

@@ -1,8 +1,8 @@
 """Cooperative EKF of a site's formations: RSS batches and attitude in, fused positions out.
 
 Subscribes to the site's RSS batches (cofuse/{site}/rss/*/*) and attitude
-(cofuse/{site}/attitude/*/*), of which it keeps its formations' (a fuser sharing the site with
-others skips theirs by key), and the calibration model (cofuse/{site}/calibration/model,
+(cofuse/{site}/attitude/*/*) — a fuser sharing the site with others to its own formations'
+(cofuse/{site}/rss/{formation}/*, ...), services/fuse/intake.py — and the calibration model (cofuse/{site}/calibration/model,
 queried at start so that a fuser started long after `cofuse calibrate` has the current model at
 once). It groups each formation's readings into
 epochs — coordinator rounds by `beacon_seq`, or fixed windows of message time for receivers that
@@ -221,17 +221,12 @@ def main(config: FuseConfig) -> int:
                 for reply in session.liveliness().get(shard_key, timeout=SHARD_QUERY_TIMEOUT_S)
                 if reply.ok is not None}
         shards.update(live)
-        # RSS and attitude: (kind, payload bytes) items that this loop drains from the site's
-        # subscriptions in batches, bounded in items and in bytes (services/fuse/intake.py).
-        intake = Intake(runtime, site.site, len(site.formations), counters)
+        # RSS and attitude: (kind, payload bytes) items that this loop drains from its channel
+        # subscriptions in batches, bounded in items and in bytes; the
+        # subscriptions follow what this fuser owns (services/fuse/intake.py).
+        intake = Intake(runtime, site.site, (f.name for f in site.formations), counters)
+        intake.own(shards.owned)
         inbox, pull = intake.inbox, intake.pull
-        every = frozenset(f.name for f in site.formations)
-
-        def keep_owned() -> None:
-            """A fuser that shares the site with others skips, by key, what another owns."""
-            intake.only = None if shards.owned == every else frozenset(shards.owned)
-
-        keep_owned()
         publishers: dict[str, object] = {}
 
         def publish_for(name: str) -> None:
@@ -376,7 +371,7 @@ def main(config: FuseConfig) -> int:
             for name in gained:
                 publish_for(name)
                 fuser.own(site.formation_by_name[name])
-            keep_owned()
+            intake.own(shards.owned)
             resume(set(gained))
             if gained or lost:
                 log.info("fusers %s: took %d formation(s), handed %d over; fusing %d",
