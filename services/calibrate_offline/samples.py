@@ -60,7 +60,7 @@ def node_positions(recording: Recording, node: str, t_ns: np.ndarray, max_gap_ns
     i = formation.nodes.index(node)
     if i == 0:
         return host
-    buffer = AttitudeBuffer(attitude_max_age_ns, capacity=1 << 30)
+    buffer = AttitudeBuffer(attitude_max_age_ns, capacity=1 << 30, lag_ns=None)
     for name in formation.nodes:
         if name in recording.attitude:
             a = recording.attitude[name]

@@ -20,27 +20,42 @@ DEFAULT_ATTITUDE_MAX_AGE_NS = 500_000_000
 0.5 s at most, which moves a node 0.5 m from the host by 0.4 m — the most we tolerate."""
 
 DEFAULT_ATTITUDE_CAPACITY = 512
-"""Samples kept per node: 5 s of a 100 Hz IMU, far more than a round waits for its attitude (at
-most the maximum age in message time, see EpochAssembler)."""
+"""Samples kept per node at most: 5 s of a 100 Hz IMU."""
+
+DEFAULT_ATTITUDE_LAG_NS = 5_000_000_000
+"""How far a round's time may lag its nodes' newest attitude samples and still find the samples
+that bracket it: samples older than this (plus the maximum age) behind a node's newest are
+dropped. A round waits for its attitude at most the maximum age in message time (see
+EpochAssembler), and readings reach a fuser within a second of their attitude; 5 s is what 512
+samples of a 100 Hz IMU held. By time rather than by count alone: 512 samples of a 10 Hz IMU are
+51 s, which a fuser of a thousand formations held for no use (97 MB at 500 formations, the
+memory that grew for the first minute of every run)."""
 
 class AttitudeBuffer:
     """Recent attitude samples per mobile node, for lookups nearest in time.
 
-    Bounded (`capacity` samples per node, the oldest dropped first) and tolerant of samples that
-    arrive out of order. `nearest` only answers within `max_age_ns` of the asked time.
+    Bounded (`capacity` samples per node, the oldest dropped first; with `lag_ns`, the samples
+    more than `lag_ns` + `max_age_ns` older than the node's newest dropped too) and tolerant of
+    samples that arrive out of order. `nearest` only answers within `max_age_ns` of the asked
+    time. `lag_ns` None keeps every sample up to the capacity (an offline pass that looks up
+    any time of a recording).
     """
 
     def __init__(self, max_age_ns: int = DEFAULT_ATTITUDE_MAX_AGE_NS,
-                 capacity: int = DEFAULT_ATTITUDE_CAPACITY) -> None:
-        if max_age_ns < 0 or capacity < 1:
-            raise ValueError(f"need max_age_ns >= 0 and capacity >= 1, got {max_age_ns}, "
-                             f"{capacity}")
+                 capacity: int = DEFAULT_ATTITUDE_CAPACITY,
+                 lag_ns: int | None = DEFAULT_ATTITUDE_LAG_NS) -> None:
+        if max_age_ns < 0 or capacity < 1 or (lag_ns is not None and lag_ns < 0):
+            raise ValueError(f"need max_age_ns >= 0, capacity >= 1 and lag_ns >= 0 or None, got "
+                             f"{max_age_ns}, {capacity}, {lag_ns}")
         self.max_age_ns = int(max_age_ns)
         self.capacity = int(capacity)
+        self._keep_ns = None if lag_ns is None else int(lag_ns) + self.max_age_ns
+        """Samples this far behind a node's newest are dropped, a quarter of it at a time (one
+        deletion per node every so often, not one per sample)."""
         self._samples: dict[str, tuple[list[int], list[Angles]]] = {}
         """Node → (times, angles) of its samples in time order; a node is there once it has one
-        (and never loses it: the oldest goes only when the capacity is passed). One entry per
-        node: a fuser looks its nodes up tens of thousands of times a second."""
+        (and never loses its newest). One entry per node: a fuser looks its nodes up tens of
+        thousands of times a second."""
         self.rejected = 0
         """Samples with a non-finite angle, dropped."""
 
@@ -63,6 +78,10 @@ class AttitudeBuffer:
             values.insert(at, value)
         if len(times) > self.capacity:
             del times[0], values[0]
+        keep_ns = self._keep_ns
+        if keep_ns is not None and times[-1] - times[0] > keep_ns + (keep_ns >> 2):
+            cut = bisect.bisect_left(times, times[-1] - keep_ns)
+            del times[:cut], values[:cut]
 
     def knows(self, node: str) -> bool:
         return node in self._samples

@@ -250,6 +250,23 @@ def test_attitude_nearest_in_time_within_the_maximum_age():
     assert buffer.rejected == 1
 
 
+def test_attitude_kept_for_the_lag_behind_the_newest_sample_only():
+    """A round lagging a node's newest sample by up to `lag_ns` finds what a buffer that keeps
+    everything finds; older samples are dropped, so a slow IMU does not fill the capacity."""
+    pruned = AttitudeBuffer(max_age_ns=100, lag_ns=1000)
+    everything = AttitudeBuffer(max_age_ns=100, lag_ns=None)
+    for t in list(range(0, 5000, 100)) + [4550, 30]:          # two out of order
+        for buffer in (pruned, everything):
+            buffer.add("a", t, 0.0, 0.0, t / 1000)
+    for t in range(4900 - 1000, 5000, 7):
+        assert pruned.nearest_value("a", t) == everything.nearest_value("a", t), t
+    kept = pruned._samples["a"][0]
+    assert kept[-1] == 4900 and kept[0] >= 4900 - 1100 - 1100 // 4
+    assert len(kept) < len(everything._samples["a"][0]) / 2
+    assert pruned.nearest_value("a", 2000) is None             # too far behind: stale
+    assert pruned.has_sample_from("a", 4900) and not pruned.has_sample_from("a", 4901)
+
+
 def test_the_carrier_attitude_rule():
     buffer = AttitudeBuffer(max_age_ns=50)
     assembler = EpochAssembler("f", ["a", "b"], RN_NAMES, buffer)
