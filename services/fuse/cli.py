@@ -2,20 +2,20 @@
 
 Subscribes to the site's RSS batches (cofuse/{site}/rss/*/*) and attitude
 (cofuse/{site}/attitude/*/*) — a fuser sharing the site with others to its own formations'
-(cofuse/{site}/rss/{formation}/*, ...), services/fuse/intake.py — and the calibration model (cofuse/{site}/calibration/model,
-queried at start so that a fuser started long after `cofuse calibrate` has the current model at
-once). It groups each formation's readings into
-epochs — coordinator rounds by `beacon_seq`, or fixed windows of message time for receivers that
-report on their own clocks (--grouping, shared/tracking/rounds.py) — holds each epoch until every IMU of the formation has reported a sample at or after the
-round's time, takes each node's attitude nearest in time among the two samples bracketing it
-(within --max-attitude-age, else the estimate is flagged `attitude_stale`), advances the track by
-the time between rounds' timestamps, fuses the round with the batched EKF and publishes one
-Estimate on cofuse/{site}/estimate/{formation} per round. A round waits for its attitude until
-the newest attitude sample of any node is --max-attitude-age past it (that node's IMU went
-quiet), or for as long in wall time when no IMU reports at all. A model applies to the rounds
-from its `valid_from_ns` on (the calibration service schedules each refit a second ahead), so
-the estimates depend on message times only, and `cofuse track` on a recording of the same
-traffic reproduces them (docs/record-replay.md).
+(cofuse/{site}/rss/{formation}/*, ...), services/fuse/intake.py — and the calibration model
+(cofuse/{site}/calibration/model, queried at start so that a fuser started long after `cofuse
+calibrate` has the current model at once). It groups each formation's readings into epochs —
+coordinator rounds by `beacon_seq`, or fixed windows of message time for receivers that report on
+their own clocks (--grouping, shared/tracking/rounds.py) — holds each epoch until every IMU of the
+formation has reported a sample at or after the round's time, takes each node's attitude nearest
+in time among the two samples bracketing it (within --max-attitude-age, else the estimate is
+flagged `attitude_stale`), advances the track by the time between rounds' timestamps, fuses the
+round with the batched EKF and publishes one Estimate on cofuse/{site}/estimate/{formation} per
+round. A round waits for its attitude until the newest attitude sample of any node is
+--max-attitude-age past it (that node's IMU went quiet), or for as long in wall time when no IMU
+reports at all. A model applies to the rounds from its `valid_from_ns` on (the calibration service
+schedules each refit a second ahead), so the estimates depend on message times only, and `cofuse
+track` on a recording of the same traffic reproduces them (docs/record-replay.md).
 
 A track starts from a multilateration fix on three or more anchors and re-initialises when its
 innovations stay inconsistent (the estimate's `track_start` says so). Readings of a round already
@@ -222,8 +222,8 @@ def main(config: FuseConfig) -> int:
                 if reply.ok is not None}
         shards.update(live)
         # RSS and attitude: (kind, payload bytes) items that this loop drains from its channel
-        # subscriptions in batches, bounded in items and in bytes; the
-        # subscriptions follow what this fuser owns (services/fuse/intake.py).
+        # subscriptions in batches, bounded in items and in bytes; the subscriptions follow
+        # what this fuser owns (services/fuse/intake.py).
         intake = Intake(runtime, site.site, (f.name for f in site.formations), counters)
         intake.own(shards.owned)
         inbox, pull = intake.inbox, intake.pull

@@ -31,7 +31,7 @@ The new subscriptions are declared first and the old ones kept for RETIRE_S: a s
 was already handing to the old ones when the new ones came (its receive thread takes a sample's
 subscribers, then fills their channels, waiting while one is full) still lands in an old
 channel. Until the old ones are undeclared only they are drained; then what the new ones got
-meanwhile follows, without what both delivered (the same bytes).
+meanwhile follows, without what both delivered (the same bytes), until a pass finds no more.
 `cofuse fuse` and the pipeline benchmark's relay (services/bench/relay.py) both receive through
 this.
 """
@@ -103,8 +103,8 @@ class Intake:
         self._seen: set[bytes] = set()
         """What the retiring subscriptions delivered: the held ones' copies are dropped."""
         self._skip: set[bytes] = set()
-        """Once the retiring are undeclared, what they delivered, until a pass finds no copy of
-        it in the channels (those held were full: their copies go past one drain)."""
+        """Once the retiring are undeclared, what they delivered: left out of what the channels
+        hold until a pass finds no copy of it (a full channel's copies go past one drain)."""
         self._declared: dict[str, dict[str, zenoh.KeyExpr]] = {}
         """Per owned formation that had a pair of its own, the concrete keys declared (module
         docstring)."""
@@ -165,31 +165,25 @@ class Intake:
             self._skip = set()
 
     def _retire(self) -> None:
-        """Undeclare the retiring subscriptions, after a last drain; then what the held ones got
-        meanwhile, without the samples both had."""
+        """Undeclare the retiring subscriptions, after a last drain; the held ones are drained
+        from the next pull on, without the samples both had."""
         self._drain(self._retiring, seen=self._seen)
         for pair in self._retiring.values():
             for subscriber, _ in pair.values():
                 self.runtime.undeclare(subscriber)
         self._retiring = {}
-        self._drain(self._held, skip=self._seen)
         self._pairs.update(self._held)
         self._held = {}
         self._skip, self._seen = self._seen, set()
         self._index()
 
-    def _drain(self, pairs: dict[str, _Pair], seen: set[bytes] | None = None,
-               skip: set[bytes] | None = None) -> None:
-        """Move what `pairs` hold into the inbox; record it in `seen`, or leave out what is in
-        `skip`."""
+    def _drain(self, pairs: dict[str, _Pair], seen: set[bytes]) -> None:
+        """Move what `pairs` hold into the inbox, and into `seen`."""
         for kind in KINDS:
             payloads: list[bytes] = []
             for name, pair in pairs.items():
                 self._receive(kind, name, pair, payloads)
-            if seen is not None:
-                seen.update(payloads)
-            if skip:
-                payloads = [payload for payload in payloads if payload not in skip]
+            seen.update(payloads)
             self.inbox.offer(kind, payloads)
 
     def _index(self) -> None:
