@@ -32,7 +32,7 @@ from typing import Protocol
 
 import serial
 from cofuse.shared.config import ConfigError
-from cofuse.shared.service import Counters
+from cofuse.shared.service import Counters, StopEvent
 
 DEFAULT_LISTEN_HOST = "127.0.0.1"
 
@@ -53,7 +53,8 @@ class ReconnectingSerial:
     `port_unavailable` (failed open attempts).
     """
 
-    def __init__(self, url: str, *, baudrate: int, counters: Counters, stop: threading.Event,
+    def __init__(self, url: str, *, baudrate: int, counters: Counters,
+                 stop: threading.Event | StopEvent,
                  read_timeout: float = READ_TIMEOUT, backoff_initial: float = BACKOFF_INITIAL,
                  backoff_max: float = BACKOFF_MAX) -> None:
         self.url = url

@@ -34,6 +34,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import os
 import queue
 import signal
 import threading
@@ -109,7 +110,61 @@ def setup_logging(level: str) -> None:
     zenoh.init_log_from_env_or("error")
 
 
-_STOP_REQUESTED = threading.Event()
+class StopEvent:
+    """`threading.Event`'s `is_set`, `wait` and `set`, plus `request`, which a signal handler may
+    call.
+
+    A handler runs on the main thread between two bytecodes, and the main thread spends most of
+    its idle time in `wait`, whose condition lock it holds for a moment on the way in and out: an
+    `Event.set` in the handler then waits for that lock forever (`cofuse attitude` hung so on
+    SIGTERM, in `Condition.wait`, on a loaded machine). So `request` takes no lock: it sets the
+    flag that `is_set` reads and writes a byte to a pipe, and a daemon thread woken by that byte
+    calls `set`, which wakes whoever waits."""
+
+    def __init__(self) -> None:
+        self._flag = False
+        self._cond = threading.Condition(threading.Lock())
+        self._wake: int | None = None
+
+    def is_set(self) -> bool:
+        return self._flag
+
+    def set(self) -> None:
+        with self._cond:
+            self._flag = True
+            self._cond.notify_all()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        with self._cond:
+            if not self._flag:
+                self._cond.wait(timeout)
+            return self._flag
+
+    def request(self) -> None:
+        """`set`, safe inside a signal handler (the class docstring)."""
+        self._flag = True
+        if self._wake is None:  # no relay thread: nobody else waits on it
+            return
+        try:
+            os.write(self._wake, b"\0")
+        except OSError:  # the pipe is full: a byte is already there to wake the relay
+            pass
+
+    def relay_signals(self) -> None:
+        """Start the thread that turns `request` into `set` (once)."""
+        if self._wake is not None:
+            return
+        read, self._wake = os.pipe()
+        os.set_blocking(self._wake, False)
+
+        def relay() -> None:
+            os.read(read, 1)
+            self.set()
+
+        threading.Thread(target=relay, name="cofuse-stop-relay", daemon=True).start()
+
+
+_STOP_REQUESTED = StopEvent()
 """Process-wide: one service runs per process, and a signal stops all of it."""
 
 
@@ -123,8 +178,8 @@ class StopRequested(BaseException):
 
 
 def _request_stop(signum: int, _frame: FrameType | None) -> None:
+    _STOP_REQUESTED.request()
     log.info("received %s, stopping", signal.Signals(signum).name)
-    _STOP_REQUESTED.set()
     if _RAISE_ON_STOP:
         raise StopRequested(signal.Signals(signum).name)
 
@@ -153,12 +208,13 @@ def stop_raises() -> Iterator[None]:
         _RAISE_ON_STOP = False
 
 
-def install_stop_handlers() -> threading.Event:
+def install_stop_handlers() -> StopEvent:
     """Make SIGTERM and SIGINT (Ctrl-C) set the process's stop event instead of killing it.
 
     `cofuse` calls this before it imports a service, which can take a second or more (scipy,
     Rerun), and imports it inside `stop_raises()`, so a service stopped while it is still
     starting exits 0 at once. Install from the main thread."""
+    _STOP_REQUESTED.relay_signals()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, _request_stop)
     return _STOP_REQUESTED
@@ -242,7 +298,8 @@ def now_ns() -> int:
     return time.time_ns()
 
 
-def open_session(settings: ZenohSettings, stop: threading.Event) -> zenoh.Session | None:
+def open_session(settings: ZenohSettings, stop: threading.Event | StopEvent
+                 ) -> zenoh.Session | None:
     """A session, retrying until the router answers; None if `stop` is set first. A router
     does not wait for anybody, so its failure (e.g. the listen port is taken) is raised."""
     config = settings.to_config()

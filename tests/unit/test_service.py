@@ -80,3 +80,24 @@ try:
 except ImportError as exc:
     print("import error", exc)
 """) == "import error a real one"
+
+
+def test_a_stop_signal_while_the_main_thread_holds_the_stop_events_lock_does_not_hang():
+    # The main thread holds the event's condition lock on its way into and out of wait(); a
+    # handler that took that lock (threading.Event.set) waited for itself for ever: `cofuse
+    # attitude` did, on SIGTERM on a loaded machine. The flag is set at once, and a thread that
+    # waits on the event wakes once the lock is free.
+    assert _run("""
+import os, signal, threading
+from cofuse.shared import service
+stop = service.install_stop_handlers()
+woke = []
+waiter = threading.Thread(target=lambda: woke.append(stop.wait(60)))
+waiter.start()
+with stop._cond:
+    os.kill(os.getpid(), signal.SIGTERM)
+    for _ in range(10000): pass
+    print("handled", stop.is_set())
+waiter.join(60)
+print("woken", woke, stop.wait(0))
+""") == "handled True\nwoken [True] True"
