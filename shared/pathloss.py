@@ -16,6 +16,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
+from scipy.stats import norm
 
 D_MIN = 0.1
 """Distance guard in metres: models evaluate max(d, D_MIN)."""
@@ -29,8 +30,12 @@ _MAD_TO_SIGMA = 1.482602218505602  # 1 / Φ⁻¹(3/4): MAD of a Gaussian times t
 # attenuated by N(8, 5²) dB still bias A by about −0.45 dB; the bisquare stage cuts that to
 # about −0.15 dB at the cost of ~10 % more variance on clean data.
 _HUBER_K = 1.345
-_BISQUARE_C = 3.0
+BISQUARE_C = 3.0
+"""Tukey's constant: a residual beyond this many robust scales has no weight in the fit."""
 _ROBUST_PASSES = 4
+_TRUNCATED_VARIANCE = 1.0 - 2.0 * BISQUARE_C * norm.pdf(BISQUARE_C) / (2.0 * norm.cdf(BISQUARE_C)
+                                                                       - 1.0)
+"""The variance of a unit Gaussian cut at ±BISQUARE_C (0.973): what `_inlier_sigma` divides by."""
 
 
 @runtime_checkable
@@ -172,8 +177,9 @@ def fit_log_distance(
 
     Samples whose distance or RSS is not finite are dropped; a non-positive distance is an error.
     `max_range` keeps only samples with d ≤ max_range (the paper's "Log model (8.1 m)").
-    `robust=True` replaces least squares by a Huber then Tukey-bisquare M-estimate, and σ by the
-    MAD-based scale of the residuals, so obstructed (NLOS) calibration links do not bias the fit.
+    `robust=True` replaces least squares by a Huber then Tukey-bisquare M-estimate, so obstructed
+    (NLOS) calibration links do not bias the fit, and σ by the standard deviation of the
+    residuals the bisquare kept (`_inlier_sigma`).
     """
     d = np.asarray(d, dtype=np.float64).ravel()
     rss = np.asarray(rss, dtype=np.float64).ravel()
@@ -208,14 +214,14 @@ def fit_log_distance(
 
     p = np.linalg.lstsq(X, rss, rcond=None)[0]
     if robust:
-        for loss, k in [("huber", _HUBER_K)] + [(_bisquare, _BISQUARE_C)] * _ROBUST_PASSES:
+        for loss, k in [("huber", _HUBER_K)] + [(_bisquare, BISQUARE_C)] * _ROBUST_PASSES:
             scale = _mad_sigma(rss - X @ p)
             p = least_squares(
                 lambda p: X @ p - rss, p, jac=lambda p: X, loss=loss, f_scale=k * scale
             ).x
     residual = rss - X @ p
     if robust:
-        sigma = _mad_sigma(residual)
+        sigma = _inlier_sigma(residual, n_params)
     else:
         sigma = float(np.sqrt(residual @ residual / (d.size - n_params)))
 
@@ -278,6 +284,26 @@ def _bisquare(z: NDArray[np.float64]) -> NDArray[np.float64]:
     inside = z < 1.0
     u = np.where(inside, 1.0 - z, 0.0)
     return np.vstack([np.where(inside, (1.0 - u**3) / 3.0, 1.0 / 3.0), u**2, -2.0 * u])
+
+
+def _inlier_sigma(residual: NDArray[np.float64], n_params: int) -> float:
+    """σ of a robust fit: the standard deviation of the residuals within the bisquare's reach
+    (|r| < BISQUARE_C MAD-scales, the ones it gave weight), with the fit's degrees of freedom and
+    corrected for the Gaussian tails the cut leaves out.
+
+    Not the MAD-based scale itself, which the fit steers by: radios report whole dBm and
+    calibration links have a few fixed lengths (RNs on a grid, a formation's own offsets), so the
+    residuals sit on a few lattices and their median absolute deviation jumps between a few
+    values. On the demo's calibration readings, 800 of them gave σ from 2.44 to 3.4 dB for a
+    3.0 dB truth (standard deviation 0.17 dB; this estimate 0.06 dB), and a σ 10 % under the
+    truth is enough for the fuser's consistency monitor to restart every track again and again
+    (the χ² bound over 3 s of 20 readings per update is 1.2 times its degrees of freedom)."""
+    inside = np.abs(residual) < BISQUARE_C * _mad_sigma(residual)
+    kept = residual[inside]
+    dof = kept.size - n_params
+    if dof <= 0:
+        return _mad_sigma(residual)
+    return float(np.sqrt(kept @ kept / dof / _TRUNCATED_VARIANCE)) or _mad_sigma(residual)
 
 
 def _mad_sigma(residual: NDArray[np.float64]) -> float:

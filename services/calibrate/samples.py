@@ -32,9 +32,9 @@ honest fit after it):
   ring's 500 and the robust fit below, a burst cannot outweigh the readings already held.
 
 Readings that contradict the geometry *statistically* are the fit's business: it is an
-M-estimate (Huber, then Tukey's bisquare with c = 4.685 times the MAD-based scale), in which a
-reading further than 4.685 robust standard deviations from the curve has no weight at all; the
-fit reports how many it gave up on (`outliers`). A link whose newest readings jump away from
+M-estimate (Huber, then Tukey's bisquare with c = 3 times the MAD-based scale), in which a
+reading further than 3 robust standard deviations from the curve has no weight at all; the fit
+reports how many it gave up on (`outliers`, counted against the model's σ). A link whose newest readings jump away from
 its earlier ones (the median of its last 5 more than 4 robust standard deviations, and at least
 6 dB, from that of the 30 before: JUMP_*) counts a jump (`rss_jumps`); the receiving node is
 flagged and named in the log the first time (`jumping_nodes` is how many are), since an RN that
@@ -80,7 +80,7 @@ from cofuse.shared.messages import (
     PathLossModelMsg,
     RssBatch,
 )
-from cofuse.shared.pathloss import fit_log_distance
+from cofuse.shared.pathloss import BISQUARE_C, fit_log_distance
 from cofuse.shared.service import Counters
 from cofuse.shared.site import Site
 
@@ -113,9 +113,6 @@ standard deviations of the JUMP_HISTORY readings before them (and at least JUMP_
 their median. On whole-dB readings with Gaussian noise that happens at fewer than 1 reading in
 50,000 for σ ≤ 3 dB and about 1 in 20,000 for σ = 6-8 dB, while a radio that was moved, covered
 or broke shifts its links by 6-20 dB and is flagged after three readings."""
-BISQUARE_C = 4.685
-"""Tukey's constant of the core's robust fit (pathloss._BISQUARE_C): a residual beyond C robust
-standard deviations has no weight."""
 MAD_TO_SIGMA = 1.4826
 
 Offsets = Literal["rx", "none"]

@@ -83,6 +83,25 @@ def test_robust_fit_survives_nlos_and_least_squares_does_not():
     assert abs(robust.model.A - TRUE.A) < 0.5 * abs(plain.model.A - TRUE.A)
 
 
+def test_robust_sigma_of_whole_dbm_readings_on_a_few_link_lengths_stays_near_the_truth():
+    # Calibration links have a few fixed lengths (RNs on a grid, a formation's body offsets) and
+    # radios report whole dBm: the residuals sit on a few lattices, and their MAD-based scale
+    # jumps between a few values. The fuser's consistency monitor restarts a track once σ is
+    # about 10 % under the truth (the live demo's bad runs: σ 2.45 dB for 3.0), so every fit of
+    # 800 such readings must stay within 10 % of it, and the fits must agree to within 0.1 dB.
+    lengths = np.array([0.5, 5.0, 8.0, 9.434, 16.0, 16.763, 24.0, 24.515])
+    truth = np.sqrt(TRUE.sigma ** 2 + 1 / 12)  # rounding to whole dBm adds 1/12 dB²
+    sigmas = []
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        d = rng.choice(lengths, 800)
+        rss = np.round(TRUE.mean_rss(d) + rng.normal(0.0, TRUE.sigma, d.size))
+        sigmas.append(fit_log_distance(d, rss, robust=True).model.sigma)
+    sigmas = np.array(sigmas)
+    assert np.all(np.abs(sigmas / truth - 1) < 0.10), sigmas.round(2)
+    assert sigmas.std() < 0.1 and abs(sigmas.mean() / truth - 1) < 0.02
+
+
 def test_max_range_keeps_only_near_samples():
     rng = np.random.default_rng(5)
     d, rss = _samples(rng)
