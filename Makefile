@@ -19,8 +19,10 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/cofuse up --scenario paper-2d --formations 2 --duration 30 --rerun-save out/demo.rrd
 
+# Two workers, each taking the next test when it is free: most of the suite's time is live runs
+# waiting on the wall clock (a 30 s pipeline run uses a fraction of a core), which then overlap.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist worksteal
 
 bench: $(STAMP)
 	$(BIN)/cofuse bench engine
