@@ -30,6 +30,7 @@ with an open session and a callback subscriber never exits).
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import dataclasses
 import json
@@ -110,6 +111,10 @@ def setup_logging(level: str) -> None:
     zenoh.init_log_from_env_or("error")
 
 
+RELAY_JOIN_S = 1.0
+"""How long an exiting process waits for the stop relay to log the signal it got."""
+
+
 class StopEvent:
     """`threading.Event`'s `is_set`, `wait` and `set`, plus `request`, which a signal handler may
     call.
@@ -140,28 +145,35 @@ class StopEvent:
                 self._cond.wait(timeout)
             return self._flag
 
-    def request(self) -> None:
-        """`set`, safe inside a signal handler (the class docstring)."""
+    def request(self, signum: int = 0) -> None:
+        """`set`, safe inside a signal handler (the class docstring), for signal `signum`."""
         self._flag = True
         if self._wake is None:  # no relay thread: nobody else waits on it
             return
         try:
-            os.write(self._wake, b"\0")
+            os.write(self._wake, bytes([signum & 0xFF]))
         except OSError:  # the pipe is full: a byte is already there to wake the relay
             pass
 
     def relay_signals(self) -> None:
-        """Start the thread that turns `request` into `set` (once)."""
+        """Start the thread that turns `request` into `set` (once). It also logs the signal: a
+        handler that wrote to stderr while the main thread was writing there would meet the
+        stream's lock too (CPython raises "reentrant call" then)."""
         if self._wake is not None:
             return
         read, self._wake = os.pipe()
         os.set_blocking(self._wake, False)
 
         def relay() -> None:
-            os.read(read, 1)
+            signum = os.read(read, 1)[0]
+            name = signal.Signals(signum).name if signum in signal.valid_signals() else signum
+            log.info("received %s, stopping", name)
             self.set()
 
-        threading.Thread(target=relay, name="cofuse-stop-relay", daemon=True).start()
+        thread = threading.Thread(target=relay, name="cofuse-stop-relay", daemon=True)
+        thread.start()
+        # A process that stops at once could exit before the relay has logged the signal.
+        atexit.register(lambda: self._flag and thread.join(RELAY_JOIN_S))
 
 
 _STOP_REQUESTED = StopEvent()
@@ -178,8 +190,7 @@ class StopRequested(BaseException):
 
 
 def _request_stop(signum: int, _frame: FrameType | None) -> None:
-    _STOP_REQUESTED.request()
-    log.info("received %s, stopping", signal.Signals(signum).name)
+    _STOP_REQUESTED.request(signum)  # no lock and no logging here: see StopEvent
     if _RAISE_ON_STOP:
         raise StopRequested(signal.Signals(signum).name)
 

@@ -101,3 +101,23 @@ with stop._cond:
 waiter.join(60)
 print("woken", woke, stop.wait(0))
 """) == "handled True\nwoken [True] True"
+
+
+def test_the_stop_signal_is_logged_once_from_outside_the_handler():
+    # A handler that logged wrote to stderr, whose buffer lock the interrupted main thread may
+    # hold; the relay thread logs it instead, once however many signals come.
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", """
+import logging, os, signal
+from cofuse.shared import service
+logging.basicConfig(level="INFO")
+stop = service.install_stop_handlers()
+for _ in range(3):
+    os.kill(os.getpid(), signal.SIGTERM)
+print("stopped", stop.wait(60))
+"""], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "stopped True"
+    assert result.stderr.count("received SIGTERM, stopping") == 1, result.stderr
