@@ -1,7 +1,8 @@
 """Fixtures for integration tests: a real Zenoh router on 127.0.0.1, cofuse services as real OS
 processes, real pseudo-terminals behind stable symlinks, and subscribers that wait with deadlines.
 
-- `free_port()` — a TCP port on 127.0.0.1 nobody listens on right now.
+- `free_port()` — a TCP port on 127.0.0.1 nobody listens on right now, from a block of
+  this test process's own (PORT_BLOCK).
 - `router` — `cofuse router` on a free port (function scope); `router.endpoint` is what
   services take as `--connect`; it is killed by PID afterwards.
 - `launch(*args)` — start `cofuse <args>` as a process (stdout/stderr captured to files); returns
@@ -51,10 +52,29 @@ COFUSE = [sys.executable, "-m", "cofuse.services.cli"]
 SITE_FILE = REPO / "configs" / "site.toml"
 
 
+PORT_BLOCK = 1000
+"""Ports per test process: `make test` runs two (pytest-xdist workers gw0, gw1)."""
+_WORKER = int((os.environ.get("PYTEST_XDIST_WORKER") or "gw-1")[2:])  # -1: no workers
+_FIRST_PORT = 20000 + PORT_BLOCK * (_WORKER + 1)
+"""Below the kernel's ephemeral range (32768 on): no port the kernel hands out for a connection
+or a `bind(0)` falls in it. Each worker has a block of its own, so a port one worker found free
+is not found free by the other before its router binds it (the other test would reach this
+test's router, and the check that ours started would pass on theirs)."""
+_next_port = _FIRST_PORT
+
+
 def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+    """The next port of this test process's block that nobody listens on, in turn."""
+    global _next_port
+    for _ in range(PORT_BLOCK):
+        port, _next_port = _next_port, _FIRST_PORT + (_next_port + 1 - _FIRST_PORT) % PORT_BLOCK
+        with socket.socket() as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError(f"no free port in {_FIRST_PORT}-{_FIRST_PORT + PORT_BLOCK - 1}")
 
 
 def poll(predicate: Callable[[], object], timeout: float, interval: float = 0.02):
