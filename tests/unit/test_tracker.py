@@ -16,6 +16,7 @@ from cofuse.shared.tracking.attitude import AttitudeBuffer
 from cofuse.shared.tracking.formation import (
     MAX_FORWARD_STEP_NS,
     FormationTracker,
+    StartSettings,
     step_many,
 )
 from cofuse.shared.tracking.links import joint_link_update
@@ -527,6 +528,30 @@ def test_a_long_silence_restarts_the_track():
     est = tracker.step(epoch(20_000, readings(np.array([6.0, 5.0]), offsets)))
     assert tracker.counters.restarts == 1
     assert np.linalg.norm(est.position - [6.0, 5.0]) < 2.0 and abs(est.velocity).max() < 1.0
+
+
+def test_a_track_resumed_metres_off_is_reinitialised_on_its_inconsistent_innovations():
+    # A fuser resumes a formation from the last estimate on the router: a stale or forged one
+    # 5 m off, with a tight covariance, and a gate that rejects the readings that disagree with
+    # it. The innovations stay beyond the χ² bound, so the track restarts from a fix within the
+    # consistency window's judging span; without the monitor it is still metres off then.
+    truth, offsets = np.array([2.0, 3.0]), np.zeros((1, 2))
+
+    def run(probability):
+        tracker = FormationTracker(settings(robust=RobustUpdate("gate")), RN, offsets, MODEL,
+                                   start=StartSettings(consistency_probability=probability))
+        assert tracker.resume(0, [7.0, 1.0, 0.0, 0.0], np.diag([0.01] * 4))
+        rng = np.random.default_rng(5)
+        estimates = [tracker.step(epoch(k * 100_000_000, readings(truth, offsets, rng, 2.0)))
+                     for k in range(1, 61)]
+        return [np.linalg.norm(e.position - truth) for e in estimates], estimates, tracker
+
+    errors, estimates, tracker = run(0.9999)
+    restarts = [k for k, e in enumerate(estimates) if e.start == "inconsistent"]
+    assert len(restarts) == 1 and restarts[0] < 20 and tracker.counters.reinitialised == 1
+    assert max(errors[restarts[0] + 3:]) < 1.5 and np.mean(errors[restarts[0] + 3:]) < 0.5
+    unwatched, _, _ = run(None)
+    assert unwatched[restarts[0] + 3] > 2.0
 
 
 def test_one_epoch_stamped_far_ahead_does_not_freeze_the_track():
