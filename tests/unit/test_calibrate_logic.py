@@ -292,8 +292,11 @@ def test_the_readings_held_survive_a_snapshot_and_a_restore():
     # A link whose length changed (a resurveyed RN) or another site's readings are left out.
     moved = msgspec.structs.replace(snapshot, links=[
         msgspec.structs.replace(snapshot.links[0], distance_m=snapshot.links[0].distance_m + 1)])
-    assert store()[0].restore(moved) == 0
-    assert store()[0].restore(msgspec.structs.replace(snapshot, site="elsewhere")) == 0
+    resurveyed, counters = store()
+    assert resurveyed.restore(moved) == 0 and counters["restored_links_dropped"] == 1
+    elsewhere, counters = store()
+    assert elsewhere.restore(msgspec.structs.replace(snapshot, site="elsewhere")) == 0
+    assert counters["restored_links_dropped"] == len(snapshot.links)  # each link counted
 
 
 NOW = 10**18  # 2001-09-09: the receiver's clock in the state tests

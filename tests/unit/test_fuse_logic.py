@@ -303,6 +303,20 @@ def test_batches_of_formations_it_does_not_run_are_dropped():
     assert counters["unknown_formation"] == 2
 
 
+def test_a_round_without_a_usable_reading_and_a_formation_handed_over_are_counted():
+    fuser, counters = make_fuser()
+    for node in CART.nodes:  # every reading of an RN the site does not have: nothing to fuse
+        forged = msgspec.structs.replace(
+            msgspec.msgpack.decode(beacon(node, 0, np.array([4.0, 3.0])), type=RssBatch),
+            rn=[f"nowhere{j}" for j in range(len(RN))])
+        assert fuser.rss(encode(forged), 0.0) == []
+    assert counters["silent_epochs"] == 1 and counters["unknown_rn"] == 2 * len(RN)
+    assert len(round_of(fuser, 1, [4.0, 3.0])) == 1
+    fuser.drop("cart1")  # another fuser owns it now
+    assert counters["handed_over"] == 1
+    assert round_of(fuser, 2, [4.0, 3.0]) == [] and counters["unknown_formation"] == 2
+
+
 def test_a_newer_model_replaces_the_current_one_and_an_older_does_not():
     counters = Counters()
     current = CurrentModel(counters, clock=lambda: 100)  # these models' times are plausible
