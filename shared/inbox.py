@@ -85,10 +85,10 @@ class _Bounded:
         self.counters.drop("oversized_input", f"a {nbytes}-byte input is larger than the "
                                               f"{self.name}'s whole budget of {self.max_bytes}")
 
-    def _drop_full(self) -> None:
+    def _drop_full(self, n: int = 1) -> None:
         self.counters.drop(self.reason, f"the service is not keeping up with its input "
                                         f"({self.name} at its limit of {self.capacity} "
-                                        f"items or {self.max_bytes} bytes)")
+                                        f"items or {self.max_bytes} bytes)", n=n)
 
 
 class Inbox(_Bounded, Generic[T]):
@@ -205,8 +205,11 @@ class BatchInbox(_Bounded, Generic[T]):
         return len(payloads)
 
     def _fitting(self, payloads: Sequence[bytes]) -> list[bytes]:
+        # An overloaded service comes here every pass with thousands of payloads: the drops
+        # are counted once per call, not under the counters' lock once per payload.
         kept: list[bytes] = []
         count, nbytes = self._count, self._bytes
+        full = 0
         for payload in payloads:
             size = len(payload)
             if size > self.max_bytes:
@@ -216,7 +219,9 @@ class BatchInbox(_Bounded, Generic[T]):
                 count += 1
                 nbytes += size
             else:
-                self._drop_full()
+                full += 1
+        if full:
+            self._drop_full(full)
         return kept
 
     def take(self, limit: int) -> list[tuple[T, bytes]]:

@@ -192,3 +192,22 @@ def test_a_batch_inbox_measures_waits_from_when_each_batch_was_queued():
     assert inbox.take(5) == [("rss", b"b"), ("rss", b"c")]
     assert inbox.gauges()["inbox_max_wait_s"] == pytest.approx(1.75)
     assert inbox.gauges()["inbox_max_wait_s"] == 0.0
+
+
+def test_a_full_batch_inbox_counts_every_payload_it_drops_in_one_call():
+    # An overloaded fuser offers thousands of payloads a pass to a full inbox: each is counted,
+    # under the counters' lock once per offer rather than once per payload.
+    calls = []
+
+    class Recording(Counters):
+        def drop(self, reason, detail="", n=1):
+            calls.append((reason, n))
+            super().drop(reason, detail, n)
+
+    counters = Recording()
+    inbox = BatchInbox(counters, capacity=3)
+    assert inbox.offer("rss", [b"x"] * 1000) == 3
+    assert counters["inbox_full"] == 997
+    assert calls == [("inbox_full", 997)]
+    assert inbox.offer("rss", [b"y"] * 5) == 0
+    assert counters["inbox_full"] == 1002 and calls[-1] == ("inbox_full", 5)
